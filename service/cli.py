@@ -1,0 +1,49 @@
+"""The ``geoloc`` command. Sub-commands are thin: they read settings and call pipeline stages."""
+
+from __future__ import annotations
+
+import sys
+
+import click
+from pydantic import ValidationError
+
+from service.config import Settings, get_settings
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.pass_context
+def cli(ctx: click.Context) -> None:
+    """Training-free UAV-to-satellite geo-localization by iterative rendering."""
+    try:
+        ctx.obj = get_settings()
+    except ValidationError as exc:
+        raise click.ClickException(f"invalid GEOLOC_ settings:\n{exc}") from exc
+
+
+@cli.command("config")
+@click.pass_obj
+def show_config(settings: Settings) -> None:
+    """Print the effective settings (secrets masked)."""
+    for name, value in settings.model_dump().items():
+        if name == "admin_token" and value:
+            value = "***"
+        click.echo(f"GEOLOC_{name.upper()}={value if value is not None else ''}")
+    click.echo(f"# database: {settings.resolved_database_url}")
+    click.echo(f"# broker:   {settings.resolved_broker_url}")
+
+
+@cli.command("demo")
+def demo() -> None:
+    """Run the main job end to end on a generated synthetic scene."""
+    raise click.ClickException(
+        "the demo needs the pipeline (reconstruction, splat training, retrieval) and the job "
+        "service, which are not built yet"
+    )
+
+
+def main() -> None:
+    sys.exit(cli.main(standalone_mode=True))
+
+
+if __name__ == "__main__":
+    main()

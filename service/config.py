@@ -1,0 +1,93 @@
+"""The one settings object of the project, read from ``GEOLOC_*`` environment variables.
+
+Every entry point (CLI, API, Celery worker, benchmarks) reads configuration through
+:func:`get_settings`; pipeline modules take typed configs as arguments and never read the
+environment themselves.
+"""
+
+from __future__ import annotations
+
+from functools import lru_cache
+from pathlib import Path
+from typing import Literal
+
+from pydantic import Field, field_validator, model_validator
+from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class Settings(BaseSettings):
+    model_config = SettingsConfigDict(env_prefix="GEOLOC_", extra="ignore")
+
+    data_dir: Path = Field(
+        Path("./data"),
+        description="Gallery index, job artefacts and the default SQLite files live here.",
+    )
+    database_url: str | None = Field(
+        None,
+        description="SQLAlchemy URL; default: SQLite file <data_dir>/geoloc.sqlite3.",
+    )
+    broker_url: str | None = Field(
+        None,
+        description=(
+            "Celery broker URL (e.g. redis://127.0.0.1:6379/0); default: kombu's SQLAlchemy "
+            "transport on <data_dir>/broker.sqlite3, which needs no server."
+        ),
+    )
+    device: Literal["cpu", "cuda", "auto"] = Field(
+        "auto", description="Where rendering and feature extraction run."
+    )
+    extractor: str = Field(
+        "offline", description="Global feature extractor name (see `geoloc extractors`)."
+    )
+    weights: Path | None = Field(
+        None,
+        description="Local DINOv2 checkpoint file or directory; never downloaded.",
+    )
+    admin_token: str | None = Field(
+        None, description="Bearer token for admin API routes; unset disables them."
+    )
+    environment: Literal["development", "production"] = "development"
+
+    @field_validator("database_url", "broker_url", mode="before")
+    @classmethod
+    def _empty_is_unset(cls, v: object) -> object:
+        return None if isinstance(v, str) and not v.strip() else v
+
+    @model_validator(mode="after")
+    def _no_placeholder_secrets_in_production(self) -> Settings:
+        if self.environment == "production" and self.admin_token in (None, "", "changethis"):
+            raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production")
+        return self
+
+    @property
+    def resolved_database_url(self) -> str:
+        if self.database_url:
+            return self.database_url
+        return f"sqlite:///{(self.data_dir / 'geoloc.sqlite3').resolve()}"
+
+    @property
+    def resolved_broker_url(self) -> str:
+        if self.broker_url:
+            return self.broker_url
+        return f"sqla+sqlite:///{(self.data_dir / 'broker.sqlite3').resolve()}"
+
+    @property
+    def resolved_device(self) -> str:
+        if self.device != "auto":
+            return self.device
+        import torch
+
+        return "cuda" if torch.cuda.is_available() else "cpu"
+
+    @property
+    def gallery_dir(self) -> Path:
+        return self.data_dir / "gallery"
+
+    @property
+    def jobs_dir(self) -> Path:
+        return self.data_dir / "jobs"
+
+
+@lru_cache
+def get_settings() -> Settings:
+    return Settings()

@@ -1,0 +1,9 @@
+"""SQLAlchemy models shared by the API, the workers and the admin commands.
+
+Each resource lives in its own module; importing this package registers all of them on
+``Base.metadata`` (Alembic's autogenerate and the tests rely on that).
+"""
+
+from service.models.base import Base
+
+__all__ = ["Base"]
