@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib
+import pkgutil
 import sys
 
 import click
@@ -39,6 +41,19 @@ def demo() -> None:
         "the demo needs the pipeline (reconstruction, splat training, retrieval) and the job "
         "service, which are not built yet"
     )
+
+
+def _register_commands() -> None:
+    import service.commands
+
+    for info in sorted(pkgutil.iter_modules(service.commands.__path__), key=lambda m: m.name):
+        module = importlib.import_module(f"service.commands.{info.name}")
+        command = getattr(module, "command", None)
+        if isinstance(command, click.Command):
+            cli.add_command(command)
+
+
+_register_commands()
 
 
 def main() -> None:
