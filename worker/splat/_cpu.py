@@ -1,0 +1,192 @@
+"""CPU backend: autograd Functions around the numba kernels (imported lazily, compiled on use)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch.autograd.function import FunctionCtx, once_differentiable
+
+TILE = 16
+
+
+def _np(t: torch.Tensor) -> np.ndarray:
+    """Zero-copy float32 view for the kernels (copies only if dtype/layout differ)."""
+    return t.detach().to(torch.float32).contiguous().numpy()
+
+
+def _kernels() -> Any:
+    from worker.splat import _kernels
+
+    return _kernels
+
+
+def _intrinsics(K: torch.Tensor) -> tuple[float, float, float, float]:
+    k = K.detach().to(torch.float64).cpu()
+    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+
+
+class _Project(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: FunctionCtx,
+        means: torch.Tensor,  # [N, 3]
+        quats: torch.Tensor,  # [N, 4]
+        scales: torch.Tensor,  # [N, 3]
+        viewmat: torch.Tensor,  # [4, 4]
+        K: torch.Tensor,  # [3, 3]
+        width: int,
+        height: int,
+        near_plane: float,
+        ortho: bool,
+    ) -> tuple[torch.Tensor, ...]:
+        kn = _kernels()
+        n = means.shape[0]
+        means2d = np.zeros((n, 2), np.float32)
+        conics = np.zeros((n, 3), np.float32)
+        depths = np.zeros(n, np.float32)
+        radii = np.zeros(n, np.int32)
+        rects = np.zeros((n, 4), np.int32)
+        fx, fy, cx, cy = _intrinsics(K)
+        vm = _np(viewmat)
+        if n:
+            kn.project_fwd(
+                _np(means), _np(quats), _np(scales), vm, fx, fy, cx, cy,
+                width, height, near_plane, ortho, means2d, conics, depths, radii, rects,
+            )  # fmt: skip
+        ctx.save_for_backward(means, quats, scales)
+        ctx.vm = vm
+        ctx.radii = radii
+        ctx.cam = (fx, fy, cx, cy, width, height, ortho)
+        out_dtype = means.dtype
+        r = torch.from_numpy(radii)
+        depths_t = torch.from_numpy(depths).to(out_dtype)
+        rects_t = torch.from_numpy(rects)
+        ctx.mark_non_differentiable(r, depths_t, rects_t)
+        return (
+            torch.from_numpy(means2d).to(out_dtype),
+            torch.from_numpy(conics).to(out_dtype),
+            depths_t,
+            r,
+            rects_t,
+        )
+
+    @staticmethod
+    @once_differentiable
+    def backward(
+        ctx: FunctionCtx, g_means2d: torch.Tensor, g_conics: torch.Tensor, *_: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        means, quats, scales = ctx.saved_tensors
+        n = means.shape[0]
+        g_means = np.zeros((n, 3), np.float32)
+        g_quats = np.zeros((n, 4), np.float32)
+        g_scales = np.zeros((n, 3), np.float32)
+        fx, fy, cx, cy, width, height, ortho = ctx.cam
+        if n:
+            _kernels().project_bwd(
+                _np(means), _np(quats), _np(scales), ctx.vm, fx, fy, cx, cy, width, height,
+                ortho, ctx.radii, _np(g_means2d), _np(g_conics), g_means, g_quats, g_scales,
+            )  # fmt: skip
+        dt = means.dtype
+        return (
+            torch.from_numpy(g_means).to(dt),
+            torch.from_numpy(g_quats).to(quats.dtype),
+            torch.from_numpy(g_scales).to(scales.dtype),
+            None, None, None, None, None, None,
+        )  # fmt: skip
+
+
+class _Rasterize(torch.autograd.Function):
+    @staticmethod
+    def forward(
+        ctx: FunctionCtx,
+        means2d: torch.Tensor,  # [N, 2]
+        conics: torch.Tensor,  # [N, 3]
+        opacities: torch.Tensor,  # [N]
+        colors: torch.Tensor,  # [N, D]
+        offsets: np.ndarray,  # [n_tiles + 1]
+        ids: np.ndarray,  # [n_isect]
+        width: int,
+        height: int,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        kn = _kernels()
+        dch = colors.shape[1]
+        out_color = np.zeros((height, width, dch), np.float32)
+        final_t = np.ones((height, width), np.float32)
+        last = np.zeros((height, width), np.int32)
+        m2, cn, op, col = _np(means2d), _np(conics), _np(opacities), _np(colors)
+        if ids.shape[0]:
+            kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t, last)
+        ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last)
+        ctx.size = (width, height)
+        ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, colors.dtype)
+        alpha = torch.from_numpy(1.0 - final_t).unsqueeze(-1)
+        return torch.from_numpy(out_color).to(colors.dtype), alpha.to(colors.dtype)
+
+    @staticmethod
+    @once_differentiable
+    def backward(
+        ctx: FunctionCtx, g_color: torch.Tensor, g_alpha: torch.Tensor
+    ) -> tuple[torch.Tensor | None, ...]:
+        m2, cn, op, col, offsets, ids, final_t, last = ctx.arrays
+        width, height = ctx.size
+        n, dch = col.shape
+        g_m2 = np.zeros((n, 2), np.float32)
+        g_cn = np.zeros((n, 3), np.float32)
+        g_op = np.zeros(n, np.float32)
+        g_col = np.zeros((n, dch), np.float32)
+        if ids.shape[0]:
+            kn = _kernels()
+            g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
+            kn.raster_bwd(
+                m2, cn, op, col, offsets, ids, width, height, final_t, last,
+                _np(g_color), _np(g_alpha[..., 0]), g_isect,
+            )  # fmt: skip
+            kn.reduce_isect(ids, g_isect, g_m2, g_cn, g_op, g_col)
+        d_m2, d_cn, d_op, d_col = ctx.dtypes
+        return (
+            torch.from_numpy(g_m2).to(d_m2),
+            torch.from_numpy(g_cn).to(d_cn),
+            torch.from_numpy(g_op).to(d_op),
+            torch.from_numpy(g_col).to(d_col),
+            None, None, None, None,
+        )  # fmt: skip
+
+
+def rasterize_cpu(
+    means: torch.Tensor,  # [N, 3]
+    quats: torch.Tensor,  # [N, 4]
+    scales: torch.Tensor,  # [N, 3]
+    opacities: torch.Tensor,  # [N]
+    colors: torch.Tensor,  # [N, D]
+    viewmat: torch.Tensor,  # [4, 4]
+    K: torch.Tensor,  # [3, 3]
+    width: int,
+    height: int,
+    ortho: bool,
+    near_plane: float,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    means2d, conics, depths, radii, rects = _Project.apply(
+        means, quats, scales, viewmat, K, width, height, near_plane, ortho
+    )
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    n_tiles = tiles_x * tiles_y
+    if means.shape[0]:
+        offsets, ids = _kernels().bin_tiles(
+            rects.numpy(), depths.detach().to(torch.float32).numpy(), radii.numpy(), n_tiles,
+            tiles_x,
+        )  # fmt: skip
+    else:
+        offsets, ids = np.zeros(n_tiles + 1, np.int64), np.zeros(0, np.int32)
+    color, alpha = _Rasterize.apply(means2d, conics, opacities, colors, offsets, ids, width, height)
+    info = {
+        "means2d": means2d,
+        "conics": conics,
+        "depths": depths,
+        "radii": radii,
+        "tile_rects": rects,
+        "n_isect": int(ids.shape[0]),
+    }
+    return color, alpha, info

@@ -1,0 +1,59 @@
+"""CUDA backend: maps ``rasterize`` onto ``gsplat.rasterization`` (imported on first use)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+
+
+def rasterize_gsplat(
+    means: torch.Tensor,  # [N, 3]
+    quats: torch.Tensor,  # [N, 4]
+    scales: torch.Tensor,  # [N, 3]
+    opacities: torch.Tensor,  # [N]
+    colors: torch.Tensor,  # [N, D]
+    viewmat: torch.Tensor,  # [4, 4]
+    K: torch.Tensor,  # [3, 3]
+    width: int,
+    height: int,
+    ortho: bool,
+    near_plane: float,
+) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    try:
+        import gsplat
+    except ImportError as exc:
+        raise RuntimeError(
+            "backend 'gsplat' (chosen for CUDA tensors) needs the gsplat package: "
+            "pip install gsplat, or pass CPU tensors / backend='cpu'"
+        ) from exc
+    colors_out, alphas, meta = gsplat.rasterization(
+        means,
+        quats,
+        scales,
+        opacities,
+        colors,
+        viewmat[None],
+        K[None],
+        width,
+        height,
+        near_plane=near_plane,
+        eps2d=0.3,
+        tile_size=16,
+        packed=False,  # keeps means2d/radii per Gaussian, as the other backends report them
+        rasterize_mode="classic",
+        render_mode="RGB",
+        camera_model="ortho" if ortho else "pinhole",
+    )
+    radii = meta["radii"][0]
+    if radii.ndim == 2:  # gsplat >= 1.5 reports per-axis radii
+        radii = radii.amax(dim=-1)
+    info = {
+        # gsplat's own [1, N, 2] tensor, so that retain_grad() on it sees the gradient.
+        "means2d": meta["means2d"],
+        "conics": meta["conics"][0],
+        "depths": meta["depths"][0],
+        "radii": radii.to(torch.int32),
+        "n_isect": int(meta["isect_ids"].numel()) if "isect_ids" in meta else -1,
+    }
+    return colors_out[0], alphas[0], info

@@ -1,0 +1,571 @@
+"""numba kernels of the CPU rasterizer: projection, tile binning, compositing and their backward.
+
+All kernels work on float32 numpy arrays. They are compiled on first call (``cache=True`` keeps the
+machine code on disk between processes); importing this module compiles nothing.
+
+Conventions shared with ``_torch_impl`` (which is the executable specification):
+- quats are (w, x, y, z), normalised here; scales are linear; viewmat is world-to-camera (OpenCV).
+- conics are (A, B, C) of the inverse 2D covariance [[A, B], [B, C]];
+  sigma = 0.5 * (A dx^2 + C dy^2) + B dx dy with d = mean2d - pixel_centre.
+- a pixel stops at the first Gaussian that would bring its transmittance below T_EPS; that
+  Gaussian is not composited.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+TILE = 16
+ALPHA_MAX = 0.99
+ALPHA_MIN = 1.0 / 255.0
+T_EPS = 1e-4
+EPS2D = 0.3  # low-pass dilation of the 2D covariance, pixels^2 (3DGS)
+FOV_CLAMP = 0.3  # pinhole Jacobian is evaluated no further than 30% of the FOV outside the image
+
+# fastmath lets LLVM contract/vectorise; projection and compositing use the same inline helpers so
+# the forward and backward passes take the same accept/reject decisions on a Gaussian.
+_FM = True
+
+
+@njit(inline="always", fastmath=_FM)
+def _quat_to_rot(qw, qx, qy, qz):
+    return (
+        1.0 - 2.0 * (qy * qy + qz * qz),
+        2.0 * (qx * qy - qw * qz),
+        2.0 * (qx * qz + qw * qy),
+        2.0 * (qx * qy + qw * qz),
+        1.0 - 2.0 * (qx * qx + qz * qz),
+        2.0 * (qy * qz - qw * qx),
+        2.0 * (qx * qz - qw * qy),
+        2.0 * (qy * qz + qw * qx),
+        1.0 - 2.0 * (qx * qx + qy * qy),
+    )
+
+
+@njit(inline="always", fastmath=_FM)
+def _mm(a, b):
+    """Row-major 3x3 product of 9-tuples."""
+    return (
+        a[0] * b[0] + a[1] * b[3] + a[2] * b[6],
+        a[0] * b[1] + a[1] * b[4] + a[2] * b[7],
+        a[0] * b[2] + a[1] * b[5] + a[2] * b[8],
+        a[3] * b[0] + a[4] * b[3] + a[5] * b[6],
+        a[3] * b[1] + a[4] * b[4] + a[5] * b[7],
+        a[3] * b[2] + a[4] * b[5] + a[5] * b[8],
+        a[6] * b[0] + a[7] * b[3] + a[8] * b[6],
+        a[6] * b[1] + a[7] * b[4] + a[8] * b[7],
+        a[6] * b[2] + a[7] * b[5] + a[8] * b[8],
+    )
+
+
+@njit(inline="always", fastmath=_FM)
+def _t(a):
+    return (a[0], a[3], a[6], a[1], a[4], a[7], a[2], a[5], a[8])
+
+
+@njit(inline="always", fastmath=_FM)
+def _jacobian(x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho):
+    """Rows (j00, j02) and (j11, j12) of the 2x3 projection Jacobian plus clamp flags."""
+    if ortho:
+        return fx, 0.0, fy, 0.0, False, False
+    rz = 1.0 / z
+    ux = x * rz
+    uy = y * rz
+    cx_ = min(lim_xp, max(-lim_xn, ux))
+    cy_ = min(lim_yp, max(-lim_yn, uy))
+    return fx * rz, -fx * cx_ * rz, fy * rz, -fy * cy_ * rz, cx_ != ux, cy_ != uy
+
+
+@njit(inline="always", fastmath=_FM)
+def _cov2d(j00, j02, j11, j12, s):
+    """J S J^T + EPS2D I for J = [[j00, 0, j02], [0, j11, j12]] and symmetric 9-tuple S."""
+    a = j00 * (j00 * s[0] + j02 * s[2]) + j02 * (j00 * s[6] + j02 * s[8])
+    b = j00 * (j11 * s[1] + j12 * s[2]) + j02 * (j11 * s[7] + j12 * s[8])
+    c = j11 * (j11 * s[4] + j12 * s[5]) + j12 * (j11 * s[7] + j12 * s[8])
+    return a + EPS2D, b, c + EPS2D
+
+
+@njit(parallel=True, fastmath=_FM, cache=True)
+def project_fwd(
+    means, quats, scales, viewmat, fx, fy, cx, cy, width, height, near, ortho,
+    means2d, conics, depths, radii, rects,
+):  # fmt: skip
+    """Per Gaussian: camera-space depth, 2D mean, conic, pixel radius and tile rectangle.
+
+    Culled Gaussians get radius 0 and an empty rectangle.
+    """
+    n = means.shape[0]
+    tiles_x = (width + TILE - 1) // TILE
+    tiles_y = (height + TILE - 1) // TILE
+    tanx = 0.5 * width / fx
+    tany = 0.5 * height / fy
+    lim_xp = (width - cx) / fx + FOV_CLAMP * tanx
+    lim_xn = cx / fx + FOV_CLAMP * tanx
+    lim_yp = (height - cy) / fy + FOV_CLAMP * tany
+    lim_yn = cy / fy + FOV_CLAMP * tany
+    w = (
+        viewmat[0, 0], viewmat[0, 1], viewmat[0, 2],
+        viewmat[1, 0], viewmat[1, 1], viewmat[1, 2],
+        viewmat[2, 0], viewmat[2, 1], viewmat[2, 2],
+    )  # fmt: skip
+    for i in prange(n):
+        radii[i] = 0
+        rects[i, 0] = 0
+        rects[i, 1] = 0
+        rects[i, 2] = 0
+        rects[i, 3] = 0
+        mx = means[i, 0]
+        my = means[i, 1]
+        mz = means[i, 2]
+        z = w[6] * mx + w[7] * my + w[8] * mz + viewmat[2, 3]
+        depths[i] = z
+        if z < near:
+            continue
+        x = w[0] * mx + w[1] * my + w[2] * mz + viewmat[0, 3]
+        y = w[3] * mx + w[4] * my + w[5] * mz + viewmat[1, 3]
+        qw = quats[i, 0]
+        qx = quats[i, 1]
+        qy = quats[i, 2]
+        qz = quats[i, 3]
+        qn = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        if qn == 0.0:
+            continue
+        qn = 1.0 / qn
+        r = _quat_to_rot(qw * qn, qx * qn, qy * qn, qz * qn)
+        sx = scales[i, 0]
+        sy = scales[i, 1]
+        sz = scales[i, 2]
+        m = (
+            r[0] * sx, r[1] * sy, r[2] * sz,
+            r[3] * sx, r[4] * sy, r[5] * sz,
+            r[6] * sx, r[7] * sy, r[8] * sz,
+        )  # fmt: skip
+        wm = _mm(w, m)
+        sc = _mm(wm, _t(wm))
+        j00, j02, j11, j12, _, _ = _jacobian(x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho)
+        a, b, c = _cov2d(j00, j02, j11, j12, sc)
+        det = a * c - b * b
+        if det <= 0.0:
+            continue
+        if ortho:
+            u = fx * x + cx
+            v = fy * y + cy
+        else:
+            u = fx * x / z + cx
+            v = fy * y / z + cy
+        mid = 0.5 * (a + c)
+        lam = mid + math.sqrt(max(0.1, mid * mid - det))
+        rad = math.ceil(3.0 * math.sqrt(lam))
+        if u + rad <= 0 or u - rad >= width or v + rad <= 0 or v - rad >= height:
+            continue
+        tx0 = min(max(0, int(math.floor((u - rad) / TILE))), tiles_x)
+        tx1 = min(max(0, int(math.ceil((u + rad) / TILE))), tiles_x)
+        ty0 = min(max(0, int(math.floor((v - rad) / TILE))), tiles_y)
+        ty1 = min(max(0, int(math.ceil((v + rad) / TILE))), tiles_y)
+        if tx1 <= tx0 or ty1 <= ty0:
+            continue
+        idet = 1.0 / det
+        means2d[i, 0] = u
+        means2d[i, 1] = v
+        conics[i, 0] = c * idet
+        conics[i, 1] = -b * idet
+        conics[i, 2] = a * idet
+        radii[i] = int(rad)
+        rects[i, 0] = tx0
+        rects[i, 1] = ty0
+        rects[i, 2] = tx1
+        rects[i, 3] = ty1
+
+
+@njit(cache=True)
+def bin_tiles(rects, depths, radii, n_tiles, tiles_x):
+    """Counting sort of (tile, Gaussian) pairs by tile; depth order (stable) within each tile.
+
+    Returns ``offsets[n_tiles + 1]`` and ``ids[n_isect]``: tile t owns ids[offsets[t]:offsets[t+1]].
+    """
+    n = rects.shape[0]
+    counts = np.zeros(n_tiles + 1, np.int64)
+    for i in range(n):
+        if radii[i] > 0:
+            for ty in range(rects[i, 1], rects[i, 3]):
+                for tx in range(rects[i, 0], rects[i, 2]):
+                    counts[ty * tiles_x + tx + 1] += 1
+    offsets = np.cumsum(counts)
+    ids = np.empty(offsets[n_tiles], np.int32)
+    cursor = offsets[:n_tiles].copy()
+    order = np.argsort(depths, kind="mergesort")
+    for k in range(n):
+        i = order[k]
+        if radii[i] > 0:
+            for ty in range(rects[i, 1], rects[i, 3]):
+                for tx in range(rects[i, 0], rects[i, 2]):
+                    t = ty * tiles_x + tx
+                    ids[cursor[t]] = i
+                    cursor[t] += 1
+    return offsets, ids
+
+
+@njit(inline="always", fastmath=_FM)
+def _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1):
+    """Pixel window [px0, px1) x [py0, py1) outside of which alpha < ALPHA_MIN for sure."""
+    if op < ALPHA_MIN:
+        return 0, 0, 0, 0
+    smax = math.log(op / ALPHA_MIN)
+    det = ca * cc - cb * cb
+    # Half-extent of {0.5 d^T conic d <= smax} is sqrt(2 smax cov_xx); +1 px guards rounding.
+    ex = math.sqrt(2.0 * smax * cc / det) + 1.0
+    ey = math.sqrt(2.0 * smax * ca / det) + 1.0
+    px0 = max(x0, int(math.floor(mx - ex - 0.5)))
+    px1 = min(x1, int(math.ceil(mx + ex - 0.5)) + 1)
+    py0 = max(y0, int(math.floor(my - ey - 0.5)))
+    py1 = min(y1, int(math.ceil(my + ey - 0.5)) + 1)
+    return px0, px1, py0, py1
+
+
+@njit(inline="always", fastmath=_FM)
+def _alpha(mx, my, ca, cb, cc, op, px, py):
+    dx = mx - (px + 0.5)
+    dy = my - (py + 0.5)
+    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
+    if sigma < 0.0:
+        return 0.0, 0.0, dx, dy, False
+    g = math.exp(-sigma)
+    a = op * g
+    clamped = a > ALPHA_MAX
+    if clamped:
+        a = ALPHA_MAX
+    return a, g, dx, dy, clamped
+
+
+@njit(parallel=True, fastmath=_FM, cache=True)
+def raster_fwd(
+    means2d, conics, opacities, colors, offsets, ids, width, height, out_color, out_t, out_last
+):
+    """Front-to-back compositing, one tile per task, Gaussian-major inside the tile.
+
+    Looping Gaussians outside and pixels inside lets each Gaussian touch only its footprint; the
+    per-pixel order (and so the result) is the same as the pixel-major loop of 3DGS.
+    ``out_last[y, x]`` is 1 + the in-tile index of the last composited Gaussian (0: none).
+    """
+    dch = colors.shape[1]
+    tiles_x = (width + TILE - 1) // TILE
+    n_tiles = offsets.shape[0] - 1
+    for t in prange(n_tiles):
+        x0 = (t % tiles_x) * TILE
+        y0 = (t // tiles_x) * TILE
+        x1 = min(x0 + TILE, width)
+        y1 = min(y0 + TILE, height)
+        tr = np.ones((TILE, TILE), np.float32)
+        acc = np.zeros((TILE, TILE, dch), np.float32)
+        last = np.zeros((TILE, TILE), np.int32)
+        done = np.zeros((TILE, TILE), np.bool_)
+        n_open = (x1 - x0) * (y1 - y0)
+        start = offsets[t]
+        for k in range(start, offsets[t + 1]):
+            g = ids[k]
+            mx = means2d[g, 0]
+            my = means2d[g, 1]
+            ca = conics[g, 0]
+            cb = conics[g, 1]
+            cc = conics[g, 2]
+            op = opacities[g]
+            px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
+            for py in range(py0, py1):
+                ly = py - y0
+                for px in range(px0, px1):
+                    lx = px - x0
+                    if done[ly, lx]:
+                        continue
+                    a, _, _, _, _ = _alpha(mx, my, ca, cb, cc, op, px, py)
+                    if a < ALPHA_MIN:
+                        continue
+                    t_old = tr[ly, lx]
+                    t_new = t_old * (1.0 - a)
+                    if t_new < T_EPS:
+                        done[ly, lx] = True
+                        n_open -= 1
+                        continue
+                    wgt = a * t_old
+                    for d in range(dch):
+                        acc[ly, lx, d] += wgt * colors[g, d]
+                    tr[ly, lx] = t_new
+                    last[ly, lx] = k - start + 1
+            if n_open == 0:
+                break
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                out_t[py, px] = tr[py - y0, px - x0]
+                out_last[py, px] = last[py - y0, px - x0]
+                for d in range(dch):
+                    out_color[py, px, d] = acc[py - y0, px - x0, d]
+
+
+@njit(parallel=True, fastmath=_FM, cache=True)
+def raster_bwd(
+    means2d, conics, opacities, colors, offsets, ids, width, height, final_t, last,
+    g_color, g_alpha, g_isect,
+):  # fmt: skip
+    """Back-to-front replay of each pixel's composite (transmittance rebuilt by division).
+
+    Writes the gradient of every (tile, Gaussian) pair into its own row of ``g_isect``
+    [n_isect, 6 + D] = (d mean2d x, y, d conic A, B, C, d opacity, d colour...), so tiles never
+    race; ``reduce_isect`` sums the rows per Gaussian.
+    """
+    dch = colors.shape[1]
+    tiles_x = (width + TILE - 1) // TILE
+    n_tiles = offsets.shape[0] - 1
+    for t in prange(n_tiles):
+        start = offsets[t]
+        end = offsets[t + 1]
+        if end == start:
+            continue
+        x0 = (t % tiles_x) * TILE
+        y0 = (t // tiles_x) * TILE
+        x1 = min(x0 + TILE, width)
+        y1 = min(y0 + TILE, height)
+        tcur = np.empty((TILE, TILE), np.float32)
+        tfin = np.empty((TILE, TILE), np.float32)
+        nlast = np.zeros((TILE, TILE), np.int32)
+        rest = np.zeros((TILE, TILE, dch), np.float32)
+        gc = np.empty((TILE, TILE, dch), np.float32)
+        ga = np.empty((TILE, TILE), np.float32)
+        kmax = 0
+        for py in range(y0, y1):
+            for px in range(x0, x1):
+                ly = py - y0
+                lx = px - x0
+                tcur[ly, lx] = final_t[py, px]
+                tfin[ly, lx] = final_t[py, px]
+                nl = last[py, px]
+                nlast[ly, lx] = nl
+                kmax = max(kmax, nl)
+                ga[ly, lx] = g_alpha[py, px]
+                for d in range(dch):
+                    gc[ly, lx, d] = g_color[py, px, d]
+        for kk in range(kmax - 1, -1, -1):
+            k = start + kk
+            g = ids[k]
+            mx = means2d[g, 0]
+            my = means2d[g, 1]
+            ca = conics[g, 0]
+            cb = conics[g, 1]
+            cc = conics[g, 2]
+            op = opacities[g]
+            px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
+            gmx = 0.0
+            gmy = 0.0
+            gca = 0.0
+            gcb = 0.0
+            gcc = 0.0
+            gop = 0.0
+            for d in range(dch):
+                g_isect[k, 6 + d] = 0.0
+            for py in range(py0, py1):
+                ly = py - y0
+                for px in range(px0, px1):
+                    lx = px - x0
+                    if kk >= nlast[ly, lx]:
+                        continue
+                    a, gauss, dx, dy, clamped = _alpha(mx, my, ca, cb, cc, op, px, py)
+                    if a < ALPHA_MIN:
+                        continue
+                    one_m = 1.0 - a
+                    t_k = tcur[ly, lx] / one_m
+                    wgt = a * t_k
+                    dl_da = 0.0
+                    for d in range(dch):
+                        col = colors[g, d]
+                        gcd = gc[ly, lx, d]
+                        g_isect[k, 6 + d] += wgt * gcd
+                        dl_da += (col - rest[ly, lx, d]) * gcd
+                        rest[ly, lx, d] = a * col + one_m * rest[ly, lx, d]
+                    dl_da = dl_da * t_k + ga[ly, lx] * tfin[ly, lx] / one_m
+                    tcur[ly, lx] = t_k
+                    if clamped:
+                        continue
+                    gop += dl_da * gauss
+                    dl_ds = -dl_da * a
+                    gmx += dl_ds * (ca * dx + cb * dy)
+                    gmy += dl_ds * (cb * dx + cc * dy)
+                    gca += dl_ds * 0.5 * dx * dx
+                    gcb += dl_ds * dx * dy
+                    gcc += dl_ds * 0.5 * dy * dy
+            g_isect[k, 0] = gmx
+            g_isect[k, 1] = gmy
+            g_isect[k, 2] = gca
+            g_isect[k, 3] = gcb
+            g_isect[k, 4] = gcc
+            g_isect[k, 5] = gop
+        # Rows past the deepest contributor of the tile got no contribution.
+        for k in range(start + kmax, end):
+            for j in range(g_isect.shape[1]):
+                g_isect[k, j] = 0.0
+
+
+@njit(cache=True)
+def reduce_isect(ids, g_isect, g_means2d, g_conics, g_opac, g_colors):
+    dch = g_colors.shape[1]
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        g_means2d[g, 0] += g_isect[k, 0]
+        g_means2d[g, 1] += g_isect[k, 1]
+        g_conics[g, 0] += g_isect[k, 2]
+        g_conics[g, 1] += g_isect[k, 3]
+        g_conics[g, 2] += g_isect[k, 4]
+        g_opac[g] += g_isect[k, 5]
+        for d in range(dch):
+            g_colors[g, d] += g_isect[k, 6 + d]
+
+
+@njit(parallel=True, fastmath=_FM, cache=True)
+def project_bwd(
+    means, quats, scales, viewmat, fx, fy, cx, cy, width, height, ortho, radii,
+    g_means2d, g_conics, g_means, g_quats, g_scales,
+):  # fmt: skip
+    """Chain d(mean2d, conic) to d(mean, quat, scale) for the Gaussians that were not culled."""
+    n = means.shape[0]
+    tanx = 0.5 * width / fx
+    tany = 0.5 * height / fy
+    lim_xp = (width - cx) / fx + FOV_CLAMP * tanx
+    lim_xn = cx / fx + FOV_CLAMP * tanx
+    lim_yp = (height - cy) / fy + FOV_CLAMP * tany
+    lim_yn = cy / fy + FOV_CLAMP * tany
+    w = (
+        viewmat[0, 0], viewmat[0, 1], viewmat[0, 2],
+        viewmat[1, 0], viewmat[1, 1], viewmat[1, 2],
+        viewmat[2, 0], viewmat[2, 1], viewmat[2, 2],
+    )  # fmt: skip
+    for i in prange(n):
+        for j in range(3):
+            g_means[i, j] = 0.0
+            g_scales[i, j] = 0.0
+        for j in range(4):
+            g_quats[i, j] = 0.0
+        if radii[i] <= 0:
+            continue
+        mx = means[i, 0]
+        my = means[i, 1]
+        mz = means[i, 2]
+        x = w[0] * mx + w[1] * my + w[2] * mz + viewmat[0, 3]
+        y = w[3] * mx + w[4] * my + w[5] * mz + viewmat[1, 3]
+        z = w[6] * mx + w[7] * my + w[8] * mz + viewmat[2, 3]
+        qw0 = quats[i, 0]
+        qx0 = quats[i, 1]
+        qy0 = quats[i, 2]
+        qz0 = quats[i, 3]
+        qn = 1.0 / math.sqrt(qw0 * qw0 + qx0 * qx0 + qy0 * qy0 + qz0 * qz0)
+        qw = qw0 * qn
+        qx = qx0 * qn
+        qy = qy0 * qn
+        qz = qz0 * qn
+        r = _quat_to_rot(qw, qx, qy, qz)
+        sx = scales[i, 0]
+        sy = scales[i, 1]
+        sz = scales[i, 2]
+        m = (
+            r[0] * sx, r[1] * sy, r[2] * sz,
+            r[3] * sx, r[4] * sy, r[5] * sz,
+            r[6] * sx, r[7] * sy, r[8] * sz,
+        )  # fmt: skip
+        wm = _mm(w, m)
+        sc = _mm(wm, _t(wm))
+        j00, j02, j11, j12, clx, cly = _jacobian(
+            x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho
+        )
+        a, b, c = _cov2d(j00, j02, j11, j12, sc)
+        idet = 1.0 / (a * c - b * b)
+        ia = c * idet
+        ib = -b * idet
+        ic = a * idet
+        # conic = inv(cov): dL/dcov = -conic G conic, G the full-matrix gradient of the conic.
+        ga = g_conics[i, 0]
+        gb = 0.5 * g_conics[i, 1]
+        gc = g_conics[i, 2]
+        x00 = ia * ga + ib * gb
+        x01 = ia * gb + ib * gc
+        x10 = ib * ga + ic * gb
+        x11 = ib * gb + ic * gc
+        h00 = -(x00 * ia + x01 * ib)
+        h01 = -0.5 * ((x00 * ib + x01 * ic) + (x10 * ia + x11 * ib))
+        h11 = -(x10 * ib + x11 * ic)
+        # cov = J Sc J^T: dSc = J^T H J, dJ = 2 H J Sc (rows 0 and 1 of J, columns 0..2).
+        # J rows: r0 = (j00, 0, j02), r1 = (0, j11, j12).
+        hj0 = (h00 * j00, h01 * j11, h00 * j02 + h01 * j12)
+        hj1 = (h01 * j00, h11 * j11, h01 * j02 + h11 * j12)
+        # J^T (H J): 3x3 with (J^T)[p, q] = J[q, p].
+        jt = (j00, 0.0, 0.0, j11, j02, j12)  # rows p of J^T: (J[0,p], J[1,p])
+        gsc = (
+            jt[0] * hj0[0] + jt[1] * hj1[0], jt[0] * hj0[1] + jt[1] * hj1[1],
+            jt[0] * hj0[2] + jt[1] * hj1[2],
+            jt[2] * hj0[0] + jt[3] * hj1[0], jt[2] * hj0[1] + jt[3] * hj1[1],
+            jt[2] * hj0[2] + jt[3] * hj1[2],
+            jt[4] * hj0[0] + jt[5] * hj1[0], jt[4] * hj0[1] + jt[5] * hj1[1],
+            jt[4] * hj0[2] + jt[5] * hj1[2],
+        )  # fmt: skip
+        gpx = 0.0
+        gpy = 0.0
+        gpz = 0.0
+        gu = g_means2d[i, 0]
+        gv = g_means2d[i, 1]
+        if ortho:
+            gpx = gu * fx
+            gpy = gv * fy
+        else:
+            # (H J Sc) rows 0, 1; only dJ00, dJ02, dJ11, dJ12 matter.
+            hjs00 = hj0[0] * sc[0] + hj0[1] * sc[3] + hj0[2] * sc[6]
+            hjs02 = hj0[0] * sc[2] + hj0[1] * sc[5] + hj0[2] * sc[8]
+            hjs11 = hj1[0] * sc[1] + hj1[1] * sc[4] + hj1[2] * sc[7]
+            hjs12 = hj1[0] * sc[2] + hj1[1] * sc[5] + hj1[2] * sc[8]
+            gj00 = 2.0 * hjs00
+            gj02 = 2.0 * hjs02
+            gj11 = 2.0 * hjs11
+            gj12 = 2.0 * hjs12
+            rz = 1.0 / z
+            rz2 = rz * rz
+            gpz += -(gj00 * fx + gj11 * fy) * rz2
+            if clx:
+                gpz += -j02 * rz * gj02  # j02 = -fx c / z
+            else:
+                gpx += -fx * rz2 * gj02
+                gpz += 2.0 * fx * x * rz2 * rz * gj02
+            if cly:
+                gpz += -j12 * rz * gj12
+            else:
+                gpy += -fy * rz2 * gj12
+                gpz += 2.0 * fy * y * rz2 * rz * gj12
+            gpx += gu * fx * rz
+            gpy += gv * fy * rz
+            gpz += -(gu * fx * x + gv * fy * y) * rz2
+        g_means[i, 0] = w[0] * gpx + w[3] * gpy + w[6] * gpz
+        g_means[i, 1] = w[1] * gpx + w[4] * gpy + w[7] * gpz
+        g_means[i, 2] = w[2] * gpx + w[5] * gpy + w[8] * gpz
+        # Sc = W Sigma W^T -> dSigma = W^T dSc W; Sigma = M M^T -> dM = 2 dSigma M.
+        gsig = _mm(_mm(_t(w), gsc), w)
+        gm = _mm(gsig, m)
+        g_scales[i, 0] = 2.0 * (gm[0] * r[0] + gm[3] * r[3] + gm[6] * r[6])
+        g_scales[i, 1] = 2.0 * (gm[1] * r[1] + gm[4] * r[4] + gm[7] * r[7])
+        g_scales[i, 2] = 2.0 * (gm[2] * r[2] + gm[5] * r[5] + gm[8] * r[8])
+        gr = (
+            2.0 * gm[0] * sx, 2.0 * gm[1] * sy, 2.0 * gm[2] * sz,
+            2.0 * gm[3] * sx, 2.0 * gm[4] * sy, 2.0 * gm[5] * sz,
+            2.0 * gm[6] * sx, 2.0 * gm[7] * sy, 2.0 * gm[8] * sz,
+        )  # fmt: skip
+        dw = 2.0 * (qx * (gr[7] - gr[5]) + qy * (gr[2] - gr[6]) + qz * (gr[3] - gr[1]))
+        dx = 2.0 * (qy * (gr[1] + gr[3]) + qz * (gr[2] + gr[6]) + qw * (gr[7] - gr[5])) - 4.0 * qx * (
+            gr[4] + gr[8]
+        )
+        dy = 2.0 * (qx * (gr[1] + gr[3]) + qw * (gr[2] - gr[6]) + qz * (gr[5] + gr[7])) - 4.0 * qy * (
+            gr[0] + gr[8]
+        )
+        dz = 2.0 * (qw * (gr[3] - gr[1]) + qx * (gr[2] + gr[6]) + qy * (gr[5] + gr[7])) - 4.0 * qz * (
+            gr[0] + gr[4]
+        )
+        # Through the normalisation q / |q|.
+        dot = qw * dw + qx * dx + qy * dy + qz * dz
+        g_quats[i, 0] = (dw - qw * dot) * qn
+        g_quats[i, 1] = (dx - qx * dot) * qn
+        g_quats[i, 2] = (dy - qy * dot) * qn
+        g_quats[i, 3] = (dz - qz * dot) * qn

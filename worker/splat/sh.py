@@ -1,0 +1,84 @@
+"""Real spherical harmonics (3DGS convention), evaluated in torch so autograd differentiates them."""
+
+from __future__ import annotations
+
+import torch
+
+C0 = 0.28209479177387814
+C1 = 0.4886025119029199
+C2 = (1.0925484305920792, -1.0925484305920792, 0.31539156525252005, -1.0925484305920792,
+      0.5462742152960396)  # fmt: skip
+C3 = (-0.5900435899266435, 2.890611442640554, -0.4570457994644658, 0.3731763325901154,
+      -0.4570457994644658, 1.445305721320277, -0.5900435899266435)  # fmt: skip
+
+
+def num_sh_bases(degree: int) -> int:
+    return (degree + 1) ** 2
+
+
+def rgb_to_sh(rgb: torch.Tensor) -> torch.Tensor:
+    """DC coefficient whose evaluation gives ``rgb`` (the inverse of the +0.5 offset)."""
+    return (rgb - 0.5) / C0
+
+
+def eval_sh(
+    degree: int,
+    sh: torch.Tensor,  # [N, K, D], K >= (degree + 1)^2
+    dirs: torch.Tensor,  # [N, 3] unit view directions (camera -> Gaussian)
+) -> torch.Tensor:  # [N, D]
+    """Sum of the first (degree+1)^2 SH bands, without the 3DGS +0.5 offset."""
+    if not 0 <= degree <= 3:
+        raise ValueError(f"SH degree must be 0..3, got {degree}")
+    if sh.shape[1] < num_sh_bases(degree):
+        raise ValueError(f"degree {degree} needs {num_sh_bases(degree)} SH coefficients")
+    out = C0 * sh[:, 0]
+    if degree == 0:
+        return out
+    x, y, z = (dirs[:, i : i + 1] for i in range(3))
+    out = out - C1 * y * sh[:, 1] + C1 * z * sh[:, 2] - C1 * x * sh[:, 3]
+    if degree == 1:
+        return out
+    xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+    out = (
+        out
+        + C2[0] * xy * sh[:, 4]
+        + C2[1] * yz * sh[:, 5]
+        + C2[2] * (2.0 * zz - xx - yy) * sh[:, 6]
+        + C2[3] * xz * sh[:, 7]
+        + C2[4] * (xx - yy) * sh[:, 8]
+    )
+    if degree == 2:
+        return out
+    return (
+        out
+        + C3[0] * y * (3.0 * xx - yy) * sh[:, 9]
+        + C3[1] * xy * z * sh[:, 10]
+        + C3[2] * y * (4.0 * zz - xx - yy) * sh[:, 11]
+        + C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[:, 12]
+        + C3[4] * x * (4.0 * zz - xx - yy) * sh[:, 13]
+        + C3[5] * z * (xx - yy) * sh[:, 14]
+        + C3[6] * x * (xx - yy) * sh[:, 15]
+    )
+
+
+def sh_to_colors(
+    sh: torch.Tensor,  # [N, K, D]
+    means: torch.Tensor,  # [N, 3]
+    viewmat: torch.Tensor,  # [4, 4] world-to-camera
+    degree: int,
+    camera_model: str = "pinhole",
+) -> torch.Tensor:  # [N, D]
+    """View-dependent colours for ``rasterize``: clamp_min(SH(dir) + 0.5, 0) as in 3DGS/gsplat.
+
+    Directions run from the camera centre to each Gaussian (pinhole); under an orthographic
+    camera all rays are parallel, so every Gaussian sees the camera's forward axis.
+    """
+    if degree == 0:
+        return torch.clamp_min(C0 * sh[:, 0] + 0.5, 0.0)
+    rot = viewmat[:3, :3].to(means.dtype)
+    if camera_model == "ortho":
+        dirs = rot[2].expand_as(means)
+    else:
+        centre = -rot.T @ viewmat[:3, 3].to(means.dtype)
+        dirs = torch.nn.functional.normalize(means - centre, dim=-1)
+    return torch.clamp_min(eval_sh(degree, sh, dirs) + 0.5, 0.0)
