@@ -1,0 +1,70 @@
+from __future__ import annotations
+
+import math
+
+import cv2
+import numpy as np
+
+from worker.localize.matching_verification import (
+    MatchingConfig,
+    extract_local_features,
+    match_features,
+)
+
+
+def _texture(seed: int, size: int = 600) -> np.ndarray:
+    """Multi-scale blobs and lines: enough structure for SIFT at several scales."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((size, size, 3), np.uint8)
+    for _ in range(250):
+        c = tuple(int(v) for v in rng.integers(0, size, 2))
+        colour = tuple(int(v) for v in rng.integers(0, 256, 3))
+        if rng.random() < 0.5:
+            cv2.circle(img, c, int(rng.integers(3, 30)), colour, -1)
+        else:
+            d = tuple(int(v) for v in rng.integers(0, size, 2))
+            cv2.line(img, c, d, colour, int(rng.integers(1, 6)))
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def test_recovers_a_known_similarity() -> None:
+    world = _texture(0)
+    angle, scale = 35.0, 0.8
+    M = cv2.getRotationMatrix2D((300, 300), angle, scale)  # render -> tile
+    tile = cv2.warpAffine(world, M, (600, 600))
+    tile = np.clip(tile.astype(np.float32) * 0.7 + 30, 0, 255).astype(np.uint8)  # other lighting
+    cfg = MatchingConfig()
+    res = match_features(extract_local_features(world), extract_local_features(tile), cfg)
+    assert res.accepted(cfg)
+    assert res.inliers > 200
+    assert abs(res.scale - scale) < 0.01
+    # OpenCV's positive angle is counter-clockwise on screen, i.e. -angle in y-down pixel coords.
+    assert abs(math.degrees(res.rotation_rad) + angle) < 0.5
+    np.testing.assert_allclose(res.similarity, M, atol=1.5)
+    assert res.rms_px < 2.0
+
+
+def test_unrelated_tile_is_rejected() -> None:
+    cfg = MatchingConfig()
+    res = match_features(
+        extract_local_features(_texture(1)), extract_local_features(_texture(2)), cfg
+    )
+    assert res.inliers < cfg.min_inliers
+    assert not res.accepted(cfg)
+
+
+def test_blank_images_have_no_match() -> None:
+    blank = np.zeros((64, 64, 3), np.uint8)
+    feats = extract_local_features(blank)
+    assert feats.keypoints.shape == (0, 2)
+    res = match_features(feats, extract_local_features(_texture(3)))
+    assert res.inliers == 0 and res.similarity is None
+
+
+def test_mask_excludes_empty_render_area() -> None:
+    img = _texture(4)
+    mask = np.zeros(img.shape[:2], np.uint8)
+    mask[:, :300] = 1
+    feats = extract_local_features(img, mask)
+    assert len(feats.keypoints) > 0
+    assert feats.keypoints[:, 0].max() < 305

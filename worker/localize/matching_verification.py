@@ -1,0 +1,131 @@
+"""Matching verification (paper §III-B.1 a): local features between a render and a tile.
+
+RootSIFT keypoints, Lowe's ratio test, then a RANSAC-fitted 2-D similarity (rotation, uniform scale,
+translation). A similarity, not a homography, because both images are orthographic views of nearly
+the same ground plane: the only freedoms are yaw, extent and offset, and 4 degrees of freedom make
+RANSAC far harder to fool with the repetitive textures of aerial imagery. A candidate tile is kept
+when at least N_m inliers support the fit.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class MatchingConfig:
+    min_inliers: int = 50  # N_m of the paper
+    max_features: int = 4000
+    ratio: float = 0.8
+    ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
+    ransac_iters: int = 5000
+
+
+@dataclass(frozen=True)
+class LocalFeatures:
+    keypoints: np.ndarray  # [N, 2] float32 pixel coordinates
+    descriptors: np.ndarray  # [N, 128] float32 RootSIFT
+
+
+@dataclass(frozen=True)
+class MatchResult:
+    inliers: int
+    matches: int
+    similarity: np.ndarray | None  # [2, 3] maps render pixels to tile pixels
+    rms_px: float  # residual of the inliers, in tile pixels
+
+    @property
+    def scale(self) -> float:
+        assert self.similarity is not None
+        return float(np.hypot(self.similarity[0, 0], self.similarity[1, 0]))
+
+    @property
+    def rotation_rad(self) -> float:
+        assert self.similarity is not None
+        return float(np.arctan2(self.similarity[1, 0], self.similarity[0, 0]))
+
+    def accepted(self, config: MatchingConfig) -> bool:
+        return self.similarity is not None and self.inliers >= config.min_inliers
+
+
+def _gray(image: np.ndarray) -> np.ndarray:
+    if image.ndim == 2:
+        return image
+    if image.dtype != np.uint8:
+        image = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
+
+
+def extract_local_features(
+    image: np.ndarray, mask: np.ndarray | None = None, config: MatchingConfig | None = None
+) -> LocalFeatures:
+    """RootSIFT on an RGB (uint8 or float 0..1) or gray image.
+
+    ``mask`` excludes the empty (unrendered) areas of a render.
+    """
+    config = config or MatchingConfig()
+    sift = cv2.SIFT_create(nfeatures=config.max_features)
+    m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
+    kps, desc = sift.detectAndCompute(_gray(image), m)
+    if desc is None or len(kps) == 0:
+        return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+    desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
+    desc = np.sqrt(desc).astype(np.float32)  # RootSIFT: Hellinger kernel as L2
+    pts = np.array([k.pt for k in kps], dtype=np.float32)
+    return LocalFeatures(pts, desc)
+
+
+def match_features(
+    a: LocalFeatures, b: LocalFeatures, config: MatchingConfig | None = None
+) -> MatchResult:
+    """Fit the similarity mapping ``a``'s pixels onto ``b``'s and count its inliers."""
+    config = config or MatchingConfig()
+    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
+        return MatchResult(0, 0, None, float("inf"))
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    if len(good) < 3:
+        return MatchResult(0, len(good), None, float("inf"))
+    src = a.keypoints[[m.queryIdx for m in good]]
+    dst = b.keypoints[[m.trainIdx for m in good]]
+    sim, inl = cv2.estimateAffinePartial2D(
+        src,
+        dst,
+        method=cv2.RANSAC,
+        ransacReprojThreshold=config.ransac_px,
+        maxIters=config.ransac_iters,
+        confidence=0.999,
+        refineIters=10,
+    )
+    if sim is None or inl is None:
+        return MatchResult(0, len(good), None, float("inf"))
+    mask = inl.reshape(-1).astype(bool)
+    n = int(mask.sum())
+    if n == 0:
+        return MatchResult(0, len(good), None, float("inf"))
+    proj = src[mask] @ sim[:, :2].T + sim[:, 2]
+    rms = float(np.sqrt(np.mean(np.sum((proj - dst[mask]) ** 2, axis=1))))
+    return MatchResult(n, len(good), sim.astype(np.float64), rms)
+
+
+class TileFeatureCache:
+    """Tiles are matched again at every iteration and by every scene: describe each once."""
+
+    def __init__(self, capacity: int = 512) -> None:
+        self.capacity = capacity
+        self._items: OrderedDict[str, LocalFeatures] = OrderedDict()
+
+    def get(self, key: str, image_loader, config: MatchingConfig) -> LocalFeatures:  # type: ignore[no-untyped-def]
+        if key in self._items:
+            self._items.move_to_end(key)
+            return self._items[key]
+        feats = extract_local_features(image_loader(), None, config)
+        self._items[key] = feats
+        if len(self._items) > self.capacity:
+            self._items.popitem(last=False)
+        return feats
