@@ -1,0 +1,275 @@
+"""Load DINOv2 weights from local files only, in either of the two published layouts.
+
+* torch-hub release: one ``dinov2_<arch>[_reg4]_pretrain.pth`` state dict (our ``vit.py`` names).
+* Hugging Face ``transformers`` ``Dinov2Model`` / ``Dinov2WithRegistersModel`` directory:
+  ``config.json`` plus ``model.safetensors`` (if the ``safetensors`` package is installed) or
+  ``pytorch_model.bin``; keys are mapped to the hub names.
+
+Nothing is ever downloaded: a missing file is an :class:`ExtractorError` naming what to provide.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib.util
+import json
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import torch
+from torch import Tensor
+
+from worker.features.base import ExtractorError
+from worker.features.vit import VARIANTS, ViTConfig
+
+HF_NAMES = {"vits14": "small", "vitb14": "base", "vitl14": "large", "vitg14": "giant"}
+RELEASE_URL = "https://dl.fbaipublicfiles.com/dinov2"
+
+
+def hub_filename(arch: str, registers: bool) -> str:
+    return f"dinov2_{arch}{'_reg4' if registers else ''}_pretrain.pth"
+
+
+def _what_to_provide(arch: str | None, registers: bool) -> str:
+    if arch is None:
+        return (
+            "a DINOv2 torch-hub checkpoint (dinov2_<arch>_pretrain.pth from the DINOv2 release) "
+            "or a Hugging Face Dinov2Model directory (config.json + weights)"
+        )
+    fn = hub_filename(arch, registers)
+    repo = f"facebook/dinov2{'-with-registers' if registers else ''}-{HF_NAMES[arch]}"
+    return (
+        f"{fn} from the DINOv2 release ({RELEASE_URL}/dinov2_{arch}/{fn}) or a directory "
+        f"holding the Hugging Face {repo} files (config.json + model.safetensors or "
+        "pytorch_model.bin)"
+    )
+
+
+@dataclass(frozen=True)
+class LoadedWeights:
+    state_dict: dict[str, Tensor]  # hub key names
+    config: ViTConfig
+    files: tuple[Path, ...]
+    layout: str  # "hub" | "hf"
+
+    @property
+    def sha256(self) -> str:
+        return hash_files(self.files)
+
+
+def hash_files(files: tuple[Path, ...]) -> str:
+    h = hashlib.sha256()
+    for f in files:
+        with open(f, "rb") as fh:
+            while chunk := fh.read(1 << 22):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+def load_weights(
+    path: Path | None, arch: str | None, registers: bool, num_heads: int | None = None
+) -> LoadedWeights:
+    """Find and read the checkpoint at ``path`` (file or directory) for ``arch`` (None: any)."""
+    if path is None:
+        raise ExtractorError(
+            "DINOv2 needs local weights (they are never downloaded): set GEOLOC_WEIGHTS or pass "
+            f"--weights pointing to {_what_to_provide(arch, registers)}"
+        )
+    path = Path(path).expanduser()
+    if not path.exists():
+        raise ExtractorError(
+            f"weights path {path} does not exist; provide {_what_to_provide(arch, registers)}"
+        )
+    if path.is_dir() and (path / "config.json").is_file():
+        loaded = _load_hf(path, num_heads)
+    else:
+        loaded = _load_hub(_hub_file(path, arch, registers), num_heads)
+    _check_arch(loaded, arch, registers)
+    return loaded
+
+
+def _hub_file(path: Path, arch: str | None, registers: bool) -> Path:
+    if path.is_file():
+        return path
+    if arch is not None and (path / hub_filename(arch, registers)).is_file():
+        return path / hub_filename(arch, registers)
+    candidates = sorted(path.glob("*.pth"))
+    if arch is None and len(candidates) == 1:
+        return candidates[0]
+    raise ExtractorError(
+        f"no DINOv2 checkpoint found in {path}; provide {_what_to_provide(arch, registers)}"
+    )
+
+
+def _torch_load(file: Path) -> dict[str, Tensor]:
+    try:
+        obj = torch.load(file, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ExtractorError(f"cannot read checkpoint {file}: {exc}") from exc
+    if not isinstance(obj, dict):
+        raise ExtractorError(f"{file} does not hold a state dict")
+    for key in ("teacher", "model", "state_dict"):  # training checkpoints wrap the weights
+        if key in obj and isinstance(obj[key], dict):
+            obj = obj[key]
+    return obj
+
+
+def _strip(sd: dict[str, Tensor], prefixes: tuple[str, ...]) -> dict[str, Tensor]:
+    out = {}
+    for k, v in sd.items():
+        for p in prefixes:
+            if k.startswith(p):
+                k = k[len(p) :]
+        out[k] = v
+    return out
+
+
+def _load_hub(file: Path, num_heads: int | None) -> LoadedWeights:
+    sd = _strip(_torch_load(file), ("module.", "backbone."))
+    # Chunked-block checkpoints (blocks.<chunk>.<i>.*) are flattened to blocks.<i>.*
+    sd = {re.sub(r"^blocks\.\d+\.(\d+)\.", r"blocks.\1.", k): v for k, v in sd.items()}
+    sd = {k: v for k, v in sd.items() if not k.startswith(("dino_head", "ibot_head"))}
+    for req in ("cls_token", "pos_embed", "patch_embed.proj.weight", "norm.weight"):
+        if req not in sd:
+            raise ExtractorError(f"{file} is not a DINOv2 backbone state dict (no {req!r})")
+    return LoadedWeights(sd, _infer_config(sd, num_heads), (file,), "hub")
+
+
+def _infer_config(sd: dict[str, Tensor], num_heads: int | None, **over: object) -> ViTConfig:
+    d = sd["cls_token"].shape[-1]
+    depth = 1 + max(int(m.group(1)) for k in sd if (m := re.match(r"blocks\.(\d+)\.", k)))
+    swiglu = "blocks.0.mlp.w12.weight" in sd
+    hidden = sd["blocks.0.mlp.w3.weight" if swiglu else "blocks.0.mlp.fc1.weight"]
+    hidden_dim = hidden.shape[1] if swiglu else hidden.shape[0]
+    n_pos = sd["pos_embed"].shape[1] - 1
+    grid = math.isqrt(n_pos)
+    if grid * grid != n_pos:
+        raise ExtractorError(f"pos_embed has {n_pos} patch positions, not a square grid")
+    cfg_heads = int(over.pop("config_heads", 0) or 0)  # type: ignore[call-overload]
+    heads = num_heads or cfg_heads or max(1, d // 64)
+    cfg = dict(
+        embed_dim=d,
+        depth=depth,
+        num_heads=heads,
+        patch_size=sd["patch_embed.proj.weight"].shape[-1],
+        num_registers=sd["register_tokens"].shape[1] if "register_tokens" in sd else 0,
+        mlp_hidden=hidden_dim,
+        swiglu=swiglu,
+        pos_grid=grid,
+        layerscale="blocks.0.ls1.gamma" in sd,
+    )
+    cfg.update(over)
+    try:
+        return ViTConfig(**cfg)  # type: ignore[arg-type]
+    except ValueError as exc:
+        raise ExtractorError(f"checkpoint shapes are inconsistent: {exc}") from exc
+
+
+_HF_BLOCK = [
+    (r"norm1\.", "norm1."),
+    (r"norm2\.", "norm2."),
+    (r"attention\.output\.dense\.", "attn.proj."),
+    (r"layer_scale1\.lambda1", "ls1.gamma"),
+    (r"layer_scale2\.lambda1", "ls2.gamma"),
+    (r"mlp\.fc1\.", "mlp.fc1."),
+    (r"mlp\.fc2\.", "mlp.fc2."),
+    (r"mlp\.weights_in\.", "mlp.w12."),
+    (r"mlp\.weights_out\.", "mlp.w3."),
+]
+_HF_TOP = {
+    "embeddings.cls_token": "cls_token",
+    "embeddings.mask_token": "mask_token",
+    "embeddings.position_embeddings": "pos_embed",
+    "embeddings.register_tokens": "register_tokens",
+    "embeddings.patch_embeddings.projection.weight": "patch_embed.proj.weight",
+    "embeddings.patch_embeddings.projection.bias": "patch_embed.proj.bias",
+    "layernorm.weight": "norm.weight",
+    "layernorm.bias": "norm.bias",
+}
+
+
+def hf_to_hub(sd: dict[str, Tensor]) -> dict[str, Tensor]:
+    """Rename a ``transformers`` Dinov2Model state dict to the torch-hub key names."""
+    sd = _strip(sd, ("dinov2.",))
+    out: dict[str, Tensor] = {}
+    qkv: dict[tuple[int, str], dict[str, Tensor]] = {}
+    unknown = []
+    for k, v in sd.items():
+        if k in _HF_TOP:
+            out[_HF_TOP[k]] = v
+            continue
+        m = re.match(r"encoder\.layer\.(\d+)\.(.*)$", k)
+        if not m:
+            if not k.startswith(("classifier.", "pooler.")):
+                unknown.append(k)
+            continue
+        i, rest = int(m.group(1)), m.group(2)
+        mq = re.match(r"attention\.attention\.(query|key|value)\.(weight|bias)$", rest)
+        if mq:
+            qkv.setdefault((i, mq.group(2)), {})[mq.group(1)] = v
+            continue
+        for pat, rep in _HF_BLOCK:
+            if re.match(pat, rest):
+                out[f"blocks.{i}.{re.sub(pat, rep, rest, count=1)}"] = v
+                break
+        else:
+            unknown.append(k)
+    if unknown:
+        raise ExtractorError(f"unexpected keys in the Hugging Face checkpoint: {unknown[:5]}")
+    for (i, kind), parts in qkv.items():
+        if set(parts) != {"query", "key", "value"}:
+            raise ExtractorError(f"layer {i}: incomplete query/key/value {kind}")
+        out[f"blocks.{i}.attn.qkv.{kind}"] = torch.cat(
+            [parts["query"], parts["key"], parts["value"]], dim=0
+        )
+    if out.get("mask_token") is not None and out["mask_token"].ndim == 1:
+        out["mask_token"] = out["mask_token"][None]
+    return out
+
+
+def _load_hf(directory: Path, num_heads: int | None) -> LoadedWeights:
+    try:
+        config = json.loads((directory / "config.json").read_text())
+    except (OSError, ValueError) as exc:
+        raise ExtractorError(f"cannot read {directory / 'config.json'}: {exc}") from exc
+    st, binf = directory / "model.safetensors", directory / "pytorch_model.bin"
+    if st.is_file() and importlib.util.find_spec("safetensors") is not None:
+        from safetensors.torch import load_file
+
+        file, raw = st, load_file(str(st))
+    elif binf.is_file():
+        file, raw = binf, _torch_load(binf)
+    elif st.is_file():
+        raise ExtractorError(
+            f"{st} needs the 'safetensors' package, which is not installed; install it or "
+            f"provide pytorch_model.bin in {directory}"
+        )
+    else:
+        raise ExtractorError(
+            f"{directory} has config.json but no model.safetensors or pytorch_model.bin"
+        )
+    sd = hf_to_hub(raw)
+    for req in ("cls_token", "pos_embed", "patch_embed.proj.weight", "norm.weight"):
+        if req not in sd:
+            raise ExtractorError(f"{file} is not a Dinov2Model checkpoint (no {req!r})")
+    over: dict[str, object] = {"layer_norm_eps": float(config.get("layer_norm_eps", 1e-6))}
+    if "num_attention_heads" in config:
+        over["config_heads"] = int(config["num_attention_heads"])
+    cfg = _infer_config(sd, num_heads, **over)
+    return LoadedWeights(sd, cfg, (directory / "config.json", file), "hf")
+
+
+def _check_arch(loaded: LoadedWeights, arch: str | None, registers: bool) -> None:
+    if arch is None:
+        return
+    want, got = VARIANTS[arch], loaded.config
+    if (got.embed_dim, got.depth) != (want.embed_dim, want.depth) or bool(
+        got.num_registers
+    ) != registers:
+        raise ExtractorError(
+            f"checkpoint {loaded.files[-1]} is embed_dim={got.embed_dim}, depth={got.depth}, "
+            f"registers={got.num_registers}, not dinov2_{arch}{'_reg' if registers else ''}; "
+            f"provide {_what_to_provide(arch, registers)}"
+        )
