@@ -47,6 +47,17 @@ class Settings(BaseSettings):
         None, description="Bearer token for admin API routes; unset disables them."
     )
     environment: Literal["development", "production"] = "development"
+    # Upload caps of POST /jobs: the body is streamed to disk and the zip checked member by member
+    # against these before anything is extracted (zip bombs, oversize archives).
+    upload_max_bytes: int = Field(1 << 30, gt=0, description="Largest accepted upload (bytes).")
+    upload_max_unzipped_bytes: int = Field(
+        4 << 30, gt=0, description="Largest total uncompressed size of an uploaded zip (bytes)."
+    )
+    upload_max_members: int = Field(1000, gt=0, description="Most members in an uploaded zip.")
+    public_base_url: str | None = Field(
+        None,
+        description="Base of the URLs the API returns (behind a proxy); default: the request's.",
+    )
 
     @field_validator("database_url", "broker_url", mode="before")
     @classmethod
