@@ -1,0 +1,337 @@
+"""A procedural 2.5-D town: heightfield + albedo + per-building facades, in world metres.
+
+World frame (used by every synth module and the ground truth): local ENU, +x east, +y north,
++z up, ground at z = 0, the town centred on (0, 0). Grids are indexed ``[row, col]`` with
+``row = floor((y - y0) / cell)`` (row 0 is the southern edge) and ``col = floor((x - x0) / cell)``.
+
+Everything is drawn from one ``numpy.random.Generator`` seeded by ``seed``, so a town is a pure
+function of ``(seed, TownConfig)``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+# Albedo palettes (linear-ish RGB in 0..1).
+_GRASS = np.array([0.22, 0.38, 0.14], np.float32)
+_DRY_GRASS = np.array([0.45, 0.45, 0.22], np.float32)
+_SOIL = np.array([0.42, 0.32, 0.22], np.float32)
+_ASPHALT = np.array([0.22, 0.22, 0.23], np.float32)
+_SIDEWALK = np.array([0.58, 0.56, 0.52], np.float32)
+_MARKING = np.array([0.92, 0.92, 0.88], np.float32)
+_TREE = np.array([0.10, 0.25, 0.08], np.float32)
+_ROOFS = np.array(
+    [
+        [0.55, 0.55, 0.55],
+        [0.62, 0.28, 0.20],
+        [0.40, 0.30, 0.25],
+        [0.30, 0.35, 0.45],
+        [0.75, 0.74, 0.70],
+        [0.35, 0.38, 0.35],
+        [0.50, 0.42, 0.30],
+    ],
+    np.float32,
+)
+_FACADES = np.array(
+    [
+        [0.80, 0.76, 0.68],
+        [0.70, 0.45, 0.35],
+        [0.60, 0.62, 0.65],
+        [0.85, 0.82, 0.75],
+        [0.55, 0.50, 0.45],
+        [0.75, 0.68, 0.50],
+    ],
+    np.float32,
+)
+
+
+@dataclass(frozen=True)
+class TownConfig:
+    size_m: float = 1024.0  # side of the square grid
+    cell_m: float = 0.5  # grid resolution; drone/satellite views sample it bilinearly
+    urban_half_m: float = 330.0  # built-up square half-width; fields and scattered trees beyond
+    block_m: tuple[float, float] = (70.0, 115.0)  # spacing of the road grid
+    road_width_m: tuple[float, float] = (8.0, 14.0)
+    building_height_m: tuple[float, float] = (5.0, 42.0)
+    lot_m: float = 34.0  # blocks are split until lots are smaller than this
+    tree_density: float = 0.35  # trees per 100 m^2 of park
+
+
+@dataclass
+class Town:
+    """Immutable-by-convention arrays of one generated town (see module docstring for frames)."""
+
+    seed: int
+    config: TownConfig
+    x0: float  # world x of the grid's west edge
+    y0: float  # world y of the grid's south edge
+    cell: float
+    height: np.ndarray  # (ny, nx) float32, metres above ground
+    albedo: np.ndarray  # (ny, nx, 3) float32 0..1, top surfaces (ground, roofs, canopy)
+    normal: np.ndarray  # (ny, nx, 3) float32 unit normals of top surfaces
+    building_id: np.ndarray  # (ny, nx) int32, -1 where no building
+    facade: np.ndarray  # (n_buildings, 3) float32 wall colour per building
+    buildings: list[dict] = field(default_factory=list)  # footprint boxes, heights (metadata)
+
+    @property
+    def hmax(self) -> float:
+        return float(self.height.max())
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        """(xmin, xmax, ymin, ymax) of the grid in world metres."""
+        ny, nx = self.height.shape
+        return self.x0, self.x0 + nx * self.cell, self.y0, self.y0 + ny * self.cell
+
+    def height_at(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Nearest-cell height (0 outside the grid), the same lookup the ray marcher uses."""
+        ny, nx = self.height.shape
+        c = np.floor((np.asarray(x) - self.x0) / self.cell).astype(np.int64)
+        r = np.floor((np.asarray(y) - self.y0) / self.cell).astype(np.int64)
+        inside = (c >= 0) & (c < nx) & (r >= 0) & (r < ny)
+        out = np.zeros(np.shape(c), np.float32)
+        out[inside] = self.height[r[inside], c[inside]]
+        return out
+
+
+def _fbm(rng: np.random.Generator, n: int, cell: float, scales_m: list[float]) -> np.ndarray:
+    """Multi-octave value noise on an n x n grid, ~unit variance; octaves at the given scales
+    so SIFT finds blobs at several sizes."""
+    out = np.zeros((n, n), np.float32)
+    total = 0.0
+    for s in scales_m:
+        k = max(2, int(np.ceil(n * cell / s)) + 1)
+        small = rng.standard_normal((k, k)).astype(np.float32)
+        w = s**0.5  # coarse octaves dominate, fine ones still visible
+        out += w * cv2.resize(small, (n, n), interpolation=cv2.INTER_CUBIC)
+        total += w * w
+    return out / np.sqrt(total)
+
+
+def _smoothstep(a: float, b: float, x: np.ndarray) -> np.ndarray:
+    t = np.clip((x - a) / (b - a), 0.0, 1.0)
+    return t * t * (3 - 2 * t)
+
+
+def _road_lines(rng: np.random.Generator, lo: float, hi: float, cfg: TownConfig) -> list[float]:
+    out, p = [], lo
+    while p < hi:
+        out.append(p)
+        p += rng.uniform(*cfg.block_m)
+    return out
+
+
+def _split_lots(
+    rng: np.random.Generator, box: tuple[float, float, float, float], max_side: float
+) -> list[tuple[float, float, float, float]]:
+    x0, x1, y0, y1 = box
+    w, h = x1 - x0, y1 - y0
+    if max(w, h) <= max_side:
+        return [box]
+    f = rng.uniform(0.35, 0.65)
+    if w >= h:
+        xm = x0 + f * w
+        return _split_lots(rng, (x0, xm, y0, y1), max_side) + _split_lots(
+            rng, (xm, x1, y0, y1), max_side
+        )
+    ym = y0 + f * h
+    return _split_lots(rng, (x0, x1, y0, ym), max_side) + _split_lots(
+        rng, (x0, x1, ym, y1), max_side
+    )
+
+
+def make_town(seed: int, config: TownConfig | None = None) -> Town:
+    """Generate the town for ``seed`` (deterministic)."""
+    cfg = config or TownConfig()
+    rng = np.random.default_rng(seed)
+    cell = cfg.cell_m
+    n = int(round(cfg.size_m / cell))
+    x0 = y0 = -n * cell / 2
+    coords = x0 + (np.arange(n, dtype=np.float32) + 0.5) * cell
+    X, Y = np.meshgrid(coords, coords)  # X[row, col] = x of the cell centre
+
+    def idx(v: float, origin: float) -> int:
+        return int(np.clip(np.floor((v - origin) / cell), 0, n))
+
+    # Ground: grass/soil mix driven by coarse noise, textured by finer octaves.
+    mix = _fbm(rng, n, cell, [96.0, 40.0, 16.0])
+    tone = _fbm(rng, n, cell, [8.0, 3.0, 1.0])
+    dry = _smoothstep(-0.2, 0.8, _fbm(rng, n, cell, [60.0, 20.0]))
+    grass = _GRASS * (1 - dry[..., None]) + _DRY_GRASS * dry[..., None]
+    soil_w = _smoothstep(0.4, 1.2, mix)[..., None]
+    albedo = grass * (1 - soil_w) + _SOIL * soil_w
+    albedo *= (1.0 + 0.22 * tone)[..., None]
+    height = np.zeros((n, n), np.float32)
+    bid = np.full((n, n), -1, np.int32)
+
+    # Fields outside the town: rectangles of crops with row stripes of random orientation.
+    outside = (np.abs(X) > cfg.urban_half_m) | (np.abs(Y) > cfg.urban_half_m)
+    for _ in range(int(cfg.size_m**2 / 9000)):
+        cx, cy = rng.uniform(x0, -x0, 2)
+        if abs(cx) < cfg.urban_half_m and abs(cy) < cfg.urban_half_m:
+            continue
+        hw, hh = rng.uniform(25, 70, 2)
+        r0, r1, c0, c1 = idx(cy - hh, y0), idx(cy + hh, y0), idx(cx - hw, x0), idx(cx + hw, x0)
+        ang = rng.uniform(0, np.pi)
+        period = rng.uniform(2.0, 5.0)
+        phase = np.cos(ang) * X[r0:r1, c0:c1] + np.sin(ang) * Y[r0:r1, c0:c1]
+        stripes = 0.85 + 0.15 * np.cos(2 * np.pi * phase / period)
+        crop = np.clip(
+            rng.choice([_GRASS, _DRY_GRASS, _SOIL]) * rng.uniform(0.8, 1.25, 3), 0, 1
+        ).astype(np.float32)
+        m = outside[r0:r1, c0:c1, None]
+        patch = crop * stripes[..., None] * (1.0 + 0.15 * tone[r0:r1, c0:c1, None])
+        albedo[r0:r1, c0:c1] = np.where(m, patch, albedo[r0:r1, c0:c1])
+
+    # Road grid inside the urban square.
+    half = cfg.urban_half_m
+    xs = _road_lines(rng, -half, half, cfg)
+    ys = _road_lines(rng, -half, half, cfg)
+    widths_x = rng.uniform(*cfg.road_width_m, len(xs))
+    widths_y = rng.uniform(*cfg.road_width_m, len(ys))
+    asphalt = _ASPHALT * (1.0 + 0.25 * tone[..., None])
+    for vertical, lines, widths in ((True, xs, widths_x), (False, ys, widths_y)):
+        for p, w in zip(lines, widths, strict=True):
+            lo, hi = idx(-half, y0), idx(half, y0)
+            a, b = idx(p - w / 2 - 2.5, x0), idx(p + w / 2 + 2.5, x0)
+            ra, rb = idx(p - w / 2, x0), idx(p + w / 2, x0)
+            m0, m1 = idx(p - 0.15, x0), idx(p + 0.15, x0) + 1
+            if vertical:
+                albedo[lo:hi, a:b] = _SIDEWALK * (1.0 + 0.1 * tone[lo:hi, a:b, None])
+                albedo[lo:hi, ra:rb] = asphalt[lo:hi, ra:rb]
+                dash = (np.floor(Y[lo:hi, 0] / 3.0) % 3 == 0)[:, None, None]
+                albedo[lo:hi, m0:m1] = np.where(dash, _MARKING, albedo[lo:hi, m0:m1])
+            else:
+                albedo[a:b, lo:hi] = _SIDEWALK * (1.0 + 0.1 * tone[a:b, lo:hi, None])
+                albedo[ra:rb, lo:hi] = asphalt[ra:rb, lo:hi]
+                dash = (np.floor(X[0, lo:hi] / 3.0) % 3 == 0)[None, :, None]
+                albedo[m0:m1, lo:hi] = np.where(dash, _MARKING, albedo[m0:m1, lo:hi])
+
+    facades: list[np.ndarray] = []
+    buildings: list[dict] = []
+    trees: list[tuple[float, float, float, float]] = []  # x, y, radius, height
+    for i in range(len(xs) - 1):
+        for j in range(len(ys) - 1):
+            bx0 = xs[i] + widths_x[i] / 2 + 3.0
+            bx1 = xs[i + 1] - widths_x[i + 1] / 2 - 3.0
+            by0 = ys[j] + widths_y[j] / 2 + 3.0
+            by1 = ys[j + 1] - widths_y[j + 1] / 2 - 3.0
+            if bx1 - bx0 < 10 or by1 - by0 < 10:
+                continue
+            kind = rng.choice(["buildings", "park", "parking"], p=[0.72, 0.16, 0.12])
+            if kind == "park":
+                area = (bx1 - bx0) * (by1 - by0)
+                for _ in range(rng.poisson(cfg.tree_density * area / 100)):
+                    trees.append(
+                        (rng.uniform(bx0, bx1), rng.uniform(by0, by1), rng.uniform(2, 5.5),
+                         rng.uniform(5, 13))
+                    )
+                continue
+            if kind == "parking":
+                r0, r1, c0, c1 = idx(by0, y0), idx(by1, y0), idx(bx0, x0), idx(bx1, x0)
+                lot = _ASPHALT * 1.35 * (1.0 + 0.2 * tone[r0:r1, c0:c1, None])
+                stall = (np.mod(X[r0:r1, c0:c1], 2.7) < 0.2) & (
+                    np.mod(Y[r0:r1, c0:c1] - by0, 12.0) < 5.0
+                )
+                albedo[r0:r1, c0:c1] = np.where(stall[..., None], _MARKING, lot)
+                continue
+            centrality = 1.0 - 0.6 * np.hypot((bx0 + bx1) / 2, (by0 + by1) / 2) / half
+            for lx0, lx1, ly0, ly1 in _split_lots(rng, (bx0, bx1, by0, by1), cfg.lot_m):
+                if rng.random() < 0.12:
+                    trees.append(
+                        ((lx0 + lx1) / 2, (ly0 + ly1) / 2, rng.uniform(2, 4.5), rng.uniform(5, 10))
+                    )
+                    continue
+                inset = rng.uniform(1.0, 4.0, 4)
+                fx0, fx1, fy0, fy1 = lx0 + inset[0], lx1 - inset[1], ly0 + inset[2], ly1 - inset[3]
+                if fx1 - fx0 < 6 or fy1 - fy0 < 6:
+                    continue
+                lo, hi = cfg.building_height_m
+                h = float(np.clip(lo + rng.gamma(2.0, 5.0) * (0.5 + centrality), lo, hi))
+                b = len(facades)
+                facades.append(np.clip(_FACADES[rng.integers(len(_FACADES))]
+                                       * rng.uniform(0.85, 1.15, 3), 0, 1).astype(np.float32))
+                r0, r1, c0, c1 = idx(fy0, y0), idx(fy1, y0), idx(fx0, x0), idx(fx1, x0)
+                foot = np.ones((r1 - r0, c1 - c0), bool)
+                if rng.random() < 0.35:  # L-shape: cut one corner
+                    cr, cc = int(foot.shape[0] * rng.uniform(0.35, 0.6)), int(
+                        foot.shape[1] * rng.uniform(0.35, 0.6)
+                    )
+                    sr = slice(0, cr) if rng.random() < 0.5 else slice(foot.shape[0] - cr, None)
+                    sc = slice(0, cc) if rng.random() < 0.5 else slice(foot.shape[1] - cc, None)
+                    foot[sr, sc] = False
+                roof = np.full(foot.shape, h, np.float32)
+                gable = h < 14 and rng.random() < 0.5
+                if gable:  # ridge along the longer side
+                    along_x = foot.shape[1] >= foot.shape[0]
+                    m = foot.shape[0] if along_x else foot.shape[1]
+                    d = np.abs(np.arange(m) - (m - 1) / 2) / max(1.0, m / 2)
+                    ridge = rng.uniform(2.0, 4.0) * (1 - d)
+                    roof = roof + (ridge[:, None] if along_x else ridge[None, :]).astype(np.float32)
+                rc = _ROOFS[rng.integers(len(_ROOFS))] * rng.uniform(0.85, 1.15, 3)
+                rtex = 1.0 + 0.18 * tone[r0:r1, c0:c1, None]
+                roof_alb = np.clip(rc * rtex, 0, 1).astype(np.float32)
+                if not gable:
+                    # Parapet rim and rooftop units: strong, unique corners for SIFT.
+                    rim = np.zeros(foot.shape, bool)
+                    k = max(1, int(0.6 / cell))
+                    rim[:k], rim[-k:], rim[:, :k], rim[:, -k:] = True, True, True, True
+                    roof_alb[rim] = np.clip(rc * 1.3, 0, 1)
+                    for _ in range(rng.integers(0, 5)):
+                        uh, uw = rng.integers(2, 8, 2)
+                        if foot.shape[0] <= uh + 2 * k or foot.shape[1] <= uw + 2 * k:
+                            continue
+                        ur = rng.integers(k, foot.shape[0] - uh - k)
+                        uc = rng.integers(k, foot.shape[1] - uw - k)
+                        roof[ur:ur + uh, uc:uc + uw] += rng.uniform(1.0, 2.5)
+                        roof_alb[ur:ur + uh, uc:uc + uw] = rng.uniform(0.5, 0.9)
+                sub = (slice(r0, r1), slice(c0, c1))
+                height[sub] = np.where(foot, roof, height[sub])
+                albedo[sub] = np.where(foot[..., None], roof_alb, albedo[sub])
+                bid[sub] = np.where(foot, b, bid[sub])
+                buildings.append(
+                    {"id": b, "box": [float(fx0), float(fx1), float(fy0), float(fy1)], "height": h}
+                )
+
+    # Street trees along some roads and scattered trees in the fields.
+    for _ in range(int(cfg.size_m**2 / 2500)):
+        x, y = rng.uniform(x0 + 5, -x0 - 5, 2)
+        if abs(x) < half and abs(y) < half:
+            continue
+        trees.append((x, y, rng.uniform(2.5, 6.0), rng.uniform(6, 14)))
+    for t_x, t_y, rad, th in trees:
+        r0, r1 = idx(t_y - rad, y0), idx(t_y + rad, y0) + 1
+        c0, c1 = idx(t_x - rad, x0), idx(t_x + rad, x0) + 1
+        d2 = ((X[r0:r1, c0:c1] - t_x) ** 2 + (Y[r0:r1, c0:c1] - t_y) ** 2) / rad**2
+        crown = np.where(d2 < 1, th * (0.55 + 0.45 * np.sqrt(np.clip(1 - d2, 0, 1))), 0)
+        crown = crown.astype(np.float32)
+        free = bid[r0:r1, c0:c1] < 0
+        grow = free & (crown > height[r0:r1, c0:c1])
+        tint = _TREE * rng.uniform(0.75, 1.35) * (1.0 + 0.3 * tone[r0:r1, c0:c1, None])
+        height[r0:r1, c0:c1] = np.where(grow, crown, height[r0:r1, c0:c1])
+        albedo[r0:r1, c0:c1] = np.where(grow[..., None], tint, albedo[r0:r1, c0:c1])
+
+    # Top-surface normals from height gradients, except across building walls (vertical there).
+    gy, gx = np.gradient(height, cell)
+    steep = (np.abs(gx) > 3) | (np.abs(gy) > 3)
+    gx[steep] = 0
+    gy[steep] = 0
+    normal = np.stack([-gx, -gy, np.ones_like(gx)], axis=-1)
+    normal /= np.linalg.norm(normal, axis=-1, keepdims=True)
+
+    return Town(
+        seed=seed,
+        config=cfg,
+        x0=float(x0),
+        y0=float(y0),
+        cell=cell,
+        height=np.ascontiguousarray(height, np.float32),
+        albedo=np.ascontiguousarray(np.clip(albedo, 0, 1), np.float32),
+        normal=np.ascontiguousarray(normal, np.float32),
+        building_id=bid,
+        facade=np.array(facades, np.float32).reshape(-1, 3),
+        buildings=buildings,
+    )
