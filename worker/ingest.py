@@ -1,0 +1,177 @@
+"""Scene ingest: a folder or zip of drone photos -> validated working images for SfM.
+
+Images are decoded with OpenCV (which applies the EXIF orientation), optionally downscaled to a
+working size and written as PNG copies into the job's image folder, so COLMAP and the splat
+trainer see exactly the pixels that were validated. The paper "averagely selects N_v images":
+:func:`even_subsample` keeps evenly spaced images of the name-sorted sequence, which preserves
+the order that sequential matching relies on.
+"""
+
+from __future__ import annotations
+
+import logging
+import re
+import shutil
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path, PurePosixPath
+from typing import TypeVar
+
+import cv2
+import numpy as np
+
+log = logging.getLogger(__name__)
+T = TypeVar("T")
+
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+
+
+class IngestError(ValueError):
+    """The input cannot give a usable image list. ``bad_files`` names what was rejected."""
+
+    def __init__(self, reason: str, bad_files: list[tuple[str, str]] | None = None) -> None:
+        self.reason = reason
+        self.bad_files = list(bad_files or [])
+        detail = "; ".join(f"{n}: {why}" for n, why in self.bad_files[:20])
+        super().__init__(f"{reason}" + (f" ({detail})" if detail else ""))
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    n_views: int | None = None  # N_v: keep this many evenly spaced images (None: all)
+    max_size: int | None = None  # downscale so the longer side is at most this (None: keep)
+    strict: bool = False  # True: any unreadable/non-image file is an error, not a skip
+    min_images: int = 1
+
+
+@dataclass
+class IngestResult:
+    images: list[Path]  # working copies, in sequence order
+    source_names: list[str]  # the original relative names, same order
+    sizes: list[tuple[int, int]]  # (width, height) of each working copy
+    skipped: list[tuple[str, str]] = field(default_factory=list)  # (name, reason)
+    n_valid: int = 0  # decodable images before sub-sampling
+
+    @property
+    def image_dir(self) -> Path:
+        return self.images[0].parent
+
+    @property
+    def uniform_size(self) -> bool:
+        return len(set(self.sizes)) == 1
+
+
+def _natural_key(name: str) -> list:
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def even_subsample(items: list[T], n: int | None) -> list[T]:
+    """``n`` evenly spaced items including the first and last (all if ``n`` >= len)."""
+    if n is None or n >= len(items):
+        return list(items)
+    if n < 1:
+        raise ValueError(f"n_views must be >= 1, got {n}")
+    idx = np.round(np.linspace(0, len(items) - 1, n)).astype(int)
+    return [items[i] for i in idx]
+
+
+def _safe_extract(zip_path: Path, dest: Path, skipped: list[tuple[str, str]]) -> None:
+    """Extract image members only, refusing anything that would land outside ``dest``."""
+    dest = dest.resolve()
+    try:
+        zf = zipfile.ZipFile(zip_path)
+    except zipfile.BadZipFile as exc:
+        raise IngestError(f"{zip_path.name} is not a valid zip archive") from exc
+    with zf:
+        for info in zf.infolist():
+            name = info.filename
+            if info.is_dir() or _ignorable(PurePosixPath(name)):
+                continue
+            target = (dest / name).resolve()
+            if not target.is_relative_to(dest) or PurePosixPath(name).is_absolute():
+                skipped.append((name, "unsafe path outside the archive root"))
+                continue
+            if (info.external_attr >> 16) & 0o170000 == 0o120000:
+                skipped.append((name, "symbolic link"))
+                continue
+            target.parent.mkdir(parents=True, exist_ok=True)
+            with zf.open(info) as src, open(target, "wb") as dst:
+                shutil.copyfileobj(src, dst)
+
+
+def _ignorable(rel: PurePosixPath) -> bool:
+    # OS clutter (macOS resource forks, hidden files) is not the user's data.
+    return any(p.startswith(".") or p == "__MACOSX" for p in rel.parts)
+
+
+def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) -> IngestResult:
+    """Stage function: validate ``source`` (folder or .zip) and write working copies to
+    ``out_dir/images``. Raises :class:`IngestError` when nothing usable remains."""
+    cfg = cfg or IngestConfig()
+    log.info("ingest %s -> %s with %s", source, out_dir, cfg)
+    source, out_dir = Path(source), Path(out_dir)
+    skipped: list[tuple[str, str]] = []
+    if not source.exists():
+        raise IngestError(f"input {source} does not exist")
+    if source.is_file():
+        if source.suffix.lower() != ".zip":
+            raise IngestError(f"input {source.name} is neither a folder nor a .zip archive")
+        root = out_dir / "upload"
+        if root.exists():
+            shutil.rmtree(root)
+        root.mkdir(parents=True)
+        _safe_extract(source, root, skipped)
+    else:
+        root = source
+
+    candidates: list[tuple[str, Path]] = []
+    for p in root.rglob("*"):
+        rel = p.relative_to(root)
+        if not p.is_file() or _ignorable(PurePosixPath(rel.as_posix())):
+            continue
+        if p.suffix.lower() not in IMAGE_SUFFIXES:
+            skipped.append((rel.as_posix(), "not a JPEG/PNG file"))
+            continue
+        candidates.append((rel.as_posix(), p))
+    candidates.sort(key=lambda c: _natural_key(c[0]))
+
+    decoded: list[tuple[str, np.ndarray]] = []
+    for name, p in candidates:
+        img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # applies EXIF orientation
+        if img is None or img.size == 0:
+            skipped.append((name, "unreadable or corrupt image data"))
+            continue
+        decoded.append((name, img))
+    if cfg.strict and skipped:
+        raise IngestError(f"{len(skipped)} input file(s) rejected", skipped)
+    if len(decoded) < cfg.min_images:
+        raise IngestError(
+            f"{len(decoded)} readable image(s) in {source.name}, need >= {cfg.min_images}",
+            skipped,
+        )
+    n_valid = len(decoded)
+    decoded = even_subsample(decoded, cfg.n_views)
+
+    img_dir = out_dir / "images"
+    if img_dir.exists():
+        shutil.rmtree(img_dir)
+    img_dir.mkdir(parents=True)
+    paths, names, sizes = [], [], []
+    for k, (name, img) in enumerate(decoded):
+        h, w = img.shape[:2]
+        if cfg.max_size and max(h, w) > cfg.max_size:
+            s = cfg.max_size / max(h, w)
+            img = cv2.resize(
+                img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA
+            )
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", PurePosixPath(name).stem)
+        out = img_dir / f"{k:04d}_{stem}.png"
+        if not cv2.imwrite(str(out), img):
+            raise OSError(f"could not write {out}")
+        paths.append(out)
+        names.append(name)
+        sizes.append((img.shape[1], img.shape[0]))
+    for name, why in skipped:
+        log.warning("skipped %s: %s", name, why)
+    log.info("ingested %d of %d readable images (%d skipped)", len(paths), n_valid, len(skipped))
+    return IngestResult(paths, names, sizes, skipped, n_valid)

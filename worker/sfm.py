@@ -1,0 +1,267 @@
+"""Structure from motion (paper §III-A.2): COLMAP via pycolmap 4.2.1.
+
+SIFT extraction into a database with one shared camera (a folder from one drone), exhaustive
+matching for small sets and sequential matching for long ones, incremental mapping, and the
+largest model kept. PINHOLE is the default camera model so the exported K is undistorted and
+the splat trainer can use it as is. Any failure is a :class:`SfMFailure` with a reason, so the
+pipeline can fall back to the paper's single-image path.
+"""
+
+from __future__ import annotations
+
+import logging
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class SfMFailure(RuntimeError):
+    """Reconstruction is impossible or unusable; ``reason`` says why, ``stats`` what was seen."""
+
+    def __init__(self, reason: str, **stats: object) -> None:
+        self.reason = reason
+        self.stats = stats
+        extra = ", ".join(f"{k}={v}" for k, v in stats.items())
+        super().__init__(reason + (f" ({extra})" if extra else ""))
+
+
+@dataclass(frozen=True)
+class SfMConfig:
+    camera_model: Literal["PINHOLE", "SIMPLE_PINHOLE"] = "PINHOLE"
+    single_camera: bool = True  # one drone, one camera: share intrinsics
+    max_image_size: int = 1600  # SIFT working size
+    max_num_features: int = 8192
+    matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
+    exhaustive_max_images: int = 60  # "auto": exhaustive up to here (see bench/reconstruct.py)
+    sequential_overlap: int = 12
+    min_images: int = 3  # below this SfM is not attempted
+    min_registered: int = 3
+    min_registered_ratio: float = 0.3  # of the input images
+    min_points: int = 100
+    num_threads: int = 2
+    seed: int = 0
+    colmap_log_level: int = 1  # glog minloglevel while running: 0 info, 1 warnings, 2 errors
+
+
+@dataclass(frozen=True)
+class CameraView:
+    """One registered image as the splat trainer needs it (OpenCV axes, undistorted PINHOLE)."""
+
+    name: str
+    path: Path
+    viewmat: np.ndarray  # world-to-camera 4x4
+    K: np.ndarray  # 3x3
+    width: int
+    height: int
+
+    @property
+    def center(self) -> np.ndarray:
+        R, t = self.viewmat[:3, :3], self.viewmat[:3, 3]
+        return -R.T @ t
+
+
+@dataclass
+class SfMResult:
+    model_dir: Path
+    image_dir: Path
+    registered: int
+    total: int
+    num_points: int
+    mean_reproj_error: float
+    matcher: str
+    elapsed_s: float
+    reconstruction: object = field(repr=False)  # pycolmap.Reconstruction
+
+    @property
+    def registration_rate(self) -> float:
+        return self.registered / max(1, self.total)
+
+    def points(self) -> tuple[np.ndarray, np.ndarray]:
+        return export_points(self.reconstruction)
+
+    def views(self) -> list[CameraView]:
+        return export_views(self.reconstruction, self.image_dir)
+
+    def summary(self) -> dict[str, object]:
+        return {
+            "registered": self.registered,
+            "total": self.total,
+            "num_points": self.num_points,
+            "mean_reproj_error_px": self.mean_reproj_error,
+            "matcher": self.matcher,
+            "elapsed_s": round(self.elapsed_s, 3),
+        }
+
+
+def choose_matcher(n_images: int, cfg: SfMConfig) -> str:
+    if cfg.matcher != "auto":
+        return cfg.matcher
+    return "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+
+
+def run_sfm(
+    image_dir: Path,
+    work_dir: Path,
+    cfg: SfMConfig | None = None,
+    image_names: list[str] | None = None,
+) -> SfMResult:
+    """Stage function: reconstruct the images in ``image_dir`` (all, or ``image_names`` in
+    sequence order) into ``work_dir/{database.db, sparse/}``; returns the largest model."""
+    import pycolmap
+
+    cfg = cfg or SfMConfig()
+    log.info("sfm %s -> %s with %s", image_dir, work_dir, cfg)
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = cfg.colmap_log_level
+    try:
+        return _run_sfm(pycolmap, Path(image_dir), Path(work_dir), cfg, image_names)
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def _run_sfm(
+    pycolmap: object, image_dir: Path, work_dir: Path, cfg: SfMConfig, image_names: list[str] | None
+) -> SfMResult:
+    t0 = time.perf_counter()
+    names = image_names or sorted(
+        p.name for p in image_dir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")
+    )
+    if len(names) < cfg.min_images:
+        raise SfMFailure(
+            f"{len(names)} image(s): multi-view reconstruction needs >= {cfg.min_images}",
+            total=len(names),
+        )
+    work_dir.mkdir(parents=True, exist_ok=True)
+    db = work_dir / "database.db"
+    db.unlink(missing_ok=True)
+    sparse = work_dir / "sparse"
+    if sparse.exists():
+        shutil.rmtree(sparse)
+    sparse.mkdir()
+
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    extraction = pycolmap.FeatureExtractionOptions()
+    extraction.max_image_size = cfg.max_image_size
+    extraction.num_threads = cfg.num_threads
+    extraction.sift.max_num_features = cfg.max_num_features
+    pycolmap.extract_features(
+        db,
+        image_dir,
+        image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.AUTO,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
+    matching = pycolmap.FeatureMatchingOptions()
+    matching.num_threads = cfg.num_threads
+    matcher = choose_matcher(len(names), cfg)
+    if matcher == "exhaustive":
+        pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    else:
+        pairing = pycolmap.SequentialPairingOptions()
+        pairing.overlap = cfg.sequential_overlap
+        pairing.quadratic_overlap = True
+        pycolmap.match_sequential(
+            db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+        )
+
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = cfg.num_threads
+    opts.random_seed = cfg.seed
+    opts.min_model_size = cfg.min_registered
+    opts.multiple_models = True
+    try:
+        models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
+    except Exception as exc:  # COLMAP raises plain runtime errors on degenerate input
+        raise SfMFailure(f"incremental mapping failed: {exc}", total=len(names)) from exc
+    if not models:
+        raise SfMFailure(
+            "no initial image pair could be reconstructed (too little overlap or texture, "
+            "or pure rotation)",
+            total=len(names),
+        )
+    best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+    registered = rec.num_reg_images()
+    n_pts = rec.num_points3D()
+    if registered < max(cfg.min_registered, cfg.min_registered_ratio * len(names)):
+        raise SfMFailure(
+            "too few images registered in the largest model",
+            registered=registered,
+            total=len(names),
+        )
+    if n_pts < cfg.min_points:
+        raise SfMFailure("degenerate model: too few 3D points", points=n_pts, total=len(names))
+    # Keep only the chosen model, at a fixed path.
+    model_dir = work_dir / "model"
+    if model_dir.exists():
+        shutil.rmtree(model_dir)
+    model_dir.mkdir()
+    rec.write(model_dir)
+    shutil.rmtree(sparse, ignore_errors=True)
+    res = SfMResult(
+        model_dir=model_dir,
+        image_dir=image_dir,
+        registered=registered,
+        total=len(names),
+        num_points=n_pts,
+        mean_reproj_error=float(rec.compute_mean_reprojection_error()),
+        matcher=matcher,
+        elapsed_s=time.perf_counter() - t0,
+        reconstruction=rec,
+    )
+    log.info("sfm done: %s (model %s of %d)", res.summary(), best_id, len(models))
+    return res
+
+
+def load_model(model_dir: Path) -> object:
+    import pycolmap
+
+    return pycolmap.Reconstruction(str(model_dir))
+
+
+def export_points(rec: object) -> tuple[np.ndarray, np.ndarray]:
+    """Sparse points: xyz (N, 3) float64 and rgb (N, 3) float32 in 0..1."""
+    pts = rec.points3D  # type: ignore[attr-defined]
+    if not len(pts):
+        return np.zeros((0, 3)), np.zeros((0, 3), np.float32)
+    xyz = np.array([p.xyz for p in pts.values()], np.float64)
+    rgb = np.array([p.color for p in pts.values()], np.float32) / 255.0
+    return xyz, rgb
+
+
+def _K(camera: object) -> np.ndarray:
+    if not camera.is_undistorted():  # type: ignore[attr-defined]
+        raise ValueError(
+            f"camera model {camera.model_name} has distortion; use PINHOLE or undistort first"  # type: ignore[attr-defined]
+        )
+    return np.asarray(camera.calibration_matrix(), np.float64)  # type: ignore[attr-defined]
+
+
+def export_views(rec: object, image_dir: Path) -> list[CameraView]:
+    """Registered images sorted by name, with world-to-camera 4x4 and PINHOLE K."""
+    out = []
+    for img in rec.images.values():  # type: ignore[attr-defined]
+        if not img.has_pose:
+            continue
+        T = np.eye(4)
+        T[:3, :4] = img.cam_from_world().matrix()
+        cam = img.camera
+        out.append(
+            CameraView(
+                name=img.name,
+                path=Path(image_dir) / img.name,
+                viewmat=T,
+                K=_K(cam),
+                width=int(cam.width),
+                height=int(cam.height),
+            )
+        )
+    return sorted(out, key=lambda v: v.name)
