@@ -265,3 +265,18 @@ def export_views(rec: object, image_dir: Path) -> list[CameraView]:
             )
         )
     return sorted(out, key=lambda v: v.name)
+
+
+def align_similarity(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Umeyama: s, R, t minimising ||dst - (s R src + t)||, for (N, 3) point sets (N >= 3).
+    Used to compare a reconstruction with ground truth (e.g. camera centres)."""
+    src, dst = np.asarray(src, float), np.asarray(dst, float)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    U, D, Vt = np.linalg.svd(xd.T @ xs / len(src))
+    S = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        S[2, 2] = -1
+    R = U @ S @ Vt
+    s = float(np.trace(np.diag(D) @ S) / xs.var(0).sum())
+    return s, R, mu_d - s * R @ mu_s
