@@ -1,32 +1,79 @@
-"""The Celery application. Tasks live in :mod:`worker.tasks` and are one call into the pipeline."""
+"""The Celery application. Tasks live in :mod:`worker.tasks` and are one call into the pipeline.
+
+The API builds the same app only to *send* tasks by name; it never imports :mod:`worker.tasks`
+(autodiscovery runs when a worker starts, not when the app is made).
+"""
 
 from __future__ import annotations
+
+import logging
+import threading
 
 from celery import Celery
 
 from service.config import Settings, get_settings
 
+log = logging.getLogger(__name__)
+
 # Longest expected job (SfM + splat training + refinement of a 54-view scene on 2 cores) is well
-# under 2 h; the broker must not hand an unacknowledged job to another worker before that.
+# under 2 h; the broker must not hand an unacknowledged job to another worker before that. Crash
+# recovery does not wait for it: the SQL heartbeat reaper (worker.job_runner) re-sends sooner.
 VISIBILITY_TIMEOUT_S = 6 * 3600
+DEFAULT_QUEUE = "geoloc"
+REAP_EVERY_S = 5.0
 
 
-def make_celery(settings: Settings | None = None) -> Celery:
+def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) -> Celery:
     settings = settings or get_settings()
     if settings.broker_url is None:
         settings.data_dir.mkdir(parents=True, exist_ok=True)
-    app = Celery("geoloc", broker=settings.resolved_broker_url)
+    broker = settings.resolved_broker_url
+    if broker.startswith("sqla+"):
+        # kombu's SQL transport hands its options to create_engine and has no visibility
+        # timeout (an unacked message is restored only at a clean shutdown; the reaper covers
+        # crashes). SQLite is shared by API and workers: wait for its lock instead of failing.
+        transport_options: dict[str, object] = {"connect_args": {"timeout": 30}}
+    else:
+        transport_options = {"visibility_timeout": VISIBILITY_TIMEOUT_S}
+    app = Celery("geoloc", broker=broker, set_as_current=False)
     app.conf.update(
+        task_default_queue=queue,
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
         worker_concurrency=1,  # splat training is CPU-bound: one job per worker process
-        broker_transport_options={"visibility_timeout": VISIBILITY_TIMEOUT_S},
+        broker_transport_options=transport_options,
         broker_connection_retry_on_startup=True,
         task_serializer="json",
         accept_content=["json"],
         result_backend=None,
         task_ignore_result=True,
+        worker_hijack_root_logger=False,
     )
     app.autodiscover_tasks(["worker"], related_name="tasks", force=False)
     return app
+
+
+def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event:
+    """In a worker's main process: every REAP_EVERY_S, release jobs whose worker stopped beating
+    and re-send them. Returns the event that stops it."""
+    from service.crud.jobs import release_stale_jobs
+    from service.db import session_scope
+    from service.models.jobs import TASK_FOR_KIND
+    from worker.job_runner import STALE_AFTER
+
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(REAP_EVERY_S):
+            try:
+                with session_scope(settings.resolved_database_url) as s:
+                    released = release_stale_jobs(session=s, stale_after=STALE_AFTER)
+                for job_id, kind in released:
+                    log.warning("job %s: worker stopped beating, re-sending", job_id)
+                    app.send_task(TASK_FOR_KIND[kind], args=[job_id], queue=queue)
+            except Exception:
+                log.warning("reaper pass failed", exc_info=True)
+
+    threading.Thread(target=loop, name="geoloc-reaper", daemon=True).start()
+    return stop

@@ -118,6 +118,7 @@ def upgrade() -> None:
         sa.Column("scene_id", sa.String(200), nullable=False),
         sa.Column("images_dir", sa.Text(), nullable=False),
         sa.Column("true_tile_id", sa.String(200), nullable=False),
+        sa.Column("truth", sa.JSON(), nullable=False),
         sa.Column("state", sa.String(20), nullable=False),
         sa.Column("attempts", sa.Integer(), nullable=False),
         sa.Column("claim_token", sa.String(32), nullable=True),

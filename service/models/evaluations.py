@@ -52,6 +52,7 @@ class EvaluationScene(Base):
     scene_id: Mapped[str] = mapped_column(String(200))  # "<id>" or "<id>/<height>" (SUES-200)
     images_dir: Mapped[str] = mapped_column(Text)
     true_tile_id: Mapped[str] = mapped_column(String(200))
+    truth: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # e.g. true lat/lon
     state: Mapped[str] = mapped_column(String(20), default=SCENE_PENDING, index=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
     claim_token: Mapped[str | None] = mapped_column(String(32))

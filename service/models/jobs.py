@@ -24,14 +24,20 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.models.base import Base, TimestampMixin
 
-# Job states. The running ones are the pipeline's stages (plus "indexing" for gallery jobs).
+# Job states. The running ones are the pipeline's stages (plus the gallery jobs' stages).
 QUEUED = "queued"
-RUNNING_STATES = ("reconstructing", "training", "retrieving", "indexing")
+RUNNING_STATES = ("reconstructing", "training", "retrieving", "indexing", "removing")
 SUCCEEDED, FAILED, CANCELLED = "succeeded", "failed", "cancelled"
 TERMINAL_STATES = (SUCCEEDED, FAILED, CANCELLED)
 ALL_STATES = (QUEUED, *RUNNING_STATES, *TERMINAL_STATES)
 
-KIND_LOCALIZE, KIND_INDEX_GALLERY = "localize", "index_gallery"
+KIND_LOCALIZE, KIND_INDEX_GALLERY, KIND_REMOVE_TILES = "localize", "index_gallery", "remove_tiles"
+# The Celery task (worker.tasks) that runs each kind; the API sends by these names.
+TASK_FOR_KIND = {
+    KIND_LOCALIZE: "geoloc.localize",
+    KIND_INDEX_GALLERY: "geoloc.index_gallery",
+    KIND_REMOVE_TILES: "geoloc.remove_tiles",
+}
 
 
 class Job(TimestampMixin, Base):

@@ -1,0 +1,86 @@
+"""Request dependencies as ``Annotated`` aliases: settings, DB session, task queue, admin auth."""
+
+from __future__ import annotations
+
+import hmac
+import logging
+from collections.abc import Iterator
+from typing import Annotated, Any
+
+from celery import Celery
+from fastapi import Depends, Header, HTTPException, Request
+from sqlalchemy.orm import Session
+
+from service.config import Settings
+from service.db import session_scope
+
+log = logging.getLogger(__name__)
+
+
+def get_settings(request: Request) -> Settings:
+    return request.app.state.settings
+
+
+SettingsDep = Annotated[Settings, Depends(get_settings)]
+
+
+def get_session(settings: SettingsDep) -> Iterator[Session]:
+    with session_scope(settings.resolved_database_url) as session:
+        yield session
+
+
+SessionDep = Annotated[Session, Depends(get_session)]
+
+
+class TaskQueue:
+    """Sends tasks by name: the API never imports worker code."""
+
+    def __init__(self, app: Celery) -> None:
+        self.app = app
+
+    def send(self, name: str, *args: Any) -> str:
+        return self.app.send_task(name, args=list(args)).id
+
+    def revoke(self, task_id: str) -> None:
+        # Best effort: SQL state is what a worker obeys (it checks it between stages), and some
+        # brokers (kombu's SQL transport) carry no broadcast to deliver a revoke.
+        try:
+            self.app.control.revoke(task_id)
+        except Exception:
+            log.warning("revoke of %s not delivered", task_id, exc_info=True)
+
+    def ping_broker(self) -> None:
+        # Declaring the queue (as the worker does) makes every transport really talk to its
+        # server or file; ensure_connection alone is a no-op for the virtual transports.
+        with self.app.connection_for_write() as conn:
+            conn.ensure_connection(max_retries=1, timeout=3)
+            conn.default_channel.queue_declare(
+                queue=self.app.conf.task_default_queue, durable=True, auto_delete=False)
+
+
+def get_queue(request: Request) -> TaskQueue:
+    return request.app.state.queue
+
+
+QueueDep = Annotated[TaskQueue, Depends(get_queue)]
+
+
+def require_admin(
+    settings: SettingsDep,
+    authorization: Annotated[str | None, Header(description="Bearer <GEOLOC_ADMIN_TOKEN>")] = None,
+) -> None:
+    if not settings.admin_token:
+        raise HTTPException(403, "admin routes are disabled: GEOLOC_ADMIN_TOKEN is not set")
+    scheme, _, token = (authorization or "").partition(" ")
+    if scheme.lower() != "bearer" or not token:
+        raise HTTPException(401, "admin route: send 'Authorization: Bearer <token>'",
+                            headers={"WWW-Authenticate": "Bearer"})
+    if not hmac.compare_digest(token.encode(), settings.admin_token.encode()):
+        raise HTTPException(403, "admin route: wrong token")
+
+
+AdminDep = Depends(require_admin)
+
+
+def base_url(request: Request, settings: Settings) -> str:
+    return (settings.public_base_url or str(request.base_url)).rstrip("/")

@@ -1,0 +1,50 @@
+"""/evaluations: batch evaluation of a benchmark dataset through the queue."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, HTTPException, Request, Response
+
+from service.api import schemas
+from service.api.deps import QueueDep, SessionDep
+from service.crud import evaluations as crud
+
+router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+
+
+@router.post("", status_code=202, response_model=schemas.EvaluationPublic,
+             responses={200: {"description": "Same run posted again: resumed, finished scenes "
+                                             "are skipped."}, 503: {}})
+def create_evaluation(body: schemas.EvaluationCreate, request: Request, session: SessionDep,
+                      queue: QueueDep, response: Response) -> schemas.EvaluationPublic:
+    """Evaluate every scene of a University-1652 or SUES-200 folder (a path the workers can
+    read). A worker enumerates the scenes and fans them out, one task per scene."""
+    options = body.options.model_dump(exclude_none=True)
+    if body.heights:
+        options["heights"] = sorted(set(body.heights))
+    ev, created = crud.get_or_create_evaluation(session=session, dataset_path=body.dataset_path,
+                                                layout=body.layout, options=options)
+    session.commit()
+    try:
+        queue.send("geoloc.plan_evaluation", ev.id)
+    except Exception as exc:
+        raise HTTPException(503, f"could not queue the evaluation: {exc}") from exc
+    if not created:
+        response.status_code = 200
+    return _public(session, ev.id)
+
+
+@router.get("/{evaluation_id}", response_model=schemas.EvaluationPublic, responses={404: {}})
+def read_evaluation(evaluation_id: str, session: SessionDep) -> schemas.EvaluationPublic:
+    """Progress (scenes per state) and aggregated metrics of the finished scenes."""
+    return _public(session, evaluation_id)
+
+
+def _public(session: SessionDep, evaluation_id: str) -> schemas.EvaluationPublic:
+    ev = crud.get_evaluation(session=session, evaluation_id=evaluation_id, with_scenes=True)
+    if ev is None:
+        raise HTTPException(404, f"no evaluation {evaluation_id}")
+    return schemas.EvaluationPublic(
+        id=ev.id, dataset_path=ev.dataset_path, layout=ev.layout, options=ev.options,
+        state=ev.state, error=ev.error, created_at=ev.created_at, finished_at=ev.finished_at,
+        **crud.summarize(ev),
+        scene_results=[schemas.EvaluationSceneResult.model_validate(s) for s in ev.scenes])

@@ -1,0 +1,150 @@
+"""/jobs: submit a zip of drone images, follow the job, fetch renders, cancel or delete."""
+
+from __future__ import annotations
+
+import json
+from typing import Annotated
+
+from fastapi import APIRouter, File, Form, HTTPException, Query, Request, Response, UploadFile
+from pydantic import ValidationError
+
+from service.api import schemas
+from service.api.deps import QueueDep, SessionDep, SettingsDep, base_url
+from service.api.submit import discard_job, submit_job
+from service.crud import jobs as crud
+from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job
+from service.uploads import UploadError, UploadLimits, receive_upload
+
+router = APIRouter(prefix="/jobs", tags=["jobs"])
+
+_ERRORS = {
+    413: {"description": "Upload, or the zip inflated, exceeds the configured caps."},
+    415: {"description": "The upload is not a zip archive."},
+    422: {"description": "Bad options, hostile or corrupt zip, or fewer than 3 usable images."},
+    503: {"description": "The task queue is unreachable; nothing was kept."},
+}
+
+
+def _parse_options(raw: str | None) -> schemas.JobOptions:
+    try:
+        return schemas.JobOptions.model_validate(json.loads(raw) if raw else {})
+    except (ValueError, ValidationError) as exc:
+        raise HTTPException(422, f"invalid options: {exc}") from exc
+
+
+@router.post("", status_code=202, response_model=schemas.JobCreated, responses=_ERRORS)
+def create_job(
+    request: Request,
+    session: SessionDep,
+    settings: SettingsDep,
+    queue: QueueDep,
+    file: Annotated[UploadFile, File(description="Zip of >= 3 JPEG/PNG drone images.")],
+    options: Annotated[str | None, Form(description="JSON object, see JobOptions.")] = None,
+) -> schemas.JobCreated:
+    """Accept a zip of oblique drone photos of one place and queue its localization."""
+    opts = _parse_options(options)
+    job_id = crud.new_id()
+    limits = UploadLimits(settings.upload_max_bytes, settings.upload_max_unzipped_bytes,
+                          settings.upload_max_members)
+    try:
+        report = receive_upload(file.file, settings.jobs_dir / job_id, limits)
+    except UploadError as exc:
+        raise HTTPException(exc.status, exc.message) from exc
+    submit_job(session=session, queue=queue, settings=settings, job_id=job_id,
+               kind=KIND_LOCALIZE, options=opts.model_dump(exclude_none=True),
+               images=report.images, ignored=report.ignored)
+    return schemas.JobCreated(id=job_id, state="queued",
+                              status_url=f"{base_url(request, settings)}/jobs/{job_id}",
+                              images=len(report.images), ignored=report.ignored)
+
+
+@router.get("", response_model=schemas.JobsPublic)
+def list_jobs(
+    session: SessionDep,
+    limit: Annotated[int, Query(ge=1, le=200)] = 50,
+    offset: Annotated[int, Query(ge=0)] = 0,
+) -> schemas.JobsPublic:
+    """Jobs, newest first."""
+    rows, total = crud.list_jobs(session=session, limit=limit, offset=offset)
+    return schemas.JobsPublic(data=[schemas.JobSummary.model_validate(j) for j in rows],
+                              total=total, limit=limit, offset=offset)
+
+
+def _job_or_404(session: SessionDep, job_id: str, with_details: bool = False) -> Job:
+    job = crud.get_job(session=session, job_id=job_id, with_details=with_details)
+    if job is None:
+        raise HTTPException(404, f"no job {job_id}")
+    return job
+
+
+@router.get("/{job_id}", response_model=schemas.JobPublic, responses={404: {}})
+def read_job(
+    job_id: str, request: Request, session: SessionDep, settings: SettingsDep
+) -> schemas.JobPublic:
+    """State, progress, stage timings, error reason, and the result once it succeeded."""
+    job = _job_or_404(session, job_id, with_details=True)
+    result = None
+    if job.result is not None:
+        root = f"{base_url(request, settings)}/jobs/{job_id}/renders"
+        result = _result_public(job, root, set(crud.render_iterations(session=session,
+                                                                       job_id=job_id)))
+    return schemas.JobPublic.model_validate({
+        **schemas.JobSummary.model_validate(job).model_dump(),
+        "options": job.options, "images": job.images, "ignored": job.ignored,
+        "attempts": job.attempts, "started_at": job.started_at,
+        "stage_timings": crud.stage_timings(job),
+        "events": [schemas.StageEvent.model_validate(e) for e in job.events],
+        "result": result,
+    })
+
+
+def _result_public(job: Job, render_root: str, rendered: set[int]) -> schemas.JobResultPublic:
+    r = job.result
+    assert r is not None
+    p = r.payload or {}
+    is_localization = job.kind == KIND_LOCALIZE
+    location = None
+    if r.lat is not None and r.lon is not None:
+        location = schemas.GeoFixPublic(lat=r.lat, lon=r.lon, uncertainty_m=r.uncertainty_m)
+    iterations = [
+        schemas.IterationPublic(
+            iteration=it["iteration"], ranking=it.get("ranking", [])[:10],
+            inliers=it.get("inliers", {}),
+            render_url=f"{render_root}/{it['iteration']}" if it["iteration"] in rendered
+            else None)
+        for it in (p.get("iterations", []) if is_localization else [])
+    ]
+    return schemas.JobResultPublic(
+        mode=r.mode, top_tile_id=r.top_tile_id, top_score=r.top_score, location=location,
+        ranking=p.get("ranking", [])[:50] if is_localization else [], iterations=iterations,
+        timings=p.get("timings", {}) if is_localization else {},
+        notes=p.get("notes", []) if is_localization else [], artefacts=r.artefacts or {},
+        payload=None if is_localization else p)
+
+
+@router.get(
+    "/{job_id}/renders/{iteration}",
+    response_class=Response,
+    responses={200: {"content": {"image/png": {}}, "description": "384x384 PNG render."},
+               404: {}},
+)
+def read_render(job_id: str, iteration: int, session: SessionDep) -> Response:
+    """The orthographic render the job selected at ``iteration`` (0 = initial)."""
+    png = crud.get_render(session=session, job_id=job_id, iteration=iteration)
+    if png is None:
+        raise HTTPException(404, f"no render {iteration} for job {job_id}")
+    return Response(png, media_type="image/png",
+                    headers={"Cache-Control": "public, max-age=31536000, immutable"})
+
+
+@router.delete("/{job_id}", status_code=204, responses={404: {}})
+def delete_job(job_id: str, session: SessionDep, settings: SettingsDep, queue: QueueDep) -> None:
+    """Cancel a queued or running job (a running worker stops at its next stage boundary), or
+    remove a finished one with its files."""
+    job = _job_or_404(session, job_id)
+    if job.state not in TERMINAL_STATES and crud.cancel_job(session=session, job_id=job_id):
+        session.commit()
+        if job.task_id:
+            queue.revoke(job.task_id)
+        return
+    discard_job(session=session, settings=settings, job_id=job_id)

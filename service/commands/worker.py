@@ -1,0 +1,40 @@
+"""``geoloc worker``: migrate the database, then run a Celery worker for the job queue."""
+
+from __future__ import annotations
+
+import os
+
+import click
+
+from service.config import Settings
+
+
+@click.command("worker")
+@click.option("--concurrency", default=1, show_default=True, type=click.IntRange(1),
+              help="Jobs at once; keep 1 (a job uses every core) and run more workers instead.")
+@click.option("--queues", default="geoloc", show_default=True,
+              help="Comma-separated queues to consume; the first also receives re-sent jobs.")
+@click.option("--loglevel", default="INFO", show_default=True)
+@click.pass_obj
+def command(settings: Settings, concurrency: int, queues: str, loglevel: str) -> None:
+    """Run jobs from the queue (runs `alembic upgrade head` first)."""
+    from celery.signals import worker_ready
+
+    from service.db import upgrade_database
+    from worker.celery_app import make_celery, start_reaper
+
+    upgrade_database(settings.resolved_database_url)
+    first = queues.split(",")[0]
+    app = make_celery(settings, queue=first)
+
+    def _reaper(**_: object) -> None:
+        start_reaper(app, settings, first)
+
+    worker_ready.connect(_reaper, weak=False)
+    app.worker_main([
+        "worker", f"--concurrency={concurrency}", "--prefetch-multiplier=1", "-Q", queues,
+        f"--loglevel={loglevel}", f"--hostname=geoloc-{os.getpid()}@%h",
+        # No gossip/mingle: workers coordinate through SQL, and the embedded broker has no
+        # broadcast for them anyway.
+        "--without-gossip", "--without-mingle",
+    ])

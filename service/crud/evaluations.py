@@ -1,0 +1,176 @@
+"""Evaluation rows: created (or found again) by the API, filled scene by scene by workers."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import statistics
+import uuid
+from dataclasses import dataclass
+from datetime import timedelta
+from typing import Any
+
+from sqlalchemy import func, select, update
+from sqlalchemy.orm import Session, selectinload
+
+from service.crud.jobs import ClaimLost, naive_utc
+from service.models.base import utcnow
+from service.models.evaluations import (
+    SCENE_FAILED,
+    SCENE_PENDING,
+    SCENE_RUNNING,
+    SCENE_SUCCEEDED,
+    Evaluation,
+    EvaluationScene,
+)
+
+
+def evaluation_key(dataset_path: str, layout: str, options: dict[str, Any]) -> str:
+    canon = json.dumps([dataset_path, layout, options], sort_keys=True, separators=(",", ":"))
+    return hashlib.sha256(canon.encode()).hexdigest()
+
+
+def get_or_create_evaluation(
+    *, session: Session, dataset_path: str, layout: str, options: dict[str, Any]
+) -> tuple[Evaluation, bool]:
+    """The evaluation of this (dataset, layout, options), created if new; re-posting resumes."""
+    key = evaluation_key(dataset_path, layout, options)
+    ev = session.scalars(select(Evaluation).where(Evaluation.key == key)).one_or_none()
+    if ev is not None:
+        ev.state, ev.error, ev.finished_at = "planning", None, None
+        return ev, False
+    ev = Evaluation(id=uuid.uuid4().hex, key=key, dataset_path=dataset_path, layout=layout,
+                    options=options, state="planning")
+    session.add(ev)
+    session.flush()
+    return ev, True
+
+
+def get_evaluation(*, session: Session, evaluation_id: str,
+                   with_scenes: bool = False) -> Evaluation | None:
+    stmt = select(Evaluation).where(Evaluation.id == evaluation_id)
+    if with_scenes:
+        stmt = stmt.options(selectinload(Evaluation.scenes))
+    return session.scalars(stmt).one_or_none()
+
+
+def fail_evaluation(*, session: Session, evaluation_id: str, error: str) -> None:
+    session.execute(update(Evaluation).where(Evaluation.id == evaluation_id)
+                    .values(state="failed", error=error, finished_at=utcnow()))
+
+
+@dataclass(frozen=True)
+class SceneRow:
+    scene_id: str
+    images_dir: str
+    true_tile_id: str
+    truth: dict[str, Any]
+
+
+def add_scenes(*, session: Session, evaluation_id: str, scenes: list[SceneRow]) -> None:
+    existing = set(session.scalars(select(EvaluationScene.scene_id)
+                                   .where(EvaluationScene.evaluation_id == evaluation_id)))
+    session.add_all(
+        EvaluationScene(evaluation_id=evaluation_id, scene_id=r.scene_id, images_dir=r.images_dir,
+                        true_tile_id=r.true_tile_id, truth=r.truth, state=SCENE_PENDING,
+                        attempts=0)
+        for r in scenes if r.scene_id not in existing
+    )
+    session.execute(update(Evaluation).where(Evaluation.id == evaluation_id)
+                    .values(state="running"))
+
+
+def unfinished_scene_ids(*, session: Session, evaluation_id: str) -> list[int]:
+    return list(session.scalars(
+        select(EvaluationScene.id).where(EvaluationScene.evaluation_id == evaluation_id,
+                                         EvaluationScene.state != SCENE_SUCCEEDED)
+        .order_by(EvaluationScene.id)))
+
+
+@dataclass(frozen=True)
+class SceneClaim:
+    scene_pk: int
+    token: str
+    evaluation_id: str
+    scene_id: str
+    images_dir: str
+    true_tile_id: str
+    truth: dict[str, Any]
+    options: dict[str, Any]
+
+
+def claim_scene(*, session: Session, scene_pk: int, stale_after: timedelta) -> SceneClaim | None:
+    sc = session.get(EvaluationScene, scene_pk)
+    if sc is None or sc.state == SCENE_SUCCEEDED:
+        return None
+    now = utcnow()
+    if sc.state == SCENE_RUNNING and sc.heartbeat_at is not None and (
+        naive_utc(sc.heartbeat_at) > naive_utc(now - stale_after)
+    ):
+        return None  # a live worker has it
+    token = uuid.uuid4().hex
+    res = session.execute(
+        update(EvaluationScene).where(EvaluationScene.id == scene_pk,
+                                      EvaluationScene.state == sc.state,
+                                      EvaluationScene.attempts == sc.attempts)
+        .values(state=SCENE_RUNNING, claim_token=token, heartbeat_at=now,
+                attempts=EvaluationScene.attempts + 1, error=None))
+    if res.rowcount != 1:
+        return None
+    return SceneClaim(scene_pk, token, sc.evaluation_id, sc.scene_id, sc.images_dir,
+                      sc.true_tile_id, dict(sc.truth or {}), dict(sc.evaluation.options or {}))
+
+
+def _owned(claim: SceneClaim) -> Any:
+    return (EvaluationScene.id == claim.scene_pk, EvaluationScene.claim_token == claim.token,
+            EvaluationScene.state == SCENE_RUNNING)
+
+
+def scene_heartbeat(*, session: Session, claim: SceneClaim) -> None:
+    res = session.execute(update(EvaluationScene).where(*_owned(claim))
+                          .values(heartbeat_at=utcnow()))
+    if res.rowcount != 1:
+        raise ClaimLost(None)
+
+
+def finish_scene(*, session: Session, claim: SceneClaim, rank: int | None, ap: float,
+                 error_m: float | None, ranking: list[str]) -> None:
+    res = session.execute(update(EvaluationScene).where(*_owned(claim)).values(
+        state=SCENE_SUCCEEDED, rank=rank, ap=ap, error_m=error_m, ranking=ranking,
+        finished_at=utcnow()))
+    if res.rowcount != 1:
+        raise ClaimLost(None)
+
+
+def fail_scene(*, session: Session, claim: SceneClaim, error: str) -> None:
+    session.execute(update(EvaluationScene).where(*_owned(claim)).values(
+        state=SCENE_FAILED, error=error, finished_at=utcnow()))
+
+
+def maybe_finish_evaluation(*, session: Session, evaluation_id: str) -> None:
+    """Mark the evaluation finished once no scene is pending or running (no chord needed)."""
+    open_count = session.scalar(select(func.count()).select_from(EvaluationScene).where(
+        EvaluationScene.evaluation_id == evaluation_id,
+        EvaluationScene.state.in_((SCENE_PENDING, SCENE_RUNNING))))
+    if open_count == 0:
+        session.execute(update(Evaluation).where(Evaluation.id == evaluation_id,
+                                                 Evaluation.state == "running")
+                        .values(state="finished", finished_at=utcnow()))
+
+
+def summarize(ev: Evaluation) -> dict[str, Any]:
+    """Progress and metrics of the finished scenes (R@K and AP in percent, as the paper)."""
+    from worker.localize.metrics import summarize as retrieval_summary
+
+    counts = {k: 0 for k in (SCENE_PENDING, SCENE_RUNNING, SCENE_SUCCEEDED, SCENE_FAILED)}
+    for sc in ev.scenes:
+        counts[sc.state] = counts.get(sc.state, 0) + 1
+    done = [sc for sc in ev.scenes if sc.state == SCENE_SUCCEEDED]
+    errors = [sc.error_m for sc in done if sc.error_m is not None]
+    metrics: dict[str, Any] = dict(retrieval_summary([sc.rank for sc in done]))
+    metrics["error_m_mean"] = sum(errors) / len(errors) if errors else None
+    metrics["error_m_median"] = statistics.median(errors) if errors else None
+    total = len(ev.scenes)
+    finished = counts[SCENE_SUCCEEDED] + counts[SCENE_FAILED]
+    return {"scenes": total, "counts": counts,
+            "progress": finished / total if total else 0.0, "metrics": metrics}

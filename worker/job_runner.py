@@ -1,0 +1,302 @@
+"""What the Celery tasks run: one job or one evaluation scene, start to finish, state in SQL.
+
+Plain functions (the tasks in :mod:`worker.tasks` are one call into them; tests call them
+directly too). Pipeline code is imported lazily, inside the run, so that a worker without it
+fails the job with an honest reason instead of failing to start.
+
+Crash safety: a job is claimed with a fresh token and an attempt counter; a heartbeat thread
+keeps the claim alive; if the worker dies, the reaper of any live worker releases the claim after
+``STALE_AFTER`` and re-sends the job, and the re-run replaces (never duplicates) the result.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import socket
+import threading
+import traceback
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from datetime import timedelta
+from pathlib import Path
+from typing import Any
+
+from service.config import Settings, get_settings
+from service.crud import evaluations as eval_crud
+from service.crud import jobs as crud
+from service.db import session_scope
+from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
+
+log = logging.getLogger(__name__)
+
+HEARTBEAT_S = 3.0
+STALE_AFTER = timedelta(seconds=20)  # ~6 missed heartbeats: the worker is gone
+MAX_ATTEMPTS = 3  # a job that kills its worker every time is failed, not retried forever
+
+
+def worker_name() -> str:
+    return f"{socket.gethostname()}:{os.getpid()}"
+
+
+@contextmanager
+def _heartbeat(beat: Callable[[], None], lost: threading.Event) -> Iterator[None]:
+    """Call ``beat`` every HEARTBEAT_S in a thread; ``lost`` is set when the claim is gone."""
+    stop = threading.Event()
+
+    def loop() -> None:
+        while not stop.wait(HEARTBEAT_S):
+            try:
+                beat()
+            except crud.ClaimLost:
+                lost.set()
+                return
+            except Exception:  # a DB hiccup: the next beat may succeed
+                log.warning("heartbeat failed", exc_info=True)
+
+    thread = threading.Thread(target=loop, name="geoloc-heartbeat", daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=HEARTBEAT_S + 5)
+
+
+def run_job(job_id: str, settings: Settings | None = None) -> str:
+    """Run one job to a terminal state. Returns that state, or "skipped" when it must not run
+    (finished or cancelled already, or owned by a live attempt: a duplicate delivery)."""
+    settings = settings or get_settings()
+    url = settings.resolved_database_url
+    with session_scope(url) as s:
+        claim = crud.claim_job(session=s, job_id=job_id, worker=worker_name(),
+                               stale_after=STALE_AFTER, max_attempts=MAX_ATTEMPTS)
+    if claim is None:
+        log.info("job %s: not claimable, skipped", job_id)
+        return "skipped"
+    log.info("job %s: attempt %d (%s)", job_id, claim.attempt, claim.kind)
+    lost = threading.Event()
+
+    def beat() -> None:
+        with session_scope(url) as s:
+            crud.heartbeat(session=s, claim=claim)
+
+    def progress(stage: str, fraction: float, detail: dict[str, Any] | None = None) -> None:
+        # Called by the pipeline between stages and iterations: the cancellation check point.
+        if lost.is_set():
+            raise crud.ClaimLost("cancelled")
+        with session_scope(url) as s:
+            crud.record_progress(session=s, claim=claim, stage=stage, fraction=fraction,
+                                 detail=dict(detail or {}))
+
+    job_dir = settings.jobs_dir / job_id
+    try:
+        with _heartbeat(beat, lost):
+            if claim.kind == KIND_LOCALIZE:
+                result, renders = _localize(job_dir, claim.options, progress)
+            elif claim.kind == KIND_INDEX_GALLERY:
+                result, renders = _index_gallery(claim.options, settings, progress), {}
+            elif claim.kind == KIND_REMOVE_TILES:
+                result, renders = _remove_tiles(claim.options, settings, progress), {}
+            else:
+                raise ValueError(f"unknown job kind {claim.kind!r}")
+            with session_scope(url) as s:
+                crud.finish_job(session=s, claim=claim, result=result, renders=renders)
+        return "succeeded"
+    except crud.ClaimLost as exc:
+        log.info("job %s: stopped, %s", job_id, exc)
+        return exc.state or "gone"
+    except Exception as exc:
+        log.exception("job %s failed", job_id)
+        with session_scope(url) as s:
+            crud.fail_job(session=s, claim=claim, error=_reason(exc))
+        return "failed"
+
+
+def _reason(exc: BaseException) -> str:
+    if isinstance(exc, _Unavailable):
+        return str(exc)
+    last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
+    where = f" (at {Path(last[0].filename).name}:{last[0].lineno})" if last else ""
+    return f"{type(exc).__name__}: {exc}{where}"
+
+
+class _Unavailable(RuntimeError):
+    """A pipeline piece this worker does not have (not installed / not built yet)."""
+
+
+def _localize(
+    job_dir: Path, options: dict[str, Any], progress: Callable[..., None]
+) -> tuple[JobResult, dict[int, bytes]]:
+    try:
+        from worker.pipeline import localize_scene
+    except ImportError as exc:
+        raise _Unavailable(f"pipeline not available: {exc}") from exc
+    # The job directory is the pipeline's work dir: render paths are relative to it.
+    result = localize_scene(job_dir / "images", job_dir, options, progress)
+    renders = {
+        it.iteration: (job_dir / it.render_path).read_bytes()
+        for it in result.iterations if it.render_path
+    }
+    top = result.ranking[0] if result.ranking else None
+    loc = result.location
+    return JobResult(
+        mode=result.mode, top_tile_id=top.tile_id if top else None,
+        top_score=top.score if top else None, lat=loc.lat if loc else None,
+        lon=loc.lon if loc else None, uncertainty_m=loc.uncertainty_m if loc else None,
+        payload=result.to_json(), artefacts=_artefacts(job_dir),
+    ), renders
+
+
+def _artefacts(job_dir: Path) -> dict[str, str]:
+    """Large outputs kept on disk (splats, COLMAP models), as paths relative to the job dir."""
+    out: dict[str, str] = {}
+    for ply in sorted(job_dir.rglob("*.ply")):
+        out[f"splat:{ply.stem}"] = str(ply.relative_to(job_dir))
+    for cams in sorted(job_dir.rglob("cameras.bin")):
+        out[f"colmap:{cams.parent.name}"] = str(cams.parent.relative_to(job_dir))
+    return out
+
+
+def _index_gallery(
+    options: dict[str, Any], settings: Settings, progress: Callable[..., None]
+) -> JobResult:
+    try:
+        from worker.gallery import index_gallery
+    except ImportError as exc:
+        raise _Unavailable(f"gallery indexing not available: {exc}") from exc
+    progress("indexing", 0.0, {"path": options["path"]})
+    csv = options.get("csv")
+    gallery = index_gallery(Path(options["path"]), options.get("layout"),
+                            Path(csv) if csv else None, options.get("extractor"), settings)
+    return JobResult(mode="index_gallery", payload={"tiles": len(gallery), **options},
+                     artefacts={})
+
+
+def _remove_tiles(
+    options: dict[str, Any], settings: Settings, progress: Callable[..., None]
+) -> JobResult:
+    try:
+        from worker.gallery.store import Gallery
+    except ImportError as exc:
+        raise _Unavailable(f"gallery not available: {exc}") from exc
+    progress("removing", 0.0, {"tiles": len(options["tile_ids"])})
+    removed = Gallery.open(settings).remove(options["tile_ids"])
+    return JobResult(mode="remove_tiles", payload={"removed": removed, **options}, artefacts={})
+
+
+def remove_job_files(job_id: str, settings: Settings | None = None) -> None:
+    settings = settings or get_settings()
+    shutil.rmtree(settings.jobs_dir / job_id, ignore_errors=True)
+
+
+# --- batch evaluation -------------------------------------------------------------------------
+
+
+def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> list[int]:
+    """Enumerate the dataset's scenes into rows (existing rows kept) and return the ids of
+    those still to run; re-planning a finished or half-done evaluation skips finished scenes."""
+    from worker.datasets import DatasetError, open_dataset
+
+    settings = settings or get_settings()
+    url = settings.resolved_database_url
+    with session_scope(url) as s:
+        ev = eval_crud.get_evaluation(session=s, evaluation_id=evaluation_id)
+        if ev is None:
+            return []
+        root, layout, options = Path(ev.dataset_path), ev.layout, dict(ev.options)
+    try:
+        heights = options.get("heights") or ([None] if layout == "university1652" else [300])
+        rows: list[eval_crud.SceneRow] = []
+        for height in heights:
+            for sc in open_dataset(root, layout, height).scenes:
+                sid = sc.scene_id if height is None else f"{sc.scene_id}/{height}"
+                rows.append(eval_crud.SceneRow(sid, str(sc.images[0].parent), sc.true_tile,
+                                               dict(sc.truth)))
+        if not rows:
+            raise DatasetError(f"{root}: no scenes found ({layout} layout)")
+    except (DatasetError, OSError) as exc:
+        with session_scope(url) as s:
+            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=str(exc))
+        return []
+    with session_scope(url) as s:
+        eval_crud.add_scenes(session=s, evaluation_id=evaluation_id, scenes=rows)
+        todo = eval_crud.unfinished_scene_ids(session=s, evaluation_id=evaluation_id)
+        if not todo:  # every scene was done on an earlier run
+            eval_crud.maybe_finish_evaluation(session=s, evaluation_id=evaluation_id)
+        return todo
+
+
+def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
+    """Evaluate one scene and store its rank, AP and metric error; skipped if already done.
+
+    The per-scene call is ``worker.evaluate.evaluate_scene(scene, work_dir, options)`` returning
+    a :class:`worker.result.LocalizationResult`; metrics are computed here from its ranking.
+    """
+    settings = settings or get_settings()
+    url = settings.resolved_database_url
+    with session_scope(url) as s:
+        claim = eval_crud.claim_scene(session=s, scene_pk=scene_pk, stale_after=STALE_AFTER)
+    if claim is None:
+        return "skipped"
+    lost = threading.Event()
+
+    def beat() -> None:
+        with session_scope(url) as s:
+            eval_crud.scene_heartbeat(session=s, claim=claim)
+
+    try:
+        with _heartbeat(beat, lost):
+            outcome = _evaluate(claim, settings)
+        with session_scope(url) as s:
+            eval_crud.finish_scene(session=s, claim=claim, **outcome)
+        state = "succeeded"
+    except crud.ClaimLost:
+        return "skipped"
+    except Exception as exc:
+        log.exception("scene %s failed", claim.scene_id)
+        with session_scope(url) as s:
+            eval_crud.fail_scene(session=s, claim=claim, error=_reason(exc))
+        state = "failed"
+    with session_scope(url) as s:
+        eval_crud.maybe_finish_evaluation(session=s, evaluation_id=claim.evaluation_id)
+    return state
+
+
+def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]:
+    from worker.datasets import IMAGE_SUFFIXES, Scene
+    from worker.localize.metrics import average_precision, rank_of
+
+    try:
+        from worker.evaluate import evaluate_scene
+    except ImportError as exc:
+        raise _Unavailable(f"evaluation not available: {exc}") from exc
+    images = tuple(sorted(p for p in Path(claim.images_dir).iterdir()
+                          if p.suffix.lower() in IMAGE_SUFFIXES))
+    scene = Scene(claim.scene_id, images, claim.true_tile_id, claim.truth)
+    work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
+    work_dir.mkdir(parents=True, exist_ok=True)
+    result = evaluate_scene(scene, work_dir, claim.options)
+    ranking = [t.tile_id for t in result.ranking]
+    rank = rank_of(claim.true_tile_id, ranking)
+    return {"rank": rank, "ap": average_precision(rank), "ranking": ranking[:10],
+            "error_m": _error_m(result, claim, settings)}
+
+
+def _error_m(result: Any, claim: eval_crud.SceneClaim, settings: Settings) -> float | None:
+    """Metric error of the fix against the scene's true position (its ground truth when the
+    dataset has one, else the true tile's centre), None when either is unknown."""
+    from service.models.gallery import GalleryTile
+    from worker.geo import distance_m
+
+    if result.location is None:
+        return None
+    lat, lon = claim.truth.get("lat"), claim.truth.get("lon")
+    if lat is None or lon is None:
+        with session_scope(settings.resolved_database_url) as s:
+            tile = s.query(GalleryTile).filter_by(tile_id=claim.true_tile_id).one_or_none()
+            lat, lon = (tile.lat, tile.lon) if tile is not None else (None, None)
+    if lat is None or lon is None:
+        return None
+    return distance_m(result.location.lat, result.location.lon, float(lat), float(lon))
