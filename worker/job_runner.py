@@ -231,8 +231,9 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
 def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
     """Evaluate one scene and store its rank, AP and metric error; skipped if already done.
 
-    The per-scene call is ``worker.evaluate.evaluate_scene(scene, work_dir, options)`` returning
-    a :class:`worker.result.LocalizationResult`; metrics are computed here from its ranking.
+    The scene is localized by ``worker.pipeline.localize_scene`` and scored by
+    ``worker.evaluate.scene_record`` (rank, AP, metric error of the fix), as ``geoloc evaluate``
+    does, so the queue and the local harness report the same numbers.
     """
     settings = settings or get_settings()
     url = settings.resolved_database_url
@@ -265,38 +266,27 @@ def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
 
 
 def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]:
+    """Localize the scene and score it with the evaluation harness's own per-scene record."""
+    from service.models.gallery import GalleryTile
     from worker.datasets import IMAGE_SUFFIXES, Scene
-    from worker.localize.metrics import average_precision, rank_of
+    from worker.evaluate import scene_record
 
     try:
-        from worker.evaluate import evaluate_scene
+        from worker.pipeline import localize_scene
     except ImportError as exc:
-        raise _Unavailable(f"evaluation not available: {exc}") from exc
-    images = tuple(sorted(p for p in Path(claim.images_dir).iterdir()
-                          if p.suffix.lower() in IMAGE_SUFFIXES))
+        raise _Unavailable(f"pipeline not available: {exc}") from exc
+    images_dir = Path(claim.images_dir)
+    images = tuple(sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES))
     scene = Scene(claim.scene_id, images, claim.true_tile_id, claim.truth)
     work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
     work_dir.mkdir(parents=True, exist_ok=True)
-    result = evaluate_scene(scene, work_dir, claim.options)
-    ranking = [t.tile_id for t in result.ranking]
-    rank = rank_of(claim.true_tile_id, ranking)
-    return {"rank": rank, "ap": average_precision(rank), "ranking": ranking[:10],
-            "error_m": _error_m(result, claim, settings)}
+    result = localize_scene(images_dir, work_dir, claim.options, lambda *_: None)
 
-
-def _error_m(result: Any, claim: eval_crud.SceneClaim, settings: Settings) -> float | None:
-    """Metric error of the fix against the scene's true position (its ground truth when the
-    dataset has one, else the true tile's centre), None when either is unknown."""
-    from service.models.gallery import GalleryTile
-    from worker.geo import distance_m
-
-    if result.location is None:
-        return None
-    lat, lon = claim.truth.get("lat"), claim.truth.get("lon")
-    if lat is None or lon is None:
+    def tile_geo(tile_id: str) -> tuple[float, float] | None:
         with session_scope(settings.resolved_database_url) as s:
-            tile = s.query(GalleryTile).filter_by(tile_id=claim.true_tile_id).one_or_none()
-            lat, lon = (tile.lat, tile.lon) if tile is not None else (None, None)
-    if lat is None or lon is None:
-        return None
-    return distance_m(result.location.lat, result.location.lon, float(lat), float(lon))
+            row = s.query(GalleryTile.lat, GalleryTile.lon).filter_by(tile_id=tile_id).first()
+        return (row[0], row[1]) if row is not None and row[0] is not None else None
+
+    rec = scene_record(scene, result, tile_geo)
+    return {"rank": rec["rank"], "ap": rec["ap"], "error_m": rec["fix_error_m"],
+            "ranking": [tile for tile, _ in rec["ranking"][:10]]}
