@@ -101,7 +101,7 @@ def _safe_extract(zip_path: Path, dest: Path, skipped: list[tuple[str, str]]) ->
 
 def _ignorable(rel: PurePosixPath) -> bool:
     # OS clutter (macOS resource forks, hidden files) is not the user's data.
-    return any(p.startswith(".") or p == "__MACOSX" for p in rel.parts)
+    return any((p.startswith(".") and p not in (".", "..")) or p == "__MACOSX" for p in rel.parts)
 
 
 def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) -> IngestResult:

@@ -1,0 +1,118 @@
+"""End to end on a synthetic orbit: ingest -> SfM -> ground plane -> virtual camera -> record."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from worker.ingest import IngestConfig
+from worker.scene import SceneRecord, reconstruct_scene
+from worker.sfm import SfMConfig, SfMFailure, align_similarity, run_sfm
+from worker.synth import SynthConfig, make_dataset
+
+MAX_EMPTY_FRACTION = 0.25  # of the Eq. 7 grid cells inside the chosen footprint
+MAX_PLANE_ERROR_DEG = 3.0
+
+
+@pytest.fixture(scope="module")
+def synth_scene(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict]:
+    out = tmp_path_factory.mktemp("synth")
+    make_dataset(out, SynthConfig(seed=0, views=20, size=256, distractors=0))
+    gt = json.loads((out / "test/ground_truth.json").read_text())
+    sid, scene = next(iter(gt["scenes"].items()))
+    return out / "test/query_drone" / sid, scene
+
+
+@pytest.fixture(scope="module")
+def record(synth_scene, tmp_path_factory: pytest.TempPathFactory) -> SceneRecord:
+    return reconstruct_scene(synth_scene[0], tmp_path_factory.mktemp("job"))
+
+
+def _gt_alignment(rec: SceneRecord, scene: dict) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity ground-truth world -> SfM world, from the camera centres (Umeyama)."""
+    by_name = {f"{k:04d}_{Path(v['image']).stem}.png": v for k, v in enumerate(scene["views"])}
+    c_sfm, c_gt = [], []
+    for v in rec.views:
+        T = np.array(by_name[v.name]["viewmat"])
+        c_gt.append(-T[:3, :3].T @ T[:3, 3])
+        c_sfm.append(v.center)
+    return align_similarity(np.array(c_gt), np.array(c_sfm))
+
+
+@pytest.mark.slow
+def test_sfm_registers_and_plane_matches_truth(record: SceneRecord, synth_scene) -> None:
+    _, scene = synth_scene
+    assert record.sfm["registered"] >= 0.9 * record.sfm["total"]
+    assert record.sfm["num_points"] > 300
+    assert record.sfm["mean_reproj_error_px"] < 1.5
+    s, R, t = _gt_alignment(record, scene)
+    up_sfm = R @ np.array(scene["up"])
+    err = np.degrees(np.arccos(np.clip(record.plane.normal @ up_sfm, -1, 1)))
+    assert err < MAX_PLANE_ERROR_DEG
+    # The exported K is PINHOLE and close to the true one; views carry what the trainer needs.
+    K_true = np.array(scene["camera"]["K"])
+    v = record.views[0]
+    assert v.width == 256 and v.height == 256 and v.path.is_file()
+    assert abs(v.K[0, 0] / K_true[0, 0] - 1) < 0.05
+    np.testing.assert_allclose(v.viewmat[3], [0, 0, 0, 1])
+
+
+@pytest.mark.slow
+def test_virtual_camera_covers_target(record: SceneRecord, synth_scene) -> None:
+    _, scene = synth_scene
+    s, R, t = _gt_alignment(record, scene)
+    target = s * R @ np.array([*scene["target_xy"], 0.0]) + t
+    cam = record.camera
+    assert cam.contains(cam.world_to_plane(target[None])[:, :2])[0]
+    assert record.camera_fit["empty_fraction"] <= MAX_EMPTY_FRACTION
+    # The footprint is drone-footprint sized: between 100 m and 400 m in true metres.
+    assert 100 < cam.extent_w / s < 400
+    V = cam.to_viewmat()
+    assert np.all(record.xyz @ V[:3, :3].T[:, 2] + V[2, 3] > 0)
+
+
+@pytest.mark.slow
+def test_record_roundtrip(record: SceneRecord) -> None:
+    back = SceneRecord.load(record.job_dir)
+    np.testing.assert_array_equal(back.xyz, record.xyz)
+    np.testing.assert_allclose(back.camera.to_viewmat(), record.camera.to_viewmat())
+    np.testing.assert_allclose(back.plane.normal, record.plane.normal)
+    assert [v.name for v in back.views] == [v.name for v in record.views]
+    np.testing.assert_allclose(back.views[3].viewmat, record.views[3].viewmat)
+    assert (record.model_dir / "points3D.bin").is_file()
+    # Slots for the trainer / T=0 render are empty until someone writes them.
+    assert back.splats_path is None and back.render_t0_path is None
+    manifest = json.loads((record.job_dir / "scene/scene.json").read_text())
+    assert manifest["splats"] is None and manifest["render_t0"] is None
+
+
+def test_two_images_take_the_fallback_path(synth_scene, tmp_path: Path) -> None:
+    folder, _ = synth_scene
+    with pytest.raises(SfMFailure) as e:
+        reconstruct_scene(folder, tmp_path / "job", IngestConfig(n_views=2))
+    assert "needs >= 3" in e.value.reason and e.value.stats["total"] == 2
+
+
+@pytest.mark.slow
+def test_unrelated_images_fail_with_a_reason(tmp_path: Path) -> None:
+    import cv2
+
+    d = tmp_path / "noise"
+    d.mkdir()
+    for k in range(4):  # texture-rich but unrelated: matching yields nothing consistent
+        rng = np.random.default_rng(k)
+        img = cv2.resize(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), (128, 128))
+        cv2.imwrite(str(d / f"{k}.png"), img)
+    with pytest.raises(SfMFailure) as e:
+        run_sfm(d, tmp_path / "sfm", SfMConfig())
+    assert e.value.reason
+
+
+def test_missing_record_is_explained(tmp_path: Path) -> None:
+    with pytest.raises(FileNotFoundError, match="scene.json"):
+        SceneRecord.load(tmp_path)
+    shutil.rmtree(tmp_path)
