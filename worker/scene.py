@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -154,7 +154,7 @@ def reconstruct_scene(
     sfm_cfg = sfm_cfg or SfMConfig()
     if not ing.uniform_size and sfm_cfg.single_camera:
         log.warning("images differ in size: one camera per image instead of a shared one")
-        sfm_cfg = SfMConfig(**{**sfm_cfg.__dict__, "single_camera": False})
+        sfm_cfg = replace(sfm_cfg, single_camera=False)
     res = run_sfm(ing.image_dir, job_dir / "sfm", sfm_cfg, [p.name for p in ing.images])
     xyz, rgb = export_points(res.reconstruction)
     views = export_views(res.reconstruction, ing.image_dir)
