@@ -75,7 +75,9 @@ def main() -> None:
                     continue
                 dt = time.perf_counter() - t0
                 xyz, _ = res.points()
-                plane = fit_ground_plane(xyz, np.array([v.center for v in res.views()]))
+                vs = res.views()
+                plane = fit_ground_plane(xyz, np.array([v.center for v in vs]),
+                                         up_hint=-np.mean([v.viewmat[1, :3] for v in vs], 0))
                 fit = fit_virtual_camera(xyz, plane.frame())
                 err = _plane_error_deg(res, plane, scene, ing.source_names)
                 print(f"{size:>5} {n_v:>4} {res.matcher:>10} {dt:>7.1f} "

@@ -27,6 +27,10 @@ class PlaneConfig:
     iterations: int = 1000
     seed: int = 0
     min_inliers: int = 10
+    # With an up hint (e.g. the mean image-up vector of upright drone photos), planes tilted
+    # more than this from it are rejected: facades and degenerate slabs of a thin point cloud
+    # can out-vote the ground when there are few points.
+    max_tilt_deg: float = 60.0
 
 
 @dataclass(frozen=True)
@@ -95,9 +99,11 @@ def fit_ground_plane(
     points: np.ndarray,
     camera_centers: np.ndarray | None = None,
     cfg: PlaneConfig | None = None,
+    up_hint: np.ndarray | None = None,
 ) -> GroundPlane:
     """Stage function: dominant plane of ``points`` (N, 3), normal oriented towards the
-    cameras (or, without cameras, so most points lie on its positive side)."""
+    cameras (or, without cameras, so most points lie on its positive side). ``up_hint``
+    restricts candidates to within ``cfg.max_tilt_deg`` of it."""
     cfg = cfg or PlaneConfig()
     log.info("ground plane on %d points with %s", len(points), cfg)
     x = np.asarray(points, float)
@@ -110,6 +116,11 @@ def fit_ground_plane(
     if thr <= 0:
         raise PlaneFitError("points are all identical: no plane")
 
+    hint = None
+    if up_hint is not None:
+        hint = np.asarray(up_hint, float)
+        hint = hint / np.linalg.norm(hint)
+    min_cos = np.cos(np.radians(cfg.max_tilt_deg))
     rng = np.random.default_rng(cfg.seed)
     best_count, best = -1, None
     for _ in range(cfg.iterations):
@@ -119,6 +130,8 @@ def fit_ground_plane(
         if norm < 1e-12:
             continue
         n /= norm
+        if hint is not None and abs(n @ hint) < min_cos:
+            continue
         count = int(np.count_nonzero(np.abs((x - s[0]) @ n) < thr))
         if count > best_count:
             best_count, best = count, (n, float(-n @ s[0]))
@@ -134,7 +147,9 @@ def fit_ground_plane(
         n, d = _lsq_plane(x[inl])
     inl = np.abs(x @ n + d) < thr
 
-    if camera_centers is not None and len(camera_centers):
+    if hint is not None:
+        side = n @ hint
+    elif camera_centers is not None and len(camera_centers):
         side = np.median(np.asarray(camera_centers, float) @ n + d)
     else:
         side = np.median(x @ n + d)  # buildings and trees stand above the ground

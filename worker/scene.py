@@ -159,7 +159,9 @@ def reconstruct_scene(
     xyz, rgb = export_points(res.reconstruction)
     views = export_views(res.reconstruction, ing.image_dir)
     centers = np.array([v.center for v in views])
-    plane = fit_ground_plane(xyz, centers, plane_cfg)
+    # Drone photos are upright: the mean image-up direction (-y of each camera) is a coarse up.
+    up_hint = -np.mean([v.viewmat[1, :3] for v in views], axis=0)
+    plane = fit_ground_plane(xyz, centers, plane_cfg, up_hint=up_hint)
     # Scene x follows the first view's image x projected on the plane: a stable, visible choice.
     fit = fit_virtual_camera(xyz, plane.frame(x_hint=views[0].viewmat[0, :3]), camera_cfg)
     rec = SceneRecord(

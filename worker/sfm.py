@@ -44,6 +44,10 @@ class SfMConfig:
     min_registered: int = 3
     min_registered_ratio: float = 0.3  # of the input images
     min_points: int = 100
+    # Degenerate-geometry guard: a collapsed model usually shows up as an absurd focal length
+    # (e.g. 48 px for a 256 px image with a 55 deg lens) or a strongly anisotropic one.
+    focal_range_rel: tuple[float, float] = (0.3, 5.0)  # focal / max(width, height)
+    max_focal_anisotropy: float = 1.25  # max(fx, fy) / min(fx, fy)
     num_threads: int = 2
     seed: int = 0
     colmap_log_level: int = 1  # glog minloglevel while running: 0 info, 1 warnings, 2 errors
@@ -199,6 +203,15 @@ def _run_sfm(
         )
     if n_pts < cfg.min_points:
         raise SfMFailure("degenerate model: too few 3D points", points=n_pts, total=len(names))
+    for cam in rec.cameras.values():
+        fx, fy = float(cam.focal_length_x), float(cam.focal_length_y)
+        rel = max(fx, fy) / max(cam.width, cam.height)
+        lo, hi = cfg.focal_range_rel
+        if not lo <= rel <= hi or max(fx, fy) / min(fx, fy) > cfg.max_focal_anisotropy:
+            raise SfMFailure(
+                "degenerate geometry: implausible focal length in the largest model",
+                fx=round(fx, 1), fy=round(fy, 1), registered=registered, total=len(names),
+            )
     # Keep only the chosen model, at a fixed path.
     model_dir = work_dir / "model"
     if model_dir.exists():

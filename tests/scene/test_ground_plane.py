@@ -58,3 +58,14 @@ def test_deterministic_and_bad_input() -> None:
         fit_ground_plane(np.full((50, 3), np.nan))
     with pytest.raises(PlaneFitError):
         fit_ground_plane(np.ones((50, 3)))
+
+
+def test_up_hint_rejects_a_dominant_facade() -> None:
+    rng = np.random.default_rng(4)
+    ground = np.column_stack([rng.uniform(-10, 10, (300, 2)), rng.normal(0, 0.01, 300)])
+    wall = np.column_stack([rng.normal(0, 0.01, 500), rng.uniform(-10, 10, 500),
+                            rng.uniform(0, 20, 500)])  # more points on the facade x = 0
+    pts = np.vstack([ground, wall])
+    assert abs(fit_ground_plane(pts).normal[0]) > 0.99  # without a hint the wall wins
+    pl = fit_ground_plane(pts, up_hint=np.array([0.3, 0.0, 1.0]))
+    assert pl.normal[2] > 0.999
