@@ -154,7 +154,7 @@ def claim_job(
             state=FAILED, finished_at=now,
             error=f"gave up after {job.attempts} attempts (the worker died each time)"))
         return None
-    token = uuid.uuid4().hex
+    token, attempt, kind, options = uuid.uuid4().hex, job.attempts + 1, job.kind, job.options
     cond = Job.claim_token.is_(None) if job.claim_token is None else (
         Job.claim_token == job.claim_token)
     res = session.execute(
@@ -165,7 +165,7 @@ def claim_job(
     if res.rowcount != 1:
         return None
     _close_open_events(session, job_id)  # of the dead attempt
-    return Claim(job_id, token, job.attempts + 1, job.kind, dict(job.options or {}))
+    return Claim(job_id, token, attempt, kind, dict(options or {}))
 
 
 def _owned(claim: Claim) -> Any:
