@@ -25,6 +25,21 @@ T_EPS = 1e-4
 EPS2D = 0.3  # low-pass dilation of the 2D covariance, pixels^2 (3DGS)
 FOV_CLAMP = 0.3  # pinhole Jacobian is evaluated no further than 30% of the FOV outside the image
 
+# float32 literals: a bare Python float would promote every expression it touches to float64.
+_F0 = np.float32(0.0)
+_F05 = np.float32(0.5)
+_F1 = np.float32(1.0)
+_AMAX = np.float32(ALPHA_MAX)
+_AMIN = np.float32(ALPHA_MIN)
+_TEPS = np.float32(T_EPS)
+_EXP_CLAMP = np.float32(12.0)
+_EXP_SCALE = np.float32(-1.0 / 16.0)
+_EC2 = np.float32(1.0 / 2.0)
+_EC3 = np.float32(1.0 / 6.0)
+_EC4 = np.float32(1.0 / 24.0)
+_EC5 = np.float32(1.0 / 120.0)
+_EC6 = np.float32(1.0 / 720.0)
+
 # fastmath lets LLVM contract/vectorise; projection and compositing use the same inline helpers so
 # the forward and backward passes take the same accept/reject decisions on a Gaussian.
 _FM = True
@@ -226,18 +241,25 @@ def _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1):
 
 
 @njit(inline="always", fastmath=_FM)
-def _alpha(mx, my, ca, cb, cc, op, px, py):
-    dx = mx - (px + 0.5)
-    dy = my - (py + 0.5)
-    sigma = 0.5 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy
-    if sigma < 0.0:
-        return 0.0, 0.0, dx, dy, False
-    g = math.exp(-sigma)
-    a = op * g
-    clamped = a > ALPHA_MAX
-    if clamped:
-        a = ALPHA_MAX
-    return a, g, dx, dy, clamped
+def _exp_neg(s):
+    """exp(-s) for s >= 0 as a branch-free polynomial, so pixel loops vectorise (no SVML here).
+
+    exp(-s) = (e^(-s/16))^16 with a degree-6 Taylor polynomial: relative error < 3e-7 where it
+    matters (s < ln 255, i.e. alpha >= 1/255); s is clamped at 12 (e^-12 < 1e-5 of full alpha).
+    """
+    x = min(s, _EXP_CLAMP) * _EXP_SCALE
+    p = _F1 + x * (_F1 + x * (_EC2 + x * (_EC3 + x * (_EC4 + x * (_EC5 + x * _EC6)))))
+    p = p * p
+    p = p * p
+    p = p * p
+    return p * p
+
+
+@njit(inline="always", fastmath=_FM)
+def _sigma(mx, my, ca, cb, cc, pcx, pcy):
+    dx = mx - pcx
+    dy = my - pcy
+    return _F05 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy, dx, dy
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)
@@ -246,9 +268,12 @@ def raster_fwd(
 ):
     """Front-to-back compositing, one tile per task, Gaussian-major inside the tile.
 
-    Looping Gaussians outside and pixels inside lets each Gaussian touch only its footprint; the
-    per-pixel order (and so the result) is the same as the pixel-major loop of 3DGS.
+    Looping Gaussians outside and pixels inside lets each Gaussian touch only the tile rows of its
+    footprint, each row a branch-free 16-lane loop that vectorises; the per-pixel order (and so
+    the result) is that of the pixel-major loop of 3DGS. A finished pixel keeps -T (negative) so
+    later Gaussians skip it, and fully finished rows are skipped.
     ``out_last[y, x]`` is 1 + the in-tile index of the last composited Gaussian (0: none).
+    Tile buffers are flat and indexed with unsigned ints: no wraparound branches in the loops.
     """
     dch = colors.shape[1]
     tiles_x = (width + TILE - 1) // TILE
@@ -258,10 +283,17 @@ def raster_fwd(
         y0 = (t // tiles_x) * TILE
         x1 = min(x0 + TILE, width)
         y1 = min(y0 + TILE, height)
-        tr = np.ones((TILE, TILE), np.float32)
-        acc = np.zeros((TILE, TILE, dch), np.float32)
-        last = np.zeros((TILE, TILE), np.int32)
-        done = np.zeros((TILE, TILE), np.bool_)
+        tr = np.ones(TILE * TILE, np.float32)
+        acc = np.zeros(dch * TILE * TILE, np.float32)
+        last = np.zeros(TILE * TILE, np.int32)
+        wrow = np.zeros(TILE, np.float32)
+        row_open = np.zeros(TILE, np.int32)
+        for ly in range(y1 - y0):
+            row_open[ly] = x1 - x0
+        # Pixels of a partial tile that lie outside the image start finished (-1).
+        for j in range(TILE * TILE):
+            if x0 + j % TILE >= x1:
+                tr[j] = -1.0
         n_open = (x1 - x0) * (y1 - y0)
         start = offsets[t]
         for k in range(start, offsets[t + 1]):
@@ -273,34 +305,53 @@ def raster_fwd(
             cc = conics[g, 2]
             op = opacities[g]
             px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
+            kk = np.int32(k - start + 1)
+            if px1 <= px0:
+                continue
             for py in range(py0, py1):
-                ly = py - y0
-                for px in range(px0, px1):
-                    lx = px - x0
-                    if done[ly, lx]:
-                        continue
-                    a, _, _, _, _ = _alpha(mx, my, ca, cb, cc, op, px, py)
-                    if a < ALPHA_MIN:
-                        continue
-                    t_old = tr[ly, lx]
-                    t_new = t_old * (1.0 - a)
-                    if t_new < T_EPS:
-                        done[ly, lx] = True
-                        n_open -= 1
-                        continue
-                    wgt = a * t_old
+                if row_open[py - y0] == 0:
+                    continue
+                base = np.uint64((py - y0) * TILE)
+                pcy = np.float32(py) + _F05
+                # Boolean flags, not counters: an int64 counter halves the vector width.
+                any_term = False
+                any_use = False
+                for lx in range(TILE):
+                    j = base + np.uint64(lx)
+                    pcx = np.float32(x0 + lx) + _F05
+                    sigma, _, _ = _sigma(mx, my, ca, cb, cc, pcx, pcy)
+                    a = min(_AMAX, op * _exp_neg(max(sigma, _F0)))
+                    t_old = tr[j]
+                    t_new = t_old * (_F1 - a)
+                    live = (sigma >= _F0) & (a >= _AMIN) & (t_old > _F0)
+                    term = live & (t_new < _TEPS)
+                    use = live & (t_new >= _TEPS)
+                    any_term = any_term | term
+                    any_use = any_use | use
+                    wrow[lx] = a * t_old if use else _F0
+                    tr[j] = t_new if use else (-t_old if term else t_old)
+                    last[j] = kk if use else last[j]
+                if any_term:
+                    still = 0
+                    for lx in range(TILE):
+                        still += tr[base + np.uint64(lx)] > _F0
+                    n_open -= row_open[py - y0] - still
+                    row_open[py - y0] = still
+                if any_use:
                     for d in range(dch):
-                        acc[ly, lx, d] += wgt * colors[g, d]
-                    tr[ly, lx] = t_new
-                    last[ly, lx] = k - start + 1
+                        c = colors[g, d]
+                        dbase = np.uint64(d * TILE * TILE) + base
+                        for lx in range(TILE):
+                            acc[dbase + np.uint64(lx)] += wrow[lx] * c
             if n_open == 0:
                 break
         for py in range(y0, y1):
             for px in range(x0, x1):
-                out_t[py, px] = tr[py - y0, px - x0]
-                out_last[py, px] = last[py - y0, px - x0]
+                j = (py - y0) * TILE + px - x0
+                out_t[py, px] = abs(tr[j])
+                out_last[py, px] = last[j]
                 for d in range(dch):
-                    out_color[py, px, d] = acc[py - y0, px - x0, d]
+                    out_color[py, px, d] = acc[d * TILE * TILE + j]
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)
@@ -312,11 +363,13 @@ def raster_bwd(
 
     Writes the gradient of every (tile, Gaussian) pair into its own row of ``g_isect``
     [n_isect, 6 + D] = (d mean2d x, y, d conic A, B, C, d opacity, d colour...), so tiles never
-    race; ``reduce_isect`` sums the rows per Gaussian.
+    race; ``reduce_isect`` sums the rows per Gaussian. Each footprint row is done in three
+    vectorisable passes: alpha and T, the colour channels, then the geometry gradients.
     """
     dch = colors.shape[1]
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
+    npix = TILE * TILE
     for t in prange(n_tiles):
         start = offsets[t]
         end = offsets[t + 1]
@@ -326,27 +379,37 @@ def raster_bwd(
         y0 = (t // tiles_x) * TILE
         x1 = min(x0 + TILE, width)
         y1 = min(y0 + TILE, height)
-        tcur = np.empty((TILE, TILE), np.float32)
-        tfin = np.empty((TILE, TILE), np.float32)
-        nlast = np.zeros((TILE, TILE), np.int32)
-        rest = np.zeros((TILE, TILE, dch), np.float32)
-        gc = np.empty((TILE, TILE, dch), np.float32)
-        ga = np.empty((TILE, TILE), np.float32)
+        tcur = np.ones(npix, np.float32)
+        tfin = np.ones(npix, np.float32)
+        nlast = np.zeros(npix, np.int32)
+        rest = np.zeros(dch * npix, np.float32)
+        gc = np.zeros(dch * npix, np.float32)
+        ga = np.zeros(npix, np.float32)
+        r_a = np.zeros(TILE, np.float32)
+        r_w = np.zeros(TILE, np.float32)
+        r_tk = np.zeros(TILE, np.float32)
+        r_da = np.zeros(TILE, np.float32)
+        r_g = np.zeros(TILE, np.float32)
+        pcxs = np.empty(TILE, np.float32)
+        for lx in range(TILE):
+            pcxs[lx] = np.float32(x0 + lx) + _F05
+        row_last = np.zeros(TILE, np.int32)
         kmax = 0
         for py in range(y0, y1):
             for px in range(x0, x1):
-                ly = py - y0
-                lx = px - x0
-                tcur[ly, lx] = final_t[py, px]
-                tfin[ly, lx] = final_t[py, px]
+                j = (py - y0) * TILE + px - x0
+                tcur[j] = final_t[py, px]
+                tfin[j] = final_t[py, px]
                 nl = last[py, px]
-                nlast[ly, lx] = nl
+                nlast[j] = nl
                 kmax = max(kmax, nl)
-                ga[ly, lx] = g_alpha[py, px]
+                row_last[py - y0] = max(row_last[py - y0], nl)
+                ga[j] = g_alpha[py, px]
                 for d in range(dch):
-                    gc[ly, lx, d] = g_color[py, px, d]
+                    gc[d * npix + j] = g_color[py, px, d]
         for kk in range(kmax - 1, -1, -1):
             k = start + kk
+            kk32 = np.int32(kk)
             g = ids[k]
             mx = means2d[g, 0]
             my = means2d[g, 1]
@@ -355,44 +418,66 @@ def raster_bwd(
             cc = conics[g, 2]
             op = opacities[g]
             px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
-            gmx = 0.0
-            gmy = 0.0
-            gca = 0.0
-            gcb = 0.0
-            gcc = 0.0
-            gop = 0.0
+            if px1 <= px0:
+                py1 = py0
+            gmx = _F0
+            gmy = _F0
+            gca = _F0
+            gcb = _F0
+            gcc = _F0
+            gop = _F0
             for d in range(dch):
                 g_isect[k, 6 + d] = 0.0
             for py in range(py0, py1):
-                ly = py - y0
-                for px in range(px0, px1):
-                    lx = px - x0
-                    if kk >= nlast[ly, lx]:
-                        continue
-                    a, gauss, dx, dy, clamped = _alpha(mx, my, ca, cb, cc, op, px, py)
-                    if a < ALPHA_MIN:
-                        continue
-                    one_m = 1.0 - a
-                    t_k = tcur[ly, lx] / one_m
-                    wgt = a * t_k
-                    dl_da = 0.0
-                    for d in range(dch):
-                        col = colors[g, d]
-                        gcd = gc[ly, lx, d]
-                        g_isect[k, 6 + d] += wgt * gcd
-                        dl_da += (col - rest[ly, lx, d]) * gcd
-                        rest[ly, lx, d] = a * col + one_m * rest[ly, lx, d]
-                    dl_da = dl_da * t_k + ga[ly, lx] * tfin[ly, lx] / one_m
-                    tcur[ly, lx] = t_k
-                    if clamped:
-                        continue
-                    gop += dl_da * gauss
+                if kk >= row_last[py - y0]:
+                    continue
+                base = np.uint64((py - y0) * TILE)
+                pcy = np.float32(py) + _F05
+                n_live = np.int32(0)
+                for lx in range(TILE):
+                    j = base + np.uint64(lx)
+                    pcx = pcxs[lx]
+                    sigma, _, _ = _sigma(mx, my, ca, cb, cc, pcx, pcy)
+                    gauss = _exp_neg(max(sigma, _F0))
+                    r_g[lx] = gauss
+                    a = min(_AMAX, op * gauss)
+                    live = (kk32 < nlast[j]) & (sigma >= _F0) & (a >= _AMIN)
+                    n_live = np.int32(n_live + np.int32(live))
+                    a = a if live else _F0
+                    inv = _F1 / (_F1 - a)
+                    t_k = tcur[j] * inv
+                    r_a[lx] = a
+                    r_tk[lx] = t_k
+                    r_w[lx] = a * t_k
+                    r_da[lx] = ga[j] * tfin[j] * inv if live else _F0
+                    tcur[j] = t_k
+                if n_live == 0:
+                    continue
+                for d in range(dch):
+                    col = colors[g, d]
+                    dbase = np.uint64(d * npix) + base
+                    gcol = _F0
+                    for lx in range(TILE):
+                        j = dbase + np.uint64(lx)
+                        gcd = gc[j]
+                        rd = rest[j]
+                        a = r_a[lx]
+                        gcol += r_w[lx] * gcd
+                        r_da[lx] += (col - rd) * gcd * r_tk[lx]
+                        rest[j] = a * col + (_F1 - a) * rd
+                    g_isect[k, 6 + d] += gcol
+                for lx in range(TILE):
+                    sigma, dx, dy = _sigma(mx, my, ca, cb, cc, pcxs[lx], pcy)
+                    a = r_a[lx]
+                    # a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead).
+                    dl_da = r_da[lx] if (a > _F0) & (a < _AMAX) else _F0
+                    gop += dl_da * r_g[lx]
                     dl_ds = -dl_da * a
                     gmx += dl_ds * (ca * dx + cb * dy)
                     gmy += dl_ds * (cb * dx + cc * dy)
-                    gca += dl_ds * 0.5 * dx * dx
+                    gca += dl_ds * _F05 * dx * dx
                     gcb += dl_ds * dx * dy
-                    gcc += dl_ds * 0.5 * dy * dy
+                    gcc += dl_ds * _F05 * dy * dy
             g_isect[k, 0] = gmx
             g_isect[k, 1] = gmy
             g_isect[k, 2] = gca
