@@ -34,15 +34,6 @@ def show_config(settings: Settings) -> None:
     click.echo(f"# broker:   {settings.resolved_broker_url}")
 
 
-@cli.command("demo")
-def demo() -> None:
-    """Run the main job end to end on a generated synthetic scene."""
-    raise click.ClickException(
-        "the demo needs the pipeline (reconstruction, splat training, retrieval) and the job "
-        "service, which are not built yet"
-    )
-
-
 def _register_commands() -> None:
     import service.commands
 
