@@ -10,6 +10,7 @@ services:
     command: ["geoloc", "serve", "--host", "0.0.0.0", "--port", "8000"]
     environment: *geoloc-env
     ports: ["8000:8000"]
+    restart: unless-stopped
     volumes: ["geoloc-data:/data"]
     depends_on:
       postgres: {condition: service_healthy}
@@ -24,13 +25,26 @@ services:
     build: .
     command: ["geoloc", "worker"]
     environment: *geoloc-env
+    # Shares /data with the api: uploads land in jobs/<id>/ there, renders go to SQL.
     volumes: ["geoloc-data:/data"]
+    restart: unless-stopped
+    # Warm shutdown finishes nothing (acks_late): the job goes back to the queue; give it time
+    # to stop cleanly rather than be SIGKILLed (the SQL reaper would recover it, 20 s later).
+    stop_grace_period: 30s
+    deploy: {replicas: 1}  # scale workers, not --concurrency: a job uses every core
+    healthcheck:
+      test: ["CMD", "python", "-c", "from service.config import get_settings; from worker.celery_app import make_celery; c = make_celery(get_settings()).connection_for_write(); c.ensure_connection(max_retries=1); c.default_channel"]
+      interval: 30s
+      timeout: 10s
+      retries: 3
     depends_on:
       postgres: {condition: service_healthy}
       redis: {condition: service_healthy}
 
   redis:
     image: redis:7
+    command: ["redis-server", "--appendonly", "yes"]  # queued jobs survive a Redis restart
+    volumes: ["redis-data:/data"]
     healthcheck:
       test: ["CMD", "redis-cli", "ping"]
       interval: 5s
@@ -51,3 +65,4 @@ services:
 volumes:
   geoloc-data:
   pg-data:
+  redis-data:
