@@ -75,8 +75,11 @@ def open_dataset(root: Path | str, layout: Layout, height: int | None = None) ->
         for d in sorted(p for p in q.iterdir() if p.is_dir()):
             imgs = _images_in(d)
             if imgs:
-                t = truth.get(d.name, {})
-                scenes.append(Scene(d.name, imgs, str(t.get("true_tile", d.name)), t))
+                t = dict(truth.get(d.name, {}))
+                if "target_latlon" in t:  # our synthetic ground truth
+                    t["lat"], t["lon"] = t["target_latlon"]
+                true_tile = str(t.get("tile_id", d.name))
+                scenes.append(Scene(d.name, imgs, true_tile, t))
         return Dataset(layout, base, g, tuple(scenes))
     if layout == "sues200":
         if height is None:

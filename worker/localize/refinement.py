@@ -1,0 +1,188 @@
+"""The iterative refinement loop (paper §III-B, Eq. 9–11) over abstract scene, extractor, gallery.
+
+Per iteration t = 1..T:
+  1. retrieve the top-K tiles for e_{t-1};
+  2. matching verification of the current render against each (≥ N_m RANSAC inliers);
+  3. the candidate camera that would see each verified tile (``candidate_camera``) and pose
+     verification against the previous camera (Δd, Δθ);
+  4. SE(3) interpolation towards each surviving candidate with weight a (Eq. 9);
+  5. render at each interpolated pose, extract e_{t,k}, fuse (Eq. 11); the best α·β pose seeds t+1.
+If no candidate survives, the previous camera and feature are kept.
+
+The loop only needs three small interfaces, so tests and benchmarks can drive it with any scene
+that renders (a trained splat model, or an ideal synthetic top-down renderer).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from worker.localize.candidate_camera import camera_from_alignment
+from worker.localize.consistency_fusion import FusionMode, fuse
+from worker.localize.matching_verification import (
+    MatchingConfig,
+    MatchResult,
+    TileFeatureCache,
+    extract_local_features,
+    match_features,
+)
+from worker.localize.pose_verification import verify_pose
+from worker.virtual_camera import VirtualCamera
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Render:
+    image: np.ndarray  # [H, W, 3] uint8 RGB
+    mask: np.ndarray  # [H, W] bool: pixels the scene actually covers
+
+
+class SceneRenderer(Protocol):
+    def render(self, camera: VirtualCamera) -> Render: ...
+
+
+class Extractor(Protocol):
+    def extract(self, images: Sequence[np.ndarray]) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class Hit:
+    tile_id: str
+    score: float
+
+
+class TileGallery(Protocol):
+    def search(self, vectors: np.ndarray, k: int) -> list[list[Hit]]: ...
+
+    def vectors_of(self, tile_ids: Sequence[str]) -> np.ndarray: ...
+
+    def tile_image(self, tile_id: str, size: int) -> np.ndarray: ...
+
+
+@dataclass(frozen=True)
+class RefinementConfig:
+    iterations: int = 2  # T
+    top_k: int = 10  # K candidates verified per iteration
+    interpolation: float = 0.8  # a of Eq. 9
+    lambda_s: float = 0.5  # λ_s of Eq. 11
+    fusion: FusionMode = "both"
+    max_offset: float = 0.75  # Δd threshold, in previous footprints
+    max_angle_deg: float = 10.0  # Δθ threshold
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    render_size: int = 384
+    ranking_size: int = 100  # tiles kept in each reported ranking
+
+
+@dataclass
+class IterationState:
+    iteration: int
+    camera: VirtualCamera
+    render: Render
+    feature: np.ndarray
+    ranking: list[Hit]
+    inliers: dict[str, int] = field(default_factory=dict)
+    accepted: list[str] = field(default_factory=list)  # tiles whose candidates survived
+
+
+@dataclass
+class Verification:
+    tile_id: str
+    match: MatchResult
+    camera: VirtualCamera | None = None
+    reason: str = ""
+
+
+def verify_candidates(
+    state: IterationState,
+    gallery: TileGallery,
+    cache: TileFeatureCache,
+    config: RefinementConfig,
+) -> list[Verification]:
+    """Matching verification then pose verification of the top-K tiles of ``state``."""
+    size = config.render_size
+    render_feats = extract_local_features(state.render.image, state.render.mask, config.matching)
+    out: list[Verification] = []
+    for hit in state.ranking[: config.top_k]:
+        tile_feats = cache.get(
+            f"{hit.tile_id}@{size}",
+            lambda tid=hit.tile_id: gallery.tile_image(tid, size),
+            config.matching,
+        )
+        match = match_features(render_feats, tile_feats, config.matching)
+        v = Verification(hit.tile_id, match)
+        if not match.accepted(config.matching):
+            v.reason = f"{match.inliers} inliers < N_m={config.matching.min_inliers}"
+        else:
+            cand = camera_from_alignment(state.camera, match.similarity, size, size)
+            check = verify_pose(
+                state.camera.to_viewmat(),
+                cand.to_viewmat(),
+                previous_extent=max(state.camera.extent_w, state.camera.extent_h),
+                max_offset=config.max_offset,
+                max_angle_deg=config.max_angle_deg,
+            )
+            if check.accepted:
+                v.camera = cand
+            else:
+                v.reason = (
+                    f"pose check failed: Δd={check.delta_d:.2f}, Δθ={check.delta_theta_deg:.1f}°"
+                )
+        out.append(v)
+    return out
+
+
+def refine(
+    initial: IterationState,
+    renderer: SceneRenderer,
+    extractor: Extractor,
+    gallery: TileGallery,
+    config: RefinementConfig,
+    cache: TileFeatureCache | None = None,
+    on_iteration: Callable[[IterationState], Any] | None = None,
+) -> list[IterationState]:
+    """Run T iterations from ``initial`` (the T=0 state); returns all states, T=0 first."""
+    cache = cache or TileFeatureCache()
+    states = [initial]
+    prev = initial
+    for t in range(1, config.iterations + 1):
+        checks = verify_candidates(prev, gallery, cache, config)
+        inliers = {v.tile_id: v.match.inliers for v in checks}
+        survivors = [v for v in checks if v.camera is not None]
+        if not survivors:
+            log.info("iteration %d: no candidate survived verification; keeping the camera", t)
+            state = IterationState(t, prev.camera, prev.render, prev.feature, prev.ranking, inliers)
+        else:
+            cams = [prev.camera.interpolate(v.camera, config.interpolation) for v in survivors]
+            renders = [renderer.render(c) for c in cams]
+            feats = extractor.extract([r.image for r in renders])
+            refs = gallery.vectors_of([v.tile_id for v in survivors])
+            fused = fuse(feats, prev.feature, refs, config.lambda_s, config.fusion)
+            ranking = gallery.search(fused.feature[None], config.ranking_size)[0]
+            state = IterationState(
+                t,
+                cams[fused.best],
+                renders[fused.best],
+                fused.feature,
+                ranking,
+                inliers,
+                [v.tile_id for v in survivors],
+            )
+            log.info(
+                "iteration %d: %d/%d candidates survived, best %s (αβ=%.3f)",
+                t,
+                len(survivors),
+                len(checks),
+                survivors[fused.best].tile_id,
+                float(fused.alpha[fused.best] * fused.beta[fused.best]),
+            )
+        states.append(state)
+        if on_iteration is not None:
+            on_iteration(state)
+        prev = state
+    return states
