@@ -28,8 +28,8 @@ services:
     # Shares /data with the api: uploads land in jobs/<id>/ there, renders go to SQL.
     volumes: ["geoloc-data:/data"]
     restart: unless-stopped
-    # Warm shutdown finishes nothing (acks_late): the job goes back to the queue; give it time
-    # to stop cleanly rather than be SIGKILLed (the SQL reaper would recover it, 20 s later).
+    # Warm shutdown waits for the running job; past the grace period Docker SIGKILLs the worker
+    # and the SQL reaper of another worker re-sends the job once its heartbeat is 20 s stale.
     stop_grace_period: 30s
     deploy: {replicas: 1}  # scale workers, not --concurrency: a job uses every core
     healthcheck:
