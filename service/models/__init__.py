@@ -6,12 +6,14 @@ Each resource lives in its own module; importing this package registers all of t
 
 from service.models.base import Base
 from service.models.evaluations import Evaluation, EvaluationScene
+from service.models.gallery import GalleryTile
 from service.models.jobs import Job, JobEvent, JobRender, JobResult
 
 __all__ = [
     "Base",
     "Evaluation",
     "EvaluationScene",
+    "GalleryTile",
     "Job",
     "JobEvent",
     "JobRender",

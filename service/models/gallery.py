@@ -1,0 +1,41 @@
+"""Geo-tagged satellite tiles of the retrieval gallery; their vectors live in the FAISS index.
+
+``vector_row`` is the tile's row in the gallery's vector file and its id in the FAISS index
+(the files under ``settings.gallery_dir``); the row is renumbered when tiles are removed.
+"""
+
+from __future__ import annotations
+
+from datetime import datetime
+
+from sqlalchemy import DateTime, Float, Integer, String, Text
+from sqlalchemy.orm import Mapped, mapped_column
+
+from service.models.base import Base, utcnow
+
+
+class GalleryTile(Base):
+    __tablename__ = "gallery_tiles"
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    tile_id: Mapped[str] = mapped_column(String(200), unique=True)
+    source_path: Mapped[str] = mapped_column(Text)
+    # Null for retrieval-only benchmarks whose tiles carry no geo-reference.
+    lat: Mapped[float | None] = mapped_column(Float, nullable=True)
+    lon: Mapped[float | None] = mapped_column(Float, nullable=True)
+    extent_m: Mapped[float | None] = mapped_column(Float, nullable=True)
+    rotation: Mapped[float | None] = mapped_column(Float, nullable=True)  # degrees, 0 = north-up
+    extractor_id: Mapped[str] = mapped_column(String(200))
+    vector_row: Mapped[int] = mapped_column(Integer, unique=True)
+    added_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "tile_id": self.tile_id,
+            "source_path": self.source_path,
+            "lat": self.lat,
+            "lon": self.lon,
+            "extent_m": self.extent_m,
+            "rotation": self.rotation,
+            "extractor_id": self.extractor_id,
+        }
