@@ -1,0 +1,78 @@
+"""FAISS inner-product index over unit vectors (cosine), with ids = vector rows.
+
+Exact search (``IndexFlatIP``) up to ``EXACT_MAX`` vectors; above that an inverted file
+(``IndexIVFFlat``), chosen over HNSW by ``bench/gallery.py``: on 2 CPU cores it builds a 1M-tile
+index in a fraction of HNSW's time, supports ``remove_ids`` and incremental ``add`` without a
+rebuild, and meets the latency/recall target with ``nprobe`` below. Every kind stores explicit
+ids so removed rows leave holes instead of renumbering.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Literal
+
+import faiss
+import numpy as np
+
+IndexKind = Literal["flat", "ivf", "hnsw"]
+
+EXACT_MAX = 50_000  # bench/gallery.py: exact search stays a few ms per query up to here
+IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
+IVF_PROBE_FRACTION = 1 / 32  # lists probed; bench/gallery.py: recall@10 >= 0.95
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+
+
+@dataclass(frozen=True)
+class IndexParams:
+    kind: IndexKind
+    nlist: int = 0
+    nprobe: int = 0
+
+    def to_json(self) -> dict[str, object]:
+        return {"kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe}
+
+
+def choose_params(n: int, kind: IndexKind | None = None) -> IndexParams:
+    """Index kind and parameters for ``n`` vectors (``kind`` forces one)."""
+    kind = kind or ("flat" if n <= EXACT_MAX else "ivf")
+    if kind == "ivf":
+        # ~4 sqrt(n) lists (FAISS guideline), a power of two for tidiness.
+        nlist = 2 ** max(4, round(math.log2(4 * math.sqrt(max(n, 1)))))
+        return IndexParams("ivf", nlist, max(1, round(nlist * IVF_PROBE_FRACTION)))
+    return IndexParams(kind)
+
+
+def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> faiss.Index:
+    """A new index holding ``vectors`` [N, D] (float32, unit norm) under ``ids`` [N] (int64)."""
+    vectors = np.ascontiguousarray(vectors, dtype=np.float32)
+    ids = np.ascontiguousarray(ids, dtype=np.int64)
+    d = vectors.shape[1]
+    if params.kind == "flat":
+        index: faiss.Index = faiss.IndexIDMap2(faiss.IndexFlatIP(d))
+    elif params.kind == "hnsw":
+        hnsw = faiss.IndexHNSWFlat(d, HNSW_M, faiss.METRIC_INNER_PRODUCT)
+        hnsw.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
+        hnsw.hnsw.efSearch = HNSW_EF_SEARCH
+        index = faiss.IndexIDMap2(hnsw)
+    else:
+        quantizer = faiss.IndexFlatIP(d)
+        ivf = faiss.IndexIVFFlat(quantizer, d, params.nlist, faiss.METRIC_INNER_PRODUCT)
+        n_train = min(len(vectors), params.nlist * IVF_TRAIN_PER_LIST)
+        # Deterministic training sample, so a rebuild gives the same index.
+        sample = np.random.default_rng(0).choice(len(vectors), n_train, replace=False)
+        ivf.train(vectors[np.sort(sample)])
+        ivf.nprobe = params.nprobe
+        index = ivf
+    if len(vectors):
+        index.add_with_ids(vectors, ids)
+    return index
+
+
+def set_search_params(index: faiss.Index, params: IndexParams) -> None:
+    """Search-time knobs are not all serialised by faiss; set them after reading an index."""
+    if params.kind == "ivf":
+        faiss.extract_index_ivf(index).nprobe = params.nprobe
+    elif params.kind == "hnsw":
+        faiss.downcast_index(faiss.downcast_index(index).index).hnsw.efSearch = HNSW_EF_SEARCH
