@@ -17,9 +17,9 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 def _kernels() -> Any:
-    from worker.splat import _kernels
+    from worker.splat._jit import kernels
 
-    return _kernels
+    return kernels()
 
 
 def _intrinsics(K: torch.Tensor) -> tuple[float, float, float, float]:

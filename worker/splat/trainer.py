@@ -1,0 +1,363 @@
+"""3D Gaussian Splatting trainer (Kerbl et al. 2023) on top of ``rasterize``.
+
+L1 + D-SSIM loss, Adam with the paper's per-parameter learning rates, adaptive density control
+(clone / split / prune, periodic opacity reset) and progressive SH degree. The paper's schedule is
+defined for 7k/30k iterations; here every interval is scaled by ``iterations / 7000`` (the
+paper's 7k run), so short CPU runs densify at the same relative points of training.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from worker.splat._torch_impl import quat_to_rotmat
+from worker.splat.cameras import camera_centre
+from worker.splat.losses import SSIM, l1_dssim
+from worker.splat.model import GaussianModel
+from worker.splat.rasterization import Backend, CameraModel, rasterize
+from worker.splat.sh import num_sh_bases, sh_to_colors
+
+ProgressFn = Callable[[int, float, int], None]
+
+# Chosen by measurement (bench/train.py): on 2 CPU cores 2000 iterations of a 30-view 256 px
+# scene take ~1 minute and reach > 25 dB held-out PSNR; the paper's 7000 would take ~4x longer
+# for ~1-2 dB more.
+DEFAULT_ITERATIONS = 2000
+
+
+@dataclass
+class TrainView:
+    """One posed training image."""
+
+    image: torch.Tensor | np.ndarray  # [H, W, 3] float32 in 0..1
+    viewmat: torch.Tensor  # [4, 4] world-to-camera (OpenCV)
+    K: torch.Tensor  # [3, 3]
+    width: int
+    height: int
+    camera_model: CameraModel = "pinhole"
+    # [H, W] or [H, W, 1] coverage of the image (1: scene); only used with random backgrounds.
+    alpha: torch.Tensor | np.ndarray | None = None
+
+
+@dataclass
+class TrainConfig:
+    iterations: int = DEFAULT_ITERATIONS
+    sh_degree: int = 3  # maximum, reached progressively
+    lambda_dssim: float = 0.2
+    lr_means: float = 1.6e-4  # times the scene extent, decayed exponentially to lr_means_final
+    lr_means_final: float = 1.6e-6
+    lr_sh_dc: float = 2.5e-3
+    lr_sh_rest: float = 2.5e-3 / 20
+    lr_opacity: float = 0.05  # on logits
+    lr_scales: float = 5e-3  # on log-scales
+    lr_quats: float = 1e-3
+    densify_grad_threshold: float = 2e-4  # mean NDC-space gradient norm of the 2D mean
+    percent_dense: float = 0.01  # clone below, split above this fraction of the scene extent
+    # None: the paper's 7k-iteration value scaled by iterations / 7000.
+    densify_from: int | None = None  # paper 500
+    densify_until: int | None = None  # default: half of the run
+    densify_interval: int | None = None  # paper 100 (floor 20)
+    opacity_reset_interval: int | None = None  # paper 3000
+    sh_degree_interval: int | None = None  # paper 1000
+    prune_opacity: float = 0.005
+    # After the first opacity reset also prune Gaussians whose 2D radius exceeded this fraction
+    # of the image size (3DGS uses 20 px on ~1000 px images), or wider than 0.1 x extent.
+    prune_screen_fraction: float | None = 0.1
+    max_gaussians: int = 300_000
+    background: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    random_background: bool = False
+    scene_extent: float | None = None  # None: 1.1 x radius of the camera centres (3DGS)
+    seed: int = 0
+    backend: Backend = "auto"
+    log_every: int = 1  # progress callback period (iterations)
+
+    def resolved(self) -> dict[str, int]:
+        if self.iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {self.iterations}")
+        if not 0 <= self.sh_degree <= 3:
+            raise ValueError(f"sh_degree must be 0..3, got {self.sh_degree}")
+        s = self.iterations / 7000.0
+
+        def pick(v: int | None, paper: float, floor: int = 1) -> int:
+            return int(v) if v is not None else max(floor, round(paper * s))
+
+        return {
+            "densify_from": pick(self.densify_from, 500),
+            "densify_until": pick(self.densify_until, 3500),
+            "densify_interval": pick(self.densify_interval, 100, 20),
+            "opacity_reset_interval": pick(self.opacity_reset_interval, 3000, 20),
+            "sh_degree_interval": pick(self.sh_degree_interval, 1000),
+        }
+
+
+@dataclass
+class _Adam:
+    """Adam over a dict of tensors whose rows (Gaussians) get added and removed."""
+
+    params: dict[str, torch.Tensor]
+    lrs: dict[str, float]
+    eps: float = 1e-15
+    betas: tuple[float, float] = (0.9, 0.999)
+    t: int = 0
+    m: dict[str, torch.Tensor] = field(default_factory=dict)
+    v: dict[str, torch.Tensor] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        for k, p in self.params.items():
+            self.m[k] = torch.zeros_like(p)
+            self.v[k] = torch.zeros_like(p)
+
+    @torch.no_grad()
+    def step(self) -> None:
+        self.t += 1
+        b1, b2 = self.betas
+        bc1 = 1.0 - b1**self.t
+        bc2 = math.sqrt(1.0 - b2**self.t)
+        for k, p in self.params.items():
+            g = p.grad
+            if g is None:
+                continue
+            m, v = self.m[k], self.v[k]
+            m.mul_(b1).add_(g, alpha=1.0 - b1)
+            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+            p.addcdiv_(m, v.sqrt().div_(bc2).add_(self.eps), value=-self.lrs[k] / bc1)
+            p.grad = None
+
+    def edit(self, keep: torch.Tensor | None, new: dict[str, torch.Tensor] | None) -> None:
+        """Keep rows ``keep`` (bool mask) and append ``new`` rows with zero moments."""
+        for k in list(self.params):
+            p, m, v = self.params[k].detach(), self.m[k], self.v[k]
+            if keep is not None:
+                p, m, v = p[keep], m[keep], v[keep]
+            if new is not None:
+                extra = new[k].detach()
+                p = torch.cat([p, extra])
+                m = torch.cat([m, torch.zeros_like(extra)])
+                v = torch.cat([v, torch.zeros_like(extra)])
+            self.params[k] = p.contiguous().requires_grad_(True)
+            self.m[k], self.v[k] = m.contiguous(), v.contiguous()
+
+
+def scene_extent(views: list[TrainView]) -> float:
+    """1.1 x the largest distance of a camera centre from their mean (3DGS)."""
+    centres = torch.stack([camera_centre(v.viewmat.to(torch.float64)) for v in views])
+    radius = float((centres - centres.mean(0)).norm(dim=1).max())
+    return 1.1 * radius if radius > 0 else 1.0
+
+
+def _as_image(x: torch.Tensor | np.ndarray, name: str, h: int, w: int, c: int) -> torch.Tensor:
+    t = torch.as_tensor(np.asarray(x) if not isinstance(x, torch.Tensor) else x)
+    t = t.to(torch.float32)
+    if t.ndim == 2:
+        t = t[..., None]
+    if t.shape != (h, w, c):
+        raise ValueError(f"{name} must be [{h}, {w}, {c}], got {list(t.shape)}")
+    return t.contiguous()
+
+
+def train(
+    views: list[TrainView],
+    init: GaussianModel,
+    config: TrainConfig | None = None,
+    progress: ProgressFn | None = None,
+) -> GaussianModel:
+    """Optimise ``init`` (not modified) on ``views``; returns the trained model.
+
+    ``progress(iteration, loss, num_gaussians)`` is called every ``config.log_every`` iterations.
+    """
+    cfg = config or TrainConfig()
+    sched = cfg.resolved()
+    if not views:
+        raise ValueError("need at least one training view")
+    if init.max_sh_degree < cfg.sh_degree:
+        raise ValueError(
+            f"model stores SH up to degree {init.max_sh_degree}, config asks for {cfg.sh_degree}"
+        )
+    gen = torch.Generator().manual_seed(cfg.seed)
+    extent = cfg.scene_extent or scene_extent(views)
+    ssim = SSIM()
+    targets = [_as_image(v.image, "view.image", v.height, v.width, 3) for v in views]
+    masks = [
+        None if v.alpha is None else _as_image(v.alpha, "view.alpha", v.height, v.width, 1)
+        for v in views
+    ]
+    # Fixed targets: their SSIM window statistics are computed once.
+    stats = [None if cfg.random_background and m is not None else ssim.target_stats(t)
+             for t, m in zip(targets, masks)]  # fmt: skip
+    fixed_bg = torch.tensor(cfg.background, dtype=torch.float32)
+
+    k_max = num_sh_bases(cfg.sh_degree)
+    params = {k: p.detach().clone().float() for k, p in init.params().items()}
+    params["sh_rest"] = params["sh_rest"][:, : k_max - 1]
+    lr_means0 = cfg.lr_means * extent
+    lr_means1 = cfg.lr_means_final * extent
+    adam = _Adam(
+        params,
+        {
+            "means": lr_means0,
+            "quats": cfg.lr_quats,
+            "log_scales": cfg.lr_scales,
+            "logit_opacities": cfg.lr_opacity,
+            "sh_dc": cfg.lr_sh_dc,
+            "sh_rest": cfg.lr_sh_rest,
+        },
+    )
+    adam.edit(None, None)  # makes every tensor a fresh leaf that requires grad
+    p = adam.params
+    n0 = p["means"].shape[0]
+    grad_accum = torch.zeros(n0)
+    denom = torch.zeros(n0)
+    max_radii = torch.zeros(n0)
+    degree = min(init.sh_degree, cfg.sh_degree)
+    order = torch.randperm(len(views), generator=gen)
+    pos = 0
+
+    for it in range(1, cfg.iterations + 1):
+        frac = (it - 1) / max(1, cfg.iterations - 1)
+        adam.lrs["means"] = math.exp((1 - frac) * math.log(lr_means0) + frac * math.log(lr_means1))
+        if it % sched["sh_degree_interval"] == 0 and degree < cfg.sh_degree:
+            degree += 1
+        if pos == len(views):
+            order = torch.randperm(len(views), generator=gen)
+            pos = 0
+        vi = int(order[pos])
+        pos += 1
+        view = views[vi]
+        gt = targets[vi]
+        bg = torch.rand(3, generator=gen) if cfg.random_background else fixed_bg
+        if cfg.random_background and masks[vi] is not None:
+            gt = gt * masks[vi] + (1.0 - masks[vi]) * bg
+
+        if degree == 0:
+            colors = sh_to_colors(p["sh_dc"], p["means"], view.viewmat, 0)
+        else:
+            sh = torch.cat([p["sh_dc"], p["sh_rest"][:, : num_sh_bases(degree) - 1]], dim=1)
+            colors = sh_to_colors(sh, p["means"], view.viewmat, degree, view.camera_model)
+        image, _, info = rasterize(
+            p["means"],
+            p["quats"],
+            torch.exp(p["log_scales"]),
+            torch.sigmoid(p["logit_opacities"]),
+            colors,
+            view.viewmat,
+            view.K,
+            view.width,
+            view.height,
+            camera_model=view.camera_model,
+            background=bg,
+            backend=cfg.backend,
+        )
+        means2d = info["means2d"]
+        if means2d.requires_grad:
+            means2d.retain_grad()
+        loss = l1_dssim(image, gt, cfg.lambda_dssim, ssim, stats[vi])
+        loss.backward()
+
+        with torch.no_grad():
+            densifying = it < sched["densify_until"]
+            if densifying and means2d.grad is not None:
+                radii = info["radii"].reshape(-1).to(torch.float32)
+                vis = radii > 0
+                # Pixel -> NDC gradient (x W/2, H/2), the units of the paper's threshold.
+                g2 = means2d.grad.reshape(-1, 2)
+                scale = torch.tensor([view.width * 0.5, view.height * 0.5])
+                gnorm = (g2 * scale).norm(dim=1)
+                grad_accum += torch.where(vis, gnorm, 0.0)
+                denom += vis.to(torch.float32)
+                max_radii = torch.maximum(max_radii, radii / max(view.width, view.height))
+            adam.step()
+            if densifying:
+                if it > sched["densify_from"] and it % sched["densify_interval"] == 0:
+                    prune_big = it > sched["opacity_reset_interval"]
+                    _densify_and_prune(adam, cfg, extent, grad_accum, denom, max_radii,
+                                       prune_big, gen)  # fmt: skip
+                    n = adam.params["means"].shape[0]
+                    grad_accum = torch.zeros(n)
+                    denom = torch.zeros(n)
+                    max_radii = torch.zeros(n)
+                if it % sched["opacity_reset_interval"] == 0:
+                    _reset_opacity(adam)
+            p = adam.params
+        if progress is not None and (it % cfg.log_every == 0 or it == cfg.iterations):
+            progress(it, float(loss.detach()), int(p["means"].shape[0]))
+
+    sh_rest = p["sh_rest"].detach()
+    if sh_rest.shape[1] < init.sh_rest.shape[1]:  # keep the caller's SH layout
+        pad = torch.zeros(sh_rest.shape[0], init.sh_rest.shape[1] - sh_rest.shape[1], 3)
+        sh_rest = torch.cat([sh_rest, pad], dim=1)
+    return GaussianModel(
+        means=p["means"].detach(),
+        quats=p["quats"].detach(),
+        log_scales=p["log_scales"].detach(),
+        logit_opacities=p["logit_opacities"].detach(),
+        sh_dc=p["sh_dc"].detach(),
+        sh_rest=sh_rest,
+        sh_degree=degree,
+    )
+
+
+def _reset_opacity(adam: _Adam) -> None:
+    """Clamp opacities to <= 0.01 so that densification can re-decide what is needed."""
+    lo = adam.params["logit_opacities"].detach()
+    cap = math.log(0.01 / 0.99)
+    adam.params["logit_opacities"] = torch.clamp_max(lo, cap).contiguous().requires_grad_(True)
+    adam.m["logit_opacities"].zero_()
+    adam.v["logit_opacities"].zero_()
+
+
+def _densify_and_prune(
+    adam: _Adam,
+    cfg: TrainConfig,
+    extent: float,
+    grad_accum: torch.Tensor,
+    denom: torch.Tensor,
+    max_radii: torch.Tensor,
+    prune_big: bool,
+    gen: torch.Generator,
+) -> None:
+    p = {k: t.detach() for k, t in adam.params.items()}
+    n = p["means"].shape[0]
+    grads = torch.where(denom > 0, grad_accum / denom.clamp_min(1.0), 0.0)
+    scales = torch.exp(p["log_scales"])
+    smax = scales.max(dim=1).values
+    high = grads >= cfg.densify_grad_threshold
+    budget = cfg.max_gaussians - n
+    if int(high.sum()) > max(budget, 0):  # over the cap: grow only the strongest candidates
+        keep_k = max(budget, 0)
+        top = torch.zeros(n, dtype=torch.bool)
+        if keep_k:
+            top[torch.topk(torch.where(high, grads, -1.0), keep_k).indices] = True
+        high &= top
+    small = smax <= cfg.percent_dense * extent
+    clone = high & small
+    split = high & ~small
+
+    new: dict[str, torch.Tensor] = {k: t[clone] for k, t in p.items()}
+    if bool(split.any()):
+        # Two samples drawn from the parent Gaussian, each 1/1.6 of its size (3DGS).
+        ns = int(split.sum())
+        std = scales[split].repeat(2, 1)
+        local = torch.randn(ns * 2, 3, generator=gen) * std
+        rot = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
+        children = {k: t[split].repeat(2, *([1] * (t.ndim - 1))) for k, t in p.items()}
+        children["means"] = (rot @ local[..., None])[..., 0] + p["means"][split].repeat(2, 1)
+        children["log_scales"] = torch.log(std / (0.8 * 2))
+        new = {k: torch.cat([new[k], children[k]]) for k in new}
+
+    # Prune the split parents, transparent Gaussians and (after the first reset) huge ones.
+    opac = torch.sigmoid(torch.cat([p["logit_opacities"], new["logit_opacities"]]))
+    prune = opac < cfg.prune_opacity
+    prune[:n] |= split
+    if prune_big:
+        big = torch.cat([smax, torch.exp(new["log_scales"]).max(dim=1).values]) > 0.1 * extent
+        if cfg.prune_screen_fraction is not None:
+            big[:n] |= max_radii > cfg.prune_screen_fraction
+        prune |= big
+    adam.edit(None, new)
+    if bool(prune.any()):
+        adam.edit(~prune, None)
