@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import argparse
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
@@ -46,14 +46,26 @@ class Town:
     truth: list[int]
 
 
-def make_bench(seed: int, n_tiles: int, per_tile: int, extent: float, size: int) -> Town:
+def make_bench(
+    seed: int,
+    n_tiles: int,
+    per_tile: int,
+    extent: float,
+    size: int,
+    offset_m: float = 15.0,
+    min_sep: float = 0.4,
+    blur: float = 0.0,
+    noise: float = 0.0,
+) -> Town:
     town = make_town(seed)
+    # Splat renders are softer and noisier than an ideal render: optional blur and noise.
+    light = replace(DRONE_LIGHTING, blur_sigma=blur, noise_std=noise)
     rng = np.random.default_rng([seed, 7])
     lim = town.config.urban_half_m
     centres: list[np.ndarray] = []
     while len(centres) < n_tiles:  # tiles may overlap by up to ~60 %, as real galleries do
         c = rng.uniform(-lim, lim, 2)
-        if all(np.linalg.norm(c - o) >= 0.4 * extent for o in centres):
+        if all(np.linalg.norm(c - o) >= min_sep * extent for o in centres):
             centres.append(c)
     gallery = [
         render_topdown(town, (c[0], c[1]), extent, size, 0.0, SATELLITE_LIGHTING, i)
@@ -62,12 +74,10 @@ def make_bench(seed: int, n_tiles: int, per_tile: int, extent: float, size: int)
     queries, truth = [], []
     for i, c in enumerate(centres):
         for _ in range(per_tile):
-            qc = c + rng.uniform(-15, 15, 2)
+            qc = c + rng.uniform(-offset_m, offset_m, 2)
             ext = extent * (1 + rng.uniform(-0.1, 0.1))
             yaw = rng.uniform(0, 360)
-            queries.append(
-                render_topdown(town, (qc[0], qc[1]), ext, size, yaw, DRONE_LIGHTING, 999 + i)
-            )
+            queries.append(render_topdown(town, (qc[0], qc[1]), ext, size, yaw, light, 999 + i))
             truth.append(i)
     return Town(gallery, queries, truth)
 
@@ -120,15 +130,31 @@ def main() -> None:
     ap.add_argument("--per-tile", type=int, default=2)
     ap.add_argument("--extent", type=float, default=240.0)
     ap.add_argument("--size", type=int, default=256)
+    ap.add_argument("--offset", type=float, default=15.0, help="query centre offset, +- metres")
+    ap.add_argument("--min-sep", type=float, default=0.4, help="tile spacing, fraction of extent")
+    ap.add_argument("--blur", type=float, default=0.0, help="query blur sigma, pixels")
+    ap.add_argument("--noise", type=float, default=0.0, help="query noise std, 0..1")
     ap.add_argument("--only", nargs="*", default=None)
     args = ap.parse_args()
     t0 = time.perf_counter()
     towns = [
-        make_bench(s, args.tiles, args.per_tile, args.extent, args.size) for s in range(args.towns)
+        make_bench(
+            s,
+            args.tiles,
+            args.per_tile,
+            args.extent,
+            args.size,
+            args.offset,
+            args.min_sep,
+            args.blur,
+            args.noise,
+        )
+        for s in range(args.towns)
     ]
     nq = sum(len(t.queries) for t in towns)
     print(
-        f"{args.towns} towns x {args.tiles} tiles, {nq} queries; built in "
+        f"{args.towns} towns x {args.tiles} tiles, {nq} queries (offset +-{args.offset} m, "
+        f"spacing >= {args.min_sep} extent, blur {args.blur}, noise {args.noise}); built in "
         f"{time.perf_counter() - t0:.0f} s"
     )
     print(f"{'candidate':34s} {'R@1':>6s} {'R@5':>6s} {'ms/img':>7s}")

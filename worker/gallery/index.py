@@ -1,10 +1,11 @@
 """FAISS inner-product index over unit vectors (cosine), with ids = vector rows.
 
-Exact search (``IndexFlatIP``) up to ``EXACT_MAX`` vectors; above that an inverted file
-(``IndexIVFFlat``), chosen over HNSW by ``bench/gallery.py``: on 2 CPU cores it builds a 1M-tile
-index in a fraction of HNSW's time, supports ``remove_ids`` and incremental ``add`` without a
-rebuild, and meets the latency/recall target with ``nprobe`` below. Every kind stores explicit
-ids so removed rows leave holes instead of renumbering.
+Exact search (``IndexFlatIP``) while a query scans at most ``EXACT_MAX_FLOATS`` floats (a few
+ms on one core); above that HNSW, chosen over IVF-Flat by ``bench/gallery.py``: its recall@10
+holds (>= 0.95) on data where IVF needs to probe a large share of its lists, it adds vectors
+incrementally without retraining, and its build time (minutes per million on 2 cores) is small
+next to extracting features of a million tiles. HNSW cannot delete: ``remove`` rebuilds it.
+Every kind stores explicit ids so removed rows leave holes instead of renumbering.
 """
 
 from __future__ import annotations
@@ -18,7 +19,8 @@ import numpy as np
 
 IndexKind = Literal["flat", "ivf", "hnsw"]
 
-EXACT_MAX = 50_000  # bench/gallery.py: exact search stays a few ms per query up to here
+EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query (~5 ms, 1 core)
+APPROX_KIND: IndexKind = "hnsw"
 IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
 IVF_PROBE_FRACTION = 1 / 32  # lists probed; bench/gallery.py: recall@10 >= 0.95
 HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
@@ -34,12 +36,13 @@ class IndexParams:
         return {"kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe}
 
 
-def choose_params(n: int, kind: IndexKind | None = None) -> IndexParams:
-    """Index kind and parameters for ``n`` vectors (``kind`` forces one)."""
-    kind = kind or ("flat" if n <= EXACT_MAX else "ivf")
+def choose_params(n: int, d: int, kind: IndexKind | None = None) -> IndexParams:
+    """Index kind and parameters for ``n`` vectors of dimension ``d`` (``kind`` forces one)."""
+    kind = kind or ("flat" if n * d <= EXACT_MAX_FLOATS else APPROX_KIND)
     if kind == "ivf":
-        # ~4 sqrt(n) lists (FAISS guideline), a power of two for tidiness.
-        nlist = 2 ** max(4, round(math.log2(4 * math.sqrt(max(n, 1)))))
+        # ~sqrt(n) lists, a power of two: k-means training on 2 cores stays about a minute at
+        # 1M x 768 (4 sqrt(n) lists would cost 16x that for little latency gain).
+        nlist = 2 ** max(4, round(math.log2(math.sqrt(max(n, 1)))))
         return IndexParams("ivf", nlist, max(1, round(nlist * IVF_PROBE_FRACTION)))
     return IndexParams(kind)
 
@@ -60,6 +63,8 @@ def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> fa
         quantizer = faiss.IndexFlatIP(d)
         ivf = faiss.IndexIVFFlat(quantizer, d, params.nlist, faiss.METRIC_INNER_PRODUCT)
         n_train = min(len(vectors), params.nlist * IVF_TRAIN_PER_LIST)
+        if n_train < params.nlist:
+            raise ValueError(f"IVF with {params.nlist} lists needs >= {params.nlist} vectors")
         # Deterministic training sample, so a rebuild gives the same index.
         sample = np.random.default_rng(0).choice(len(vectors), n_train, replace=False)
         ivf.train(vectors[np.sort(sample)])

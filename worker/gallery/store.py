@@ -164,7 +164,7 @@ class Gallery:
 
     def _rebuild(self, params: IndexParams | None = None) -> None:
         rows = np.array(sorted(self._tile_of), dtype=np.int64)
-        params = params or choose_params(len(rows))
+        params = params or choose_params(len(rows), self.dim or 0)
         self.index = build_index(self._read_rows(rows), rows, params)
         self.manifest["index"] = params.to_json()
         self.manifest["trained_n"] = len(rows)
@@ -278,7 +278,7 @@ class Gallery:
         return len(tiles)
 
     def _update_index(self, vectors: np.ndarray, rows: np.ndarray) -> None:
-        want = choose_params(len(self))
+        want = choose_params(len(self), self.dim or 0)
         have = self.params
         # Rebuild when the kind changes or an IVF has outgrown its training (4x more vectors).
         if (
