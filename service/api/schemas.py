@@ -30,7 +30,16 @@ class JobOptions(BaseModel):
     views: int | None = Field(None, ge=1, le=500, description="N_v: drone views used.")
     iterations: int | None = Field(None, ge=0, le=50, description="T: refinement iterations.")
     extractor: str | None = Field(None, max_length=100, description="Global feature extractor.")
-    mode: str | None = Field(None, max_length=40, description="Pipeline mode, e.g. 'full'.")
+    mode: Literal["single", "mean", "render", "full"] | None = Field(
+        None, description="Pipeline mode (Table III ablation): single, mean, render or full."
+    )
+    top_k: int | None = Field(None, ge=1, le=1000, description="K: candidates verified.")
+    fusion: Literal["none", "self", "cross", "both"] | None = Field(
+        None, description="Consistency terms used by the feature fusion (Eq. 11)."
+    )
+    splat_iterations: int | None = Field(
+        None, ge=1, le=30000, description="3DGS training steps (default: the measured CPU one)."
+    )
     prior: Prior | None = Field(None, description="Approximate location to restrict retrieval.")
 
 

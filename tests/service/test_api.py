@@ -216,12 +216,20 @@ def test_openapi_documents_the_routes(client: TestClient) -> None:
     assert "413" in paths["/jobs"]["post"]["responses"]
 
 
-def test_api_never_imports_worker_tasks(client: TestClient) -> None:
+def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """Checked in a fresh interpreter: other tests in this process import the pipeline."""
+    import subprocess
     import sys
 
-    _post(client, good_zip())
-    assert "worker.tasks" not in sys.modules or "worker.tasks" in _preloaded
-    assert "worker.pipeline" not in sys.modules
-
-
-_preloaded = set(__import__("sys").modules)
+    code = (
+        "import sys\n"
+        "from service.api.main import create_app\n"
+        "create_app()\n"
+        "bad = sorted(m for m in sys.modules if m.startswith('worker.')"
+        " and m not in ('worker.celery_app',))\n"
+        "print(bad)\n"
+        "sys.exit(1 if bad else 0)\n"
+    )
+    env = {**__import__("os").environ, "GEOLOC_DATA_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert out.returncode == 0, out.stdout + out.stderr

@@ -31,8 +31,41 @@ def _client(s: Settings, queue: str) -> TestClient:
     return TestClient(create_app(s, TaskQueue(make_celery(s, queue=queue))))
 
 
-def _post(c: TestClient) -> str:
-    r = c.post("/jobs", files={"file": ("s.zip", good_zip(), "application/zip")})
+@pytest.fixture(scope="module")
+def town(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, bytes]:
+    """A tiny synthetic town: its gallery folder and one drone scene as an upload zip."""
+    import io
+    import zipfile
+
+    from worker.synth import SynthConfig, make_dataset
+
+    root = tmp_path_factory.mktemp("town")
+    make_dataset(root, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
+    scene = next((root / "test" / "query_drone").iterdir())
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for p in sorted(scene.iterdir()):
+            zf.write(p, p.name)
+    return root / "test", buf.getvalue()
+
+
+# Small enough for CI: SfM on 20 views, a short splat fit, one refinement iteration.
+JOB_OPTIONS = '{"views": 20, "iterations": 1, "splat_iterations": 60}'
+
+
+def _index(s: Settings, town: tuple[Path, bytes]) -> None:
+    from worker.gallery.indexing import index_gallery
+
+    index_gallery(town[0], "university1652", settings=s)
+
+
+def _post(c: TestClient, town: tuple[Path, bytes] | None = None) -> str:
+    body = good_zip() if town is None else town[1]
+    r = c.post(
+        "/jobs",
+        files={"file": ("s.zip", body, "application/zip")},
+        data={"options": JOB_OPTIONS} if town is not None else None,
+    )
     assert r.status_code == 202, r.text
     return r.json()["id"]
 
@@ -56,25 +89,28 @@ def redis_pg_settings(tmp_path: Path, fresh_pg_url: str, redis_url: str) -> Sett
 
 @pytest.mark.slow
 def test_job_through_a_worker_on_redis_and_postgresql(
-    redis_pg_settings: Settings, queue_name: str, start_worker
+    redis_pg_settings: Settings, queue_name: str, start_worker, town
 ) -> None:  # type: ignore[no-untyped-def]
+    _index(redis_pg_settings, town)
     start_worker(redis_pg_settings, queue_name)
     with _client(redis_pg_settings, queue_name) as c:
         assert c.get("/healthz").json()["status"] == "ok"
-        job = wait_for(c, _post(c), ("succeeded", "failed"), timeout=600 if PIPELINE else 60)
+        job = wait_for(c, _post(c, town), ("succeeded", "failed"),
+                       timeout=600 if PIPELINE else 60)
         _assert_finished_honestly(job)
 
 
 @pytest.mark.slow
 def test_job_through_a_worker_on_the_embedded_default(
-    tmp_path: Path, queue_name: str, start_worker
+    tmp_path: Path, queue_name: str, start_worker, town
 ) -> None:  # type: ignore[no-untyped-def]
     s = Settings(data_dir=tmp_path / "data")  # SQLite DB + kombu SQL transport on SQLite
     assert s.resolved_broker_url.startswith("sqla+sqlite:///")
     upgrade_database(s.resolved_database_url)
+    _index(s, town)
     start_worker(s, queue_name)
     with _client(s, queue_name) as c:
-        ids = [_post(c) for _ in range(2)]
+        ids = [_post(c, town) for _ in range(2)]
         for job_id in ids:
             _assert_finished_honestly(
                 wait_for(c, job_id, ("succeeded", "failed"), timeout=600 if PIPELINE else 60))
@@ -186,15 +222,17 @@ def test_runner_without_pipeline_fails_with_reason(settings: Settings, queued_jo
 
 @pytest.mark.slow
 def test_sigkilled_worker_job_finishes_exactly_once(
-    redis_pg_settings: Settings, queue_name: str, start_worker, tmp_path: Path
+    redis_pg_settings: Settings, queue_name: str, start_worker, tmp_path: Path, town
 ) -> None:  # type: ignore[no-untyped-def]
     """Needs a job that runs a while: the real localization once the pipeline is in, else the
     gallery-index job on a generated folder once ``worker.gallery.index_gallery`` exists."""
     s = redis_pg_settings
+    if PIPELINE:
+        _index(s, town)
     w1 = start_worker(s, queue_name)
     with _client(s, queue_name) as c:
         if PIPELINE:
-            job_id = _post(c)
+            job_id = _post(c, town)
         else:
             try:
                 from worker.gallery import index_gallery  # noqa: F401

@@ -1,0 +1,116 @@
+"""``geoloc evaluate DATASET_ROOT``: the paper's benchmark protocol on a local dataset."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import click
+
+from service.config import Settings
+
+
+@click.command("evaluate")
+@click.argument("dataset_root", type=click.Path(exists=True, file_okay=False, path_type=Path))
+@click.option("--layout", type=click.Choice(["university1652", "sues200"]), required=True)
+@click.option("--views", type=int, default=50, show_default=True, help="N_v per scene.")
+@click.option(
+    "--height",
+    type=click.Choice(["150", "200", "250", "300"]),
+    default=None,
+    help="SUES-200 flight height (default 300).",
+)
+@click.option(
+    "--mode",
+    "modes",
+    multiple=True,
+    type=click.Choice(["single", "mean", "render", "full"]),
+    default=("full",),
+    show_default=True,
+    help="Repeat to evaluate several modes.",
+)
+@click.option("--iterations", type=int, default=2, show_default=True)
+@click.option("--fusion", type=click.Choice(["none", "self", "cross", "both"]), default="both")
+@click.option("--top-k", type=int, default=10, show_default=True)
+@click.option("--splat-iterations", type=int, default=None)
+@click.option("--limit", type=int, default=None, help="Only the first N scenes.")
+@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
+@click.pass_obj
+def command(
+    settings: Settings,
+    dataset_root: Path,
+    layout: str,
+    views: int,
+    height: str | None,
+    modes: tuple[str, ...],
+    iterations: int,
+    fusion: str,
+    top_k: int,
+    splat_iterations: int | None,
+    limit: int | None,
+    out_dir: Path,
+) -> None:
+    """Localize every scene (resumable) and write metrics.json, metrics.md and plots to --out."""
+    from tqdm import tqdm
+
+    from worker.datasets import DatasetError, open_dataset
+    from worker.evaluate import run_scenes, write_report
+    from worker.gallery.store import Gallery
+    from worker.pipeline import localize_scene
+
+    try:
+        ds = open_dataset(dataset_root, layout, int(height) if height else None)  # type: ignore[arg-type]
+    except DatasetError as exc:
+        raise click.ClickException(str(exc)) from exc
+    scenes = list(ds.scenes[:limit] if limit else ds.scenes)
+    if not scenes:
+        raise click.ClickException(f"no scenes found under {dataset_root}")
+    gallery = Gallery.open(settings)
+    if not len(gallery):
+        raise click.ClickException(
+            f"no gallery indexed in {settings.gallery_dir}: run "
+            f"`geoloc index-gallery {ds.gallery_dir.parent}` first"
+        )
+    missing = sorted({s.true_tile for s in scenes} - set(gallery.tile_ids()))
+    if missing:
+        click.echo(
+            f"warning: {len(missing)} true tiles are not in the gallery, e.g. {missing[:3]}",
+            err=True,
+        )
+    extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
+
+    def tile_geo(tile_id: str) -> tuple[float, float] | None:
+        if tile_id not in gallery:
+            return None
+        m = gallery.metadata(tile_id)
+        return None if m.get("lat") is None else (m["lat"], m["lon"])
+
+    records = {}
+    for mode in modes:
+        options = {
+            "views": views,
+            "iterations": iterations,
+            "mode": mode,
+            "fusion": fusion,
+            "top_k": top_k,
+            "splat_iterations": splat_iterations,
+        }
+        bar = tqdm(total=len(scenes), desc=mode, unit="scene")
+
+        def localize(scene, options=options, mode=mode):  # type: ignore[no-untyped-def]
+            work = out_dir / "work" / mode / scene.scene_id
+            return localize_scene(
+                scene.images[0].parent, work, options, gallery=gallery, extractor=extractor
+            )
+
+        def done(outcome, bar=bar):  # type: ignore[no-untyped-def]
+            bar.update(1)
+            r = outcome.record
+            bar.set_postfix(rank=r.get("rank"), skipped=outcome.skipped)
+
+        records[mode] = run_scenes(scenes, mode, out_dir, localize, tile_geo, done)
+        bar.close()
+    metrics = write_report(out_dir, records)
+    click.echo((out_dir / "metrics.md").read_text())
+    failed = sum(m["failed"] for m in metrics.values())
+    if failed:
+        click.echo(f"{failed} scene(s) failed; see {out_dir / 'scenes'}", err=True)

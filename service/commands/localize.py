@@ -1,0 +1,107 @@
+"""``geoloc localize SCENE_DIR_OR_ZIP``: localize one scene against the indexed gallery."""
+
+from __future__ import annotations
+
+import json
+import sys
+import tempfile
+from pathlib import Path
+
+import click
+
+from service.config import Settings
+
+
+def _progress(stage: str, fraction: float, detail: dict) -> None:
+    extra = f" iteration {detail['iteration']}" if "iteration" in detail else ""
+    click.echo(f"  {stage:<15}{extra:<13} {100 * fraction:5.1f}%", err=True)
+
+
+@click.command("localize")
+@click.argument("scene", type=click.Path(exists=True, path_type=Path))
+@click.option("--views", type=int, default=50, show_default=True, help="N_v, sampled evenly.")
+@click.option("--iterations", type=int, default=2, show_default=True, help="T.")
+@click.option(
+    "--mode",
+    type=click.Choice(["single", "mean", "render", "full"]),
+    default="full",
+    show_default=True,
+)
+@click.option(
+    "--fusion",
+    type=click.Choice(["none", "self", "cross", "both"]),
+    default="both",
+    show_default=True,
+)
+@click.option("--top-k", type=int, default=10, show_default=True, help="K candidates verified.")
+@click.option("--splat-iterations", type=int, default=None, help="3DGS steps (default: measured).")
+@click.option(
+    "--work-dir",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="Keep artefacts here (default: a temporary folder).",
+)
+@click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.pass_obj
+def command(
+    settings: Settings,
+    scene: Path,
+    views: int,
+    iterations: int,
+    mode: str,
+    fusion: str,
+    top_k: int,
+    splat_iterations: int | None,
+    work_dir: Path | None,
+    as_json: bool,
+) -> None:
+    """Localize the drone images of SCENE (a folder or a zip) in GEOLOC_DATA_DIR's gallery."""
+    from worker.gallery.store import Gallery
+    from worker.pipeline import PipelineError, localize_scene
+
+    gallery = Gallery.open(settings)
+    if not len(gallery):
+        raise click.ClickException(
+            f"no gallery indexed in {settings.gallery_dir}: run `geoloc index-gallery` first"
+        )
+    options = {
+        "views": views,
+        "iterations": iterations,
+        "mode": mode,
+        "fusion": fusion,
+        "top_k": top_k,
+        "splat_iterations": splat_iterations,
+    }
+    tmp = None
+    if work_dir is None:
+        tmp = tempfile.TemporaryDirectory(prefix="geoloc-localize-")
+        work_dir = Path(tmp.name)
+    try:
+        extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
+        result = localize_scene(
+            scene, work_dir, options, _progress, gallery=gallery, extractor=extractor
+        )
+    except (PipelineError, ValueError) as exc:
+        raise click.ClickException(str(exc)) from exc
+    except BaseException:
+        if tmp is not None:
+            tmp.cleanup()
+        raise
+    out = result.to_json()
+    out["work_dir"] = str(work_dir)
+    if as_json:
+        json.dump(out, sys.stdout)
+        sys.stdout.write("\n")
+    else:
+        click.echo(f"mode {result.mode}; top tiles:")
+        for t in result.ranking[:5]:
+            click.echo(f"  {t.tile_id}  {t.score:.4f}")
+        if result.location is not None:
+            loc = result.location
+            click.echo(f"location: {loc.lat:.6f}, {loc.lon:.6f} ± {loc.uncertainty_m:.1f} m")
+        for note in result.notes:
+            click.echo(f"note: {note}")
+        if tmp is None:
+            click.echo(f"renders: {work_dir / 'renders'}")
+    if tmp is not None:
+        tmp.cleanup()

@@ -1,0 +1,139 @@
+"""End to end on a tiny synthetic town: SfM → splats → T=0 render → retrieval → refinement."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from service.config import get_settings
+from service.db import upgrade_database
+from worker.pipeline import PipelineConfig, PipelineError, localize_scene
+
+
+@pytest.fixture(scope="module")
+def town(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from worker.synth import SynthConfig, make_dataset
+
+    root = tmp_path_factory.mktemp("town")
+    make_dataset(root, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
+    return root / "test"
+
+
+@pytest.fixture(scope="module")
+def fitted(town: Path):  # type: ignore[no-untyped-def]
+    """The offline extractor fitted on the gallery, and the tiles' vectors (fit once per module)."""
+    from worker.features import get_extractor
+    from worker.gallery.ingest import scan_gallery
+
+    scan = scan_gallery(town, "university1652")
+    images = [cv2.imread(str(t.path))[..., ::-1].copy() for t in scan.tiles]
+    extractor = get_extractor("offline")
+    extractor.fit(images)
+    return scan.tiles, extractor.extract(images), extractor
+
+
+@pytest.fixture()
+def gallery(fitted):  # type: ignore[no-untyped-def]
+    from worker.gallery.store import Gallery
+
+    tiles, vectors, extractor = fitted
+    settings = get_settings()
+    upgrade_database(settings.resolved_database_url)
+    g = Gallery.open(settings)
+    g.add(tiles, vectors, extractor)
+    return g, extractor
+
+
+def _scene_dir(town: Path) -> Path:
+    return next((town / "query_drone").iterdir())
+
+
+@pytest.mark.slow
+def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    g, extractor = gallery
+    stages: list[str] = []
+    result = localize_scene(
+        _scene_dir(town),
+        tmp_path / "job",
+        {"mode": "full", "views": 20, "iterations": 1, "splat_iterations": 150},
+        lambda stage, fraction, detail: stages.append(stage),
+        gallery=g,
+        extractor=extractor,
+    )
+    assert result.mode == "full" and not result.notes
+    assert [it.iteration for it in result.iterations] == [0, 1]
+    assert {t.tile_id for t in result.ranking} == set(g.tile_ids())
+    scores = [t.score for t in result.ranking]
+    assert scores == sorted(scores, reverse=True)
+    for it in result.iterations:
+        png = cv2.imread(str(tmp_path / "job" / it.render_path))
+        assert png.shape == (384, 384, 3) and png.std() > 5  # a real render, not a blank
+        assert it.camera["extent_w"] > 0
+    assert len(result.iterations[1].inliers) == 6  # all K=10 capped at the 6 tiles
+    assert (tmp_path / "job" / "recon" / "splats" / "point_cloud.ply").is_file()
+    assert result.location is not None and result.location.uncertainty_m > 0
+    assert {"reconstructing", "training", "retrieving"} <= set(stages)
+    assert set(result.timings) >= {"reconstruct_s", "train_s", "retrieve_s"}
+
+
+def test_two_images_take_the_single_image_path(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    g, extractor = gallery
+    src = tmp_path / "two"
+    src.mkdir()
+    for p in sorted(_scene_dir(town).iterdir())[:2]:
+        (src / p.name).write_bytes(p.read_bytes())
+    result = localize_scene(src, tmp_path / "job", {"mode": "full"}, gallery=g, extractor=extractor)
+    assert result.mode == "single"
+    assert any("single-image fallback" in n for n in result.notes)
+    assert len(result.ranking) == 6 and len(result.iterations) == 1
+
+
+def test_mean_baseline_needs_no_reconstruction(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    g, extractor = gallery
+    result = localize_scene(
+        _scene_dir(town),
+        tmp_path / "job",
+        {"mode": "mean", "views": 8},
+        gallery=g,
+        extractor=extractor,
+    )
+    assert result.mode == "mean" and len(result.ranking) == 6
+    assert not (tmp_path / "job" / "recon" / "sfm").exists()
+
+
+def test_bad_options_and_inputs_are_explained(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+    g, extractor = gallery
+    with pytest.raises(ValueError, match="unknown option"):
+        PipelineConfig.from_options({"iterashuns": 2})
+    with pytest.raises(ValueError, match="mode"):
+        PipelineConfig.from_options({"mode": "magic"})
+    junk = tmp_path / "junk"
+    junk.mkdir()
+    (junk / "a.jpg").write_bytes(b"not an image")
+    with pytest.raises(PipelineError):
+        localize_scene(junk, tmp_path / "job", {}, gallery=g, extractor=extractor)
+
+
+def test_empty_gallery_is_refused(tmp_path: Path) -> None:
+    from worker.gallery.store import Gallery
+
+    settings = get_settings()
+    upgrade_database(settings.resolved_database_url)
+    with pytest.raises(PipelineError, match="gallery is empty"):
+        localize_scene(tmp_path, tmp_path / "job", {}, gallery=Gallery.open(settings))
+
+
+def test_options_round_trip_defaults_match_paper() -> None:
+    cfg = PipelineConfig.from_options({})
+    assert (cfg.iterations, cfg.top_k, cfg.interpolation, cfg.lambda_s, cfg.min_inliers) == (
+        2,
+        10,
+        0.8,
+        0.5,
+        50,
+    )
+    assert cfg.render_size == 384
+    assert np.isclose(cfg.refinement().interpolation, 0.8)

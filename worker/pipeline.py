@@ -1,0 +1,410 @@
+"""Localize one scene end to end: the stage chain of paper §III, one plain function.
+
+    ingest → SfM → ground plane → virtual camera T_0 (Eq. 7) → 3DGS training → render at T_0
+    → e_0 (Eq. 8) → retrieval → iterative refinement (Eq. 9–11) → metric geo-fix
+
+The same call serves the CLI (`geoloc localize`), the Celery job runner and the evaluation harness.
+Modes reproduce the ablation of the paper's Table III: ``single`` (one drone image), ``mean`` (mean
+of the drone images' features, the AnyLoc-style baseline), ``render`` (e_0 at T=0) and ``full``
+(iterative). When SfM fails (too few images, nothing registers, degenerate geometry) the scene falls
+back to the paper's single-image path and says so in ``notes``.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+
+from worker.localize.consistency_fusion import FusionMode
+from worker.localize.geofix import TileGeoRef, convergence_point, locate
+from worker.localize.initial_feature import initial_scene_feature
+from worker.localize.matching_verification import (
+    MatchingConfig,
+    TileFeatureCache,
+    extract_local_features,
+    match_features,
+)
+from worker.localize.refinement import (
+    Hit,
+    IterationState,
+    RefinementConfig,
+    Render,
+    refine,
+)
+from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
+from worker.virtual_camera import VirtualCamera
+
+log = logging.getLogger(__name__)
+
+Mode = Literal["single", "mean", "render", "full"]
+Progress = Callable[[str, float, dict], Any]
+MODES = ("single", "mean", "render", "full")
+
+
+class PipelineError(RuntimeError):
+    """The scene cannot be localized; the message is the reason stored with the job."""
+
+
+@dataclass(frozen=True)
+class PipelineConfig:
+    mode: Mode = "full"
+    views: int | None = 50  # N_v, sampled evenly
+    iterations: int = 2  # T
+    top_k: int = 10  # K
+    fusion: FusionMode = "both"
+    interpolation: float = 0.8  # a
+    lambda_s: float = 0.5
+    min_inliers: int = 50  # N_m
+    render_size: int = 384
+    work_size: int | None = 512  # drone images are downscaled to this for SfM and training
+    splat_iterations: int | None = None  # None: the trainer's measured CPU default
+    seed: int = 0  # picks the drone image behind f_0
+    ranking_size: int = 100
+    extractor: str | None = None  # must match the gallery's; None: the gallery's
+    prior: dict[str, float] | None = None  # {"lat", "lon", "radius_m"}: only tiles within it
+
+    @classmethod
+    def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
+        """Validated config from a job's JSON options; unknown keys are an error, not ignored."""
+        options = dict(options or {})
+        known = {f.name for f in fields(cls)}
+        unknown = sorted(set(options) - known)
+        if unknown:
+            raise ValueError(f"unknown option(s) {unknown}; known: {sorted(known)}")
+        cfg = cls(**options)
+        if cfg.mode not in MODES:
+            raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
+        if cfg.fusion not in ("none", "self", "cross", "both"):
+            raise ValueError(f"fusion must be none|self|cross|both, got {cfg.fusion!r}")
+        if cfg.iterations < 0 or cfg.top_k < 1 or (cfg.views is not None and cfg.views < 1):
+            raise ValueError("iterations must be >= 0, top_k >= 1 and views >= 1")
+        if not 0.0 <= cfg.interpolation <= 1.0 or not 0.0 <= cfg.lambda_s <= 1.0:
+            raise ValueError("interpolation and lambda_s must be in [0, 1]")
+        if cfg.prior is not None and (
+            set(cfg.prior) != {"lat", "lon", "radius_m"} or cfg.prior["radius_m"] <= 0
+        ):
+            raise ValueError("prior must be {lat, lon, radius_m} with radius_m > 0")
+        return cfg
+
+    def refinement(self) -> RefinementConfig:
+        return RefinementConfig(
+            iterations=self.iterations,
+            top_k=self.top_k,
+            interpolation=self.interpolation,
+            lambda_s=self.lambda_s,
+            fusion=self.fusion,
+            matching=MatchingConfig(min_inliers=self.min_inliers),
+            render_size=self.render_size,
+            ranking_size=self.ranking_size,
+        )
+
+
+class GalleryTiles:
+    """The FAISS gallery seen through the refinement's ``TileGallery`` interface."""
+
+    def __init__(self, gallery: Any, prior: dict[str, float] | None = None) -> None:
+        self.gallery = gallery
+        self.prior = prior
+        self._images: dict[tuple[str, int], np.ndarray] = {}
+
+    def _near_prior(self, meta: dict[str, Any]) -> bool:
+        from worker.geo import distance_m
+
+        p = self.prior
+        assert p is not None
+        if meta.get("lat") is None or meta.get("lon") is None:
+            return False  # a tile we cannot place cannot be inside the search area
+        return distance_m(p["lat"], p["lon"], meta["lat"], meta["lon"]) <= p["radius_m"]
+
+    def search(self, vectors: np.ndarray, k: int) -> list[list[Hit]]:
+        if self.prior is None:
+            rows = self.gallery.search(vectors, k)
+            return [[Hit(h.tile_id, h.score) for h in row] for row in rows]
+        # Over-fetch, then keep the tiles inside the prior's radius.
+        rows = self.gallery.search(vectors, min(len(self.gallery), max(20 * k, 1000)))
+        return [
+            [Hit(h.tile_id, h.score) for h in row if self._near_prior(h.metadata)][:k]
+            for row in rows
+        ]
+
+    def vectors_of(self, tile_ids: Sequence[str]) -> np.ndarray:
+        return self.gallery.vectors_of(list(tile_ids))
+
+    def tile_image(self, tile_id: str, size: int) -> np.ndarray:
+        key = (tile_id, size)
+        if key not in self._images:
+            path = self.gallery.image_path(tile_id)
+            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            if bgr is None:
+                raise PipelineError(f"gallery tile {tile_id}: cannot read {path}")
+            self._images[key] = cv2.resize(
+                bgr[..., ::-1], (size, size), interpolation=cv2.INTER_AREA
+            )
+        return self._images[key]
+
+    def georef(self, tile_id: str) -> TileGeoRef | None:
+        m = self.gallery.metadata(tile_id)
+        if m.get("lat") is None or m.get("lon") is None or not m.get("extent_m"):
+            return None
+        return TileGeoRef(m["lat"], m["lon"], m["extent_m"], m.get("rotation") or 0.0)
+
+
+class SplatRenderer:
+    """Orthographic renders of a trained splat model at a virtual camera."""
+
+    def __init__(self, model: Any, size: int) -> None:
+        self.model, self.size = model, size
+
+    def render(self, camera: VirtualCamera) -> Render:
+        import torch
+
+        with torch.no_grad():
+            viewmat = torch.tensor(camera.to_viewmat(), dtype=torch.float32)
+            K = torch.tensor(camera.K(self.size, self.size), dtype=torch.float32)
+            img, alpha, _ = self.model.render(viewmat, K, self.size, self.size, "ortho")
+        rgb = (img.clamp(0, 1).numpy() * 255 + 0.5).astype(np.uint8)
+        return Render(rgb, alpha[..., 0].numpy() > 0.5)
+
+
+def _read_rgb(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise PipelineError(f"cannot read image {path}")
+    return np.ascontiguousarray(bgr[..., ::-1])
+
+
+def _save_png(path: Path, rgb: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if not cv2.imwrite(str(path), rgb[..., ::-1]):
+        raise PipelineError(f"cannot write {path}")
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
+
+
+def _scores(hits: list[Hit]) -> list[TileScore]:
+    return [TileScore(h.tile_id, float(h.score)) for h in hits]
+
+
+def localize_scene(
+    images_dir: Path,
+    work_dir: Path,
+    options: dict[str, Any] | PipelineConfig | None,
+    progress: Progress | None = None,
+    *,
+    gallery: Any | None = None,
+    extractor: Any | None = None,
+) -> LocalizationResult:
+    """Localize the drone images in ``images_dir`` (folder or zip) against the indexed gallery.
+
+    Artefacts go under ``work_dir``: ``recon/`` (working images, COLMAP model, scene record,
+    splats) and ``renders/T<t>.png``; render paths in the result are relative to ``work_dir``.
+    ``progress(stage, fraction, detail)`` reports "reconstructing", "training" and "retrieving".
+    ``gallery``, ``extractor``: default to the settings' gallery and the extractor that built it.
+    """
+    cfg = options if isinstance(options, PipelineConfig) else PipelineConfig.from_options(options)
+    work_dir = Path(work_dir)
+    report = progress or (lambda *_: None)
+    timings: dict[str, float] = {}
+    notes: list[str] = []
+    log.info("localize %s with %s", images_dir, cfg)
+
+    if gallery is None:
+        from service.config import get_settings
+        from worker.gallery.store import Gallery
+
+        settings = get_settings()
+        gallery = Gallery.open(settings)
+        if extractor is None and len(gallery):
+            extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
+    if not len(gallery):
+        raise PipelineError("the satellite gallery is empty: index one with `geoloc index-gallery`")
+    if cfg.extractor is not None and cfg.extractor != gallery.extractor_name:
+        raise PipelineError(
+            f"the gallery was indexed with extractor {gallery.extractor_name!r}, not "
+            f"{cfg.extractor!r}: re-index it with that extractor or drop the option"
+        )
+    if extractor is None:
+        extractor = gallery.load_extractor()
+    tiles = GalleryTiles(gallery, cfg.prior)
+
+    from worker.ingest import IngestConfig
+
+    ingest_cfg = IngestConfig(n_views=cfg.views, max_size=cfg.work_size)
+    recon_dir = work_dir / "recon"
+
+    t0 = time.perf_counter()
+    report("reconstructing", 0.0, {})
+    record = None
+    if cfg.mode in ("render", "full"):
+        from worker.ingest import IngestError
+        from worker.scene import reconstruct_scene
+        from worker.sfm import SfMFailure
+
+        try:
+            record = reconstruct_scene(images_dir, recon_dir, ingest_cfg)
+            images = [v.path for v in record.views]
+        except SfMFailure as exc:
+            notes.append(f"SfM failed ({exc}); single-image fallback")
+            log.warning("SfM failed for %s: %s; falling back to one image", images_dir, exc)
+        except IngestError as exc:
+            raise PipelineError(str(exc)) from exc
+    if record is None:
+        from worker.ingest import IngestError, ingest_images
+
+        try:
+            images = ingest_images(images_dir, recon_dir, ingest_cfg).images
+        except IngestError as exc:
+            raise PipelineError(str(exc)) from exc
+    timings["reconstruct_s"] = time.perf_counter() - t0
+    report("reconstructing", 1.0, {"images": len(images)})
+
+    rng = np.random.default_rng(cfg.seed)
+    f0_index = int(rng.integers(len(images)))
+    t0 = time.perf_counter()
+    if cfg.mode == "mean":
+        feats = extractor.extract([_read_rgb(p) for p in images])
+        query = _unit(feats.mean(axis=0))
+    else:
+        query = extractor.extract([_read_rgb(images[f0_index])])[0]
+    timings["drone_features_s"] = time.perf_counter() - t0
+    mode_used = cfg.mode if record is not None or cfg.mode in ("single", "mean") else "single"
+
+    iterations: list[IterationRecord] = []
+    location: GeoFix | None = None
+    if record is None:
+        report("retrieving", 0.0, {"iteration": 0})
+        hits = tiles.search(query[None], cfg.ranking_size)[0]
+        iterations.append(IterationRecord(0, _scores(hits)))
+        if hits and (ref := tiles.georef(hits[0].tile_id)) is not None:
+            location = locate((0.0, 0.0), None, ref, (cfg.render_size, cfg.render_size))
+        report("retrieving", 1.0, {"iteration": 0})
+        return LocalizationResult(mode_used, _scores(hits), location, iterations, timings, notes)
+
+    model = _train_splats(record, cfg, report, timings)
+    renderer = SplatRenderer(model, cfg.render_size)
+
+    report("retrieving", 0.0, {"iteration": 0})
+    t0 = time.perf_counter()
+    render0 = renderer.render(record.camera)
+    _save_png(work_dir / "renders" / "T0.png", render0.image)
+    fr = extractor.extract([render0.image])[0]
+    e0 = initial_scene_feature(query, fr)
+    ranking0 = tiles.search(e0[None], cfg.ranking_size)[0]
+    state0 = IterationState(0, record.camera, render0, e0, ranking0)
+    iterations.append(
+        IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
+    )
+    states = [state0]
+    if cfg.mode == "full" and cfg.iterations > 0:
+
+        def on_iteration(state: IterationState) -> None:
+            path = f"renders/T{state.iteration}.png"
+            _save_png(work_dir / path, state.render.image)
+            iterations.append(
+                IterationRecord(
+                    state.iteration,
+                    _scores(state.ranking),
+                    state.inliers,
+                    state.camera.to_json(),
+                    path,
+                )
+            )
+            report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
+
+        states = refine(
+            state0,
+            renderer,
+            extractor,
+            tiles,
+            cfg.refinement(),
+            TileFeatureCache(),
+            on_iteration,
+        )
+    timings["retrieve_s"] = time.perf_counter() - t0
+    final = states[-1]
+    location = _geofix(record, final, tiles, cfg)
+    report("retrieving", 1.0, {"iteration": final.iteration})
+    return LocalizationResult(
+        mode_used, _scores(final.ranking), location, iterations, timings, notes
+    )
+
+
+def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: dict) -> Any:
+    import torch
+
+    from worker.scene import SPLATS_RELPATH
+    from worker.splat.model import GaussianModel
+    from worker.splat.trainer import TrainConfig, TrainView, train
+
+    t0 = time.perf_counter()
+    views = [
+        TrainView(
+            image=_read_rgb(v.path).astype(np.float32) / 255.0,
+            viewmat=torch.tensor(v.viewmat, dtype=torch.float32),
+            K=torch.tensor(v.K, dtype=torch.float32),
+            width=v.width,
+            height=v.height,
+        )
+        for v in record.views
+    ]
+    tcfg = TrainConfig() if cfg.splat_iterations is None else TrainConfig(cfg.splat_iterations)
+    total = tcfg.iterations
+    tcfg = replace(tcfg, log_every=max(1, total // 50))
+    report("training", 0.0, {"iterations": total})
+    init = GaussianModel.from_points(record.xyz, record.rgb)
+    model = train(
+        views,
+        init,
+        tcfg,
+        lambda it, loss, n: report(
+            "training", it / total, {"iteration": it, "loss": float(loss), "gaussians": n}
+        ),
+    )
+    path = record.job_dir / SPLATS_RELPATH
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save_ply(path)
+    timings["train_s"] = time.perf_counter() - t0
+    report("training", 1.0, {"gaussians": model.num_gaussians})
+    return model
+
+
+def _geofix(
+    record: Any, final: IterationState, tiles: GalleryTiles, cfg: PipelineConfig
+) -> GeoFix | None:
+    """Scene centre (where the drone views converge) → final render → top tile → lat/lon."""
+    if not final.ranking:
+        return None
+    top = final.ranking[0].tile_id
+    ref = tiles.georef(top)
+    if ref is None:
+        return None
+    size = cfg.render_size
+    cam = final.camera
+    centers = np.array([v.center for v in record.views])
+    dirs = np.array([v.viewmat[2, :3] for v in record.views])
+    try:
+        x, spread = convergence_point(centers, dirs)
+    except ValueError:
+        x, spread = record.xyz.mean(axis=0), 0.0
+    xy = cam.world_to_plane(x[None])[0, :2]
+    pixel = cam.plane_to_pixel(xy[None], size, size)[0]
+    mcfg = MatchingConfig(min_inliers=cfg.min_inliers)
+    match = match_features(
+        extract_local_features(final.render.image, final.render.mask, mcfg),
+        extract_local_features(tiles.tile_image(top, size), None, mcfg),
+        mcfg,
+    )
+    sim = match.similarity if match.accepted(mcfg) else None
+    spread_px = spread * size / cam.extent_w
+    return locate(
+        (float(pixel[0]), float(pixel[1])), sim, ref, (size, size), match.rms_px, spread_px
+    )
