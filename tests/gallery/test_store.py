@@ -98,6 +98,11 @@ def test_remove_and_recover_lost_index(tmp_path: Path, db: str) -> None:
     g2 = Gallery.open(tmp_path, db)
     assert len(g2) == 18 and g2.index is not None and g2.index.ntotal == 18
     assert g2.search(vecs[7], k=1)[0][0].tile_id == "t00007"
+    # A deferred index write (bulk ingest) that never got flushed: rows and vectors suffice.
+    g2.add(_tiles(3, start=100), _vectors(3, seed=5), RandomProjection(), persist_index=False)
+    g3 = Gallery.open(tmp_path, db)
+    assert len(g3) == 21 and g3.index is not None and g3.index.ntotal == 21
+    assert g3.search(_vectors(3, seed=5)[2], k=1)[0][0].tile_id == "t00102"
 
 
 @pytest.mark.parametrize("kind", ["hnsw", "ivf"])

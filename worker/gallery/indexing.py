@@ -126,16 +126,24 @@ def index_gallery(
             raise GalleryError("no readable tile image to fit the extractor's vocabulary on")
         ext.fit(fit_images)
 
-    for i in range(0, len(new), CHUNK):
-        chunk = new[i : i + CHUNK]
-        ok, images = _read_chunk(chunk, issues)
-        summary.failed += len(chunk) - len(ok)
-        if ok:
-            gallery.add(ok, ext.extract(images), ext, extractor_options=extractor_options)
-            summary.added += len(ok)
-            summary.without_geo += sum(t.lat is None for t in ok)
-        if progress is not None:
-            progress(len(chunk))
+    try:
+        for i in range(0, len(new), CHUNK):
+            chunk = new[i : i + CHUNK]
+            ok, images = _read_chunk(chunk, issues)
+            summary.failed += len(chunk) - len(ok)
+            if ok:
+                vectors = ext.extract(images)
+                # The index file is written once at the end (a large index per chunk would
+                # dominate); vectors and rows are durable per chunk, so a crash only costs an
+                # index rebuild on the next open.
+                gallery.add(ok, vectors, ext, extractor_options, persist_index=False)
+                summary.added += len(ok)
+                summary.without_geo += sum(t.lat is None for t in ok)
+            if progress is not None:
+                progress(len(chunk))
+    finally:
+        if summary.added:
+            gallery.flush()
     summary.extractor_id = gallery.extractor_id or (ext.id if ext.is_fitted else name)
     summary.total_in_gallery = len(gallery)
     return summary

@@ -170,12 +170,28 @@ class Gallery:
         self.manifest["trained_n"] = len(rows)
         self._write_index()
 
-    def _write_index(self) -> None:
+    def _write_index(self, persist_index: bool = True) -> None:
+        """Write the manifest (cheap) and, unless deferred, the index file (large: ~D*4 bytes
+        per tile). A deferred or lost index file is rebuilt from ``vectors.f32`` on open."""
         assert self.index is not None
+        if persist_index:
+            _atomic_write(self._index_path, faiss.serialize_index(self.index).tobytes())
         self.manifest.update(count=len(self), version=MANIFEST_VERSION)
         self.manifest["index_kind"] = self.manifest["index"]["kind"]
-        _atomic_write(self._index_path, faiss.serialize_index(self.index).tobytes())
+        self.manifest["generation"] = self.manifest.get("generation", 0) + 1
         _atomic_write(self._manifest_path, json.dumps(self.manifest, indent=2).encode())
+
+    def flush(self) -> None:
+        """Persist the index after ``add(..., persist_index=False)`` calls."""
+        with self._locked():
+            if self.index is not None:
+                self._write_index()
+
+    def _disk_generation(self) -> int | None:
+        try:
+            return int(json.loads(self._manifest_path.read_text()).get("generation", 0))
+        except (OSError, ValueError):
+            return None
 
     @contextmanager
     def _locked(self) -> Iterator[None]:
@@ -184,8 +200,11 @@ class Gallery:
         with open(self.dir / ".lock", "w") as fh:
             fcntl.flock(fh, fcntl.LOCK_EX)
             try:
-                # Another writer may have changed things since we opened: start from disk.
-                self._load()
+                # Another writer may have changed things since we loaded: start from disk.
+                if self._disk_generation() != (
+                    self.manifest.get("generation", 0) if self.manifest else None
+                ):
+                    self._load()
                 yield
             finally:
                 fcntl.flock(fh, fcntl.LOCK_UN)
@@ -221,8 +240,13 @@ class Gallery:
         vectors: np.ndarray,
         extractor: FeatureExtractor,
         extractor_options: dict[str, Any] | None = None,
+        persist_index: bool = True,
     ) -> int:
-        """Index ``tiles`` with their ``vectors`` [N, D] made by ``extractor``; returns N."""
+        """Index ``tiles`` with their ``vectors`` [N, D] made by ``extractor``; returns N.
+
+        Vectors and SQL rows are durable on return. With ``persist_index=False`` the index file
+        is written later (:meth:`flush`), which bulk ingest uses to avoid rewriting a large
+        index per chunk."""
         vectors = np.ascontiguousarray(vectors, dtype=np.float32)
         if vectors.ndim != 2 or len(vectors) != len(tiles):
             raise GalleryError(f"expected {len(tiles)} vectors, got shape {vectors.shape}")
@@ -274,10 +298,10 @@ class Gallery:
                 )
             for t, r in zip(ids, rows, strict=True):
                 self._row_of[t], self._tile_of[int(r)] = int(r), t
-            self._update_index(vectors, rows)
+            self._update_index(vectors, rows, persist_index)
         return len(tiles)
 
-    def _update_index(self, vectors: np.ndarray, rows: np.ndarray) -> None:
+    def _update_index(self, vectors: np.ndarray, rows: np.ndarray, persist: bool) -> None:
         want = choose_params(len(self), self.dim or 0)
         have = self.params
         # Rebuild when the kind changes or an IVF has outgrown its training (4x more vectors).
@@ -290,7 +314,7 @@ class Gallery:
             self._rebuild(want)
             return
         self.index.add_with_ids(vectors, rows)
-        self._write_index()
+        self._write_index(persist)
 
     def remove(self, tile_ids: Iterable[str]) -> int:
         """Drop tiles from index and database; unknown ids are an error. Returns the count."""
