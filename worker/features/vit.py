@@ -150,8 +150,14 @@ class DinoVisionTransformer(nn.Module):
             return pos
         n = self.cfg.pos_grid
         grid = pos[:, 1:].reshape(1, n, n, -1).permute(0, 3, 1, 2)
-        # Bicubic, no antialiasing: what DINOv2 does for inputs other than 518 px.
-        grid = F.interpolate(grid.float(), size=(gh, gw), mode="bicubic", align_corners=False)
+        # As the official hub models: bicubic, no antialiasing, sampled with the scale factor
+        # (g + 0.1) / n (the 0.1 guards the output size against float error).
+        grid = F.interpolate(
+            grid.float(),
+            scale_factor=((gh + 0.1) / n, (gw + 0.1) / n),
+            mode="bicubic",
+            align_corners=False,
+        )
         grid = grid.to(pos.dtype).permute(0, 2, 3, 1).reshape(1, gh * gw, -1)
         return torch.cat([pos[:, :1], grid], dim=1)
 
