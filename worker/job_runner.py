@@ -168,10 +168,18 @@ def _index_gallery(
         raise _Unavailable(f"gallery indexing not available: {exc}") from exc
     progress("indexing", 0.0, {"path": options["path"]})
     csv = options.get("csv")
-    gallery = index_gallery(Path(options["path"]), options.get("layout"),
+    summary = index_gallery(Path(options["path"]), options.get("layout"),
                             Path(csv) if csv else None, options.get("extractor"), settings)
-    return JobResult(mode="index_gallery", payload={"tiles": len(gallery), **options},
-                     artefacts={})
+    payload = {
+        "tiles": summary.total_in_gallery,
+        "found": summary.found,
+        "added": summary.added,
+        "skipped": summary.skipped,
+        "failed": summary.failed,
+        "issues": [str(i) for i in summary.issues[:100]],
+        **options,
+    }
+    return JobResult(mode="index_gallery", payload=payload, artefacts={})
 
 
 def _remove_tiles(

@@ -67,11 +67,17 @@ def _follow(base: str, job_id: str, timeout_s: float) -> dict[str, Any]:
 
 @click.command("demo")
 @click.option("--port", default=8765, show_default=True, help="Port of the demo API.")
-@click.option("--views", default=12, show_default=True, help="Drone views of the scene.")
+# SfM on the synthetic orbit needs about 20 views at 256 px (bench/reconstruct.py): fewer fail
+# and the job falls back to the single-image path.
+@click.option("--views", default=24, show_default=True, help="Drone views of the scene.")
+@click.option("--splat-iterations", default=600, show_default=True,
+              help="3DGS steps; the pipeline default is longer, the demo favours a quick run.")
 @click.option("--timeout", "timeout_s", default=1800.0, show_default=True,
               help="Seconds to wait for the job.")
 @click.pass_obj
-def command(settings: Settings, port: int, views: int, timeout_s: float) -> None:
+def command(
+    settings: Settings, port: int, views: int, splat_iterations: int, timeout_s: float
+) -> None:
     """Run the main job end to end on a generated synthetic scene."""
     from worker.datasets import open_dataset
     from worker.synth import SynthConfig, make_dataset
@@ -116,7 +122,9 @@ def command(settings: Settings, port: int, views: int, timeout_s: float) -> None
         _, gallery = _request("GET", f"{base}/gallery")
         click.echo(f"  gallery: {gallery}")
         click.echo(f"4/5 submitting {len(scene.images)} drone views of scene {scene.scene_id} ...")
-        payload, ctype = _multipart(zip_path, {"views": views})
+        payload, ctype = _multipart(
+            zip_path, {"views": views, "splat_iterations": splat_iterations}
+        )
         status, body = _request("POST", f"{base}/jobs", payload, {"Content-Type": ctype})
         if status != 202:
             raise click.ClickException(f"job refused ({status}): {body}")

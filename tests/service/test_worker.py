@@ -260,3 +260,18 @@ def test_sigkilled_worker_job_finishes_exactly_once(
     with session_scope(s.resolved_database_url) as db:
         assert db.scalar(select(func.count()).select_from(JobResult)
                          .where(JobResult.job_id == job_id)) == 1
+
+
+def test_index_gallery_job_runs_and_reports(settings: Settings, town) -> None:  # type: ignore[no-untyped-def]
+    """The admin re-index job, as the task calls it: a real index of the town's gallery."""
+    from service.models.jobs import KIND_INDEX_GALLERY
+
+    with session_scope(settings.resolved_database_url) as s:
+        crud.create_job(session=s, job_id="ix", kind=KIND_INDEX_GALLERY,
+                        options={"path": str(town[0]), "layout": "university1652"})
+    assert run_job("ix", settings) == "succeeded"
+    with session_scope(settings.resolved_database_url) as s:
+        result = s.scalar(select(JobResult).where(JobResult.job_id == "ix"))
+        assert result is not None
+        assert result.payload["tiles"] == 6 and result.payload["added"] == 6
+    assert run_job("ix", settings) == "skipped"  # finished jobs never run again
