@@ -62,7 +62,35 @@ def recall_at(found: np.ndarray, truth: np.ndarray) -> float:
     )
 
 
-def bench_search(sizes: list[int], d: int, n_queries: int, hnsw_max: int) -> None:
+def _bench_ivf(
+    x: np.ndarray, ids: np.ndarray, q: np.ndarray, truth: np.ndarray, n: int, auto: IndexParams
+) -> None:
+    t = time.perf_counter()
+    ivf = build_index(x, ids, auto)
+    tb = time.perf_counter() - t
+    ivf_inner = faiss.extract_index_ivf(ivf)
+    for nprobe in sorted(
+        {max(1, auto.nprobe // 4), auto.nprobe // 2, auto.nprobe, 2 * auto.nprobe}
+    ):
+        ivf_inner.nprobe = nprobe
+        _, found = ivf.search(q, 10)
+        tag = f"ivf{auto.nlist} nprobe={nprobe}" + (" *" if nprobe == auto.nprobe else "")
+        print(
+            f"{n:8d} {tag:24s} {tb:8.1f} {latency_ms(ivf, q):9.2f} {recall_at(found, truth):9.3f}",
+            flush=True,
+        )
+    del ivf
+
+
+def bench_search(
+    sizes: list[int],
+    d: int,
+    n_queries: int,
+    hnsw_max: int,
+    hnsw_m: int,
+    hnsw_efc: int,
+    skip_ivf: bool,
+) -> None:
     print(f"D={d}, {n_queries} queries, k=10, faiss threads={faiss.omp_get_max_threads()}")
     print(f"{'N':>8s} {'index':24s} {'build s':>8s} {'ms/query':>9s} {'recall@10':>9s}")
     for n in sizes:
@@ -77,33 +105,24 @@ def bench_search(sizes: list[int], d: int, n_queries: int, hnsw_max: int) -> Non
             flush=True,
         )
         del flat
-        auto = choose_params(n, d, "ivf")
-        t = time.perf_counter()
-        ivf = build_index(x, ids, auto)
-        tb = time.perf_counter() - t
-        ivf_inner = faiss.extract_index_ivf(ivf)
-        for nprobe in sorted(
-            {max(1, auto.nprobe // 4), auto.nprobe // 2, auto.nprobe, 2 * auto.nprobe}
-        ):
-            ivf_inner.nprobe = nprobe
-            _, found = ivf.search(q, 10)
-            tag = f"ivf{auto.nlist} nprobe={nprobe}" + (" *" if nprobe == auto.nprobe else "")
-            print(
-                f"{n:8d} {tag:24s} {tb:8.1f} {latency_ms(ivf, q):9.2f} "
-                f"{recall_at(found, truth):9.3f}",
-                flush=True,
-            )
-        del ivf
+        if not skip_ivf:
+            _bench_ivf(x, ids, q, truth, n, choose_params(n, d, "ivf"))
+
         if n <= hnsw_max:
+            hp = IndexParams("hnsw", m=hnsw_m, ef_construction=hnsw_efc)
             t = time.perf_counter()
-            hnsw = build_index(x, ids, IndexParams("hnsw"))
+            hnsw = build_index(x, ids, hp)
             tb = time.perf_counter() - t
-            _, found = hnsw.search(q, 10)
-            print(
-                f"{n:8d} {'hnsw32 ef=128':24s} {tb:8.1f} {latency_ms(hnsw, q):9.2f} "
-                f"{recall_at(found, truth):9.3f}",
-                flush=True,
-            )
+            inner = faiss.downcast_index(faiss.downcast_index(hnsw).index)
+            for ef in (64, 128, 256):
+                inner.hnsw.efSearch = ef
+                _, found = hnsw.search(q, 10)
+                tag = f"hnsw{hnsw_m} efC={hnsw_efc} ef={ef}"
+                print(
+                    f"{n:8d} {tag:24s} {tb:8.1f} {latency_ms(hnsw, q):9.2f} "
+                    f"{recall_at(found, truth):9.3f}",
+                    flush=True,
+                )
             del hnsw
         del x
 
@@ -157,12 +176,23 @@ def main() -> None:
     s.add_argument("--dim", type=int, default=768)
     s.add_argument("--queries", type=int, default=200)
     s.add_argument("--hnsw-max", type=int, default=100_000, help="skip HNSW builds above this")
+    s.add_argument("--hnsw-m", type=int, default=32)
+    s.add_argument("--hnsw-efc", type=int, default=80)
+    s.add_argument("--skip-ivf", action="store_true")
     t = sub.add_parser("throughput")
     t.add_argument("--tiles", type=int, default=32)
     t.add_argument("--size", type=int, default=256)
     args = ap.parse_args()
     if args.what == "search":
-        bench_search(args.sizes, args.dim, args.queries, args.hnsw_max)
+        bench_search(
+            args.sizes,
+            args.dim,
+            args.queries,
+            args.hnsw_max,
+            args.hnsw_m,
+            args.hnsw_efc,
+            args.skip_ivf,
+        )
     else:
         bench_throughput(args.tiles, args.size)
 

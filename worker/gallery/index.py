@@ -11,8 +11,8 @@ Every kind stores explicit ids so removed rows leave holes instead of renumberin
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import Literal
+from dataclasses import asdict, dataclass, fields
+from typing import Any, Literal
 
 import faiss
 import numpy as np
@@ -29,11 +29,18 @@ HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
 @dataclass(frozen=True)
 class IndexParams:
     kind: IndexKind
-    nlist: int = 0
+    nlist: int = 0  # IVF
     nprobe: int = 0
+    m: int = HNSW_M  # HNSW
+    ef_construction: int = HNSW_EF_CONSTRUCTION
+    ef_search: int = HNSW_EF_SEARCH
 
     def to_json(self) -> dict[str, object]:
-        return {"kind": self.kind, "nlist": self.nlist, "nprobe": self.nprobe}
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> IndexParams:
+        return cls(**{k: v for k, v in d.items() if k in {f.name for f in fields(cls)}})
 
 
 def choose_params(n: int, d: int, kind: IndexKind | None = None) -> IndexParams:
@@ -55,9 +62,9 @@ def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> fa
     if params.kind == "flat":
         index: faiss.Index = faiss.IndexIDMap2(faiss.IndexFlatIP(d))
     elif params.kind == "hnsw":
-        hnsw = faiss.IndexHNSWFlat(d, HNSW_M, faiss.METRIC_INNER_PRODUCT)
-        hnsw.hnsw.efConstruction = HNSW_EF_CONSTRUCTION
-        hnsw.hnsw.efSearch = HNSW_EF_SEARCH
+        hnsw = faiss.IndexHNSWFlat(d, params.m, faiss.METRIC_INNER_PRODUCT)
+        hnsw.hnsw.efConstruction = params.ef_construction
+        hnsw.hnsw.efSearch = params.ef_search
         index = faiss.IndexIDMap2(hnsw)
     else:
         quantizer = faiss.IndexFlatIP(d)
@@ -80,4 +87,4 @@ def set_search_params(index: faiss.Index, params: IndexParams) -> None:
     if params.kind == "ivf":
         faiss.extract_index_ivf(index).nprobe = params.nprobe
     elif params.kind == "hnsw":
-        faiss.downcast_index(faiss.downcast_index(index).index).hnsw.efSearch = HNSW_EF_SEARCH
+        faiss.downcast_index(faiss.downcast_index(index).index).hnsw.efSearch = params.ef_search

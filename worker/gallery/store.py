@@ -97,7 +97,7 @@ class Gallery:
     @property
     def params(self) -> IndexParams | None:
         p = self.manifest.get("index")
-        return IndexParams(p["kind"], p["nlist"], p["nprobe"]) if p else None
+        return IndexParams.from_json(p) if p else None
 
     def __len__(self) -> int:
         return len(self._row_of)
