@@ -33,7 +33,8 @@ class SfMFailure(RuntimeError):
 
 @dataclass(frozen=True)
 class SfMConfig:
-    camera_model: Literal["PINHOLE", "SIMPLE_PINHOLE"] = "PINHOLE"
+    # Square pixels: one focal. Free fx, fy let weak synthetic/aerial geometry drift anisotropic.
+    camera_model: Literal["PINHOLE", "SIMPLE_PINHOLE"] = "SIMPLE_PINHOLE"
     single_camera: bool = True  # one drone, one camera: share intrinsics
     max_image_size: int = 1600  # SIFT working size
     max_num_features: int = 8192
