@@ -164,7 +164,9 @@ def composite(
             row_a.append((1 - trans[:, -1]).reshape(th, tw, 1))
         rows.append(torch.cat(row_c, dim=1))
         alpha_rows.append(torch.cat(row_a, dim=1))
-    return torch.cat(rows, dim=0), torch.cat(alpha_rows, dim=0)
+    # The zero terms keep both outputs in the autograd graph when nothing is visible.
+    zero = 0.0 * (means2d.sum() + conics.sum() + opacities.sum() + colors.sum())
+    return torch.cat(rows, dim=0) + zero, torch.cat(alpha_rows, dim=0) + zero
 
 
 def rasterize_torch(

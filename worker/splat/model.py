@@ -156,6 +156,8 @@ class GaussianModel:
         names = [p.name for p in v.properties]
 
         def cols(prefix: str, count: int) -> torch.Tensor:
+            if count == 0:
+                return torch.zeros(len(v["x"]), 0)
             return torch.from_numpy(
                 np.stack([np.asarray(v[f"{prefix}{i}"], np.float32) for i in range(count)], 1)
             )
