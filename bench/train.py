@@ -56,7 +56,7 @@ def make_scene(seed: int = 0) -> dict[str, torch.Tensor]:
              (-0.5, 0.6, 0.25, 0.25, 0.3), (0.0, 0.0, 0.3, 0.3, 0.15), (-1.0, 0.1, 0.2, 0.3, 0.25)]  # fmt: skip
     roofs = [(0.7, 0.3, 0.25), (0.5, 0.5, 0.55), (0.8, 0.75, 0.6), (0.3, 0.3, 0.35),
              (0.65, 0.2, 0.2), (0.9, 0.9, 0.85)]  # fmt: skip
-    for (cx, cy, wx, wy, h), roof in zip(boxes, roofs):
+    for (cx, cy, wx, wy, h), roof in zip(boxes, roofs, strict=False):
         for axis, sign in [(2, 1), (0, 1), (0, -1), (1, 1), (1, -1)]:
             # Face grid in its two in-plane axes.
             if axis == 2:

@@ -62,7 +62,7 @@ def test_gaussians_behind_camera_are_ignored_among_visible_ones():
     front = list(random_scene(40, 8))
     behind = list(random_scene(40, 9))
     behind[0] = behind[0] * torch.tensor([1.0, 1.0, -1.0])
-    mixed = [torch.cat([a, b]) for a, b in zip(front, behind)]
+    mixed = [torch.cat([a, b]) for a, b in zip(front, behind, strict=False)]
     img_f, _, _, _ = _grads(front)
     img_m, _, info, grads = _grads(mixed)
     torch.testing.assert_close(img_m, img_f)

@@ -53,7 +53,7 @@ def test_cpu_matches_float64_reference(camera, model, seed, opacity_lo, channels
     torch.testing.assert_close(info["radii"], info_r["radii"])
     if opacity_lo > 0.5:  # many pixels saturated: early termination was exercised
         assert float((alpha.detach() > 0.999).float().mean()) > 0.2
-    for name, g, gr in zip(NAMES, grads, grads_r):
+    for name, g, gr in zip(NAMES, grads, grads_r, strict=False):
         assert float(gr.norm()) > 0, name
         assert _rel(g, gr) < 1e-3, f"{model} d{name}: rel err {_rel(g, gr):.2e}"
 
@@ -72,7 +72,7 @@ def test_background_and_dtype_roundtrip(camera):
     empty = alpha[..., 0] == 0
     assert bool(empty.any())
     torch.testing.assert_close(img[empty], bg.double().expand(int(empty.sum()), 3))
-    for g, gr in zip(grads, grads_r):
+    for g, gr in zip(grads, grads_r, strict=False):
         assert _rel(g, gr) < 1e-3
 
 

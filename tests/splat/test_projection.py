@@ -66,7 +66,7 @@ def test_ortho_projects_known_points_to_known_pixels():
     # Depth does not change the size of an orthographic footprint.
     assert len(set(info["radii"].tolist())) == 1
     torch.testing.assert_close(info["depths"], torch.tensor([10.0, 10.0, 10.0, 3.0]))
-    for (u, v), c in zip(expect.long().tolist(), [0, 1, 2, 0]):
+    for (u, v), c in zip(expect.long().tolist(), [0, 1, 2, 0], strict=False):
         # The four pixels around each projected point show that point's colour only.
         patch = img[v - 1 : v + 1, u - 1 : u + 1].reshape(4, 3)
         assert (patch.argmax(dim=1) == c).all()

@@ -20,7 +20,7 @@ def _check(
     if not t.is_floating_point():
         raise ValueError(f"{name} must be a floating-point tensor, got {t.dtype}")
     want = "[" + ", ".join("*" if s is None else str(s) for s in shape) + "]"
-    if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape)):
+    if t.ndim != len(shape) or any(s is not None and s != d for s, d in zip(shape, t.shape, strict=False)):
         raise ValueError(f"{name} must have shape {want}, got {list(t.shape)}")
     if device is not None and t.device != device:
         raise ValueError(f"{name} is on {t.device}, expected {device} like means")

@@ -188,7 +188,7 @@ def train(
     ]
     # Fixed targets: their SSIM window statistics are computed once.
     stats = [None if cfg.random_background and m is not None else ssim.target_stats(t)
-             for t, m in zip(targets, masks)]  # fmt: skip
+             for t, m in zip(targets, masks, strict=False)]  # fmt: skip
     fixed_bg = torch.tensor(cfg.background, dtype=torch.float32)
 
     k_max = num_sh_bases(cfg.sh_degree)
