@@ -39,29 +39,38 @@ def dense_grid(size: int, step: int, patch: int, radius_frac: float) -> np.ndarr
     return pts[r + patch / 2 <= radius_frac * size]
 
 
-def dominant_orientations(gray: np.ndarray, pts: np.ndarray, sigma: float) -> np.ndarray:
-    """SIFT-style dominant gradient orientation (degrees) at each point: the peak of a
-    36-bin magnitude-weighted histogram in a Gaussian window, refined by a parabola."""
+def orientation_integral(gray: np.ndarray) -> np.ndarray:
+    """Integral image [H+1, W+1, 36] of magnitude-weighted gradient-orientation bin maps
+    (10-degree bins, each vote split linearly between its two nearest bins)."""
     g = gray.astype(np.float32)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
-    mag = np.hypot(gx, gy)
-    ang = (np.degrees(np.arctan2(gy, gx)) % 360.0) / 10.0
-    b0 = np.floor(ang).astype(np.int32) % 36
-    w1 = ang - np.floor(ang)
-    xi = np.clip(np.round(pts[:, 0]).astype(int), 0, g.shape[1] - 1)
-    yi = np.clip(np.round(pts[:, 1]).astype(int), 0, g.shape[0] - 1)
-    hist = np.empty((len(pts), 36), np.float32)
-    for b in range(36):
-        w = mag * ((b0 == b) * (1 - w1) + (((b0 + 1) % 36) == b) * w1)
-        hist[:, b] = cv2.GaussianBlur(w, (0, 0), sigma)[yi, xi]
+    mag = np.hypot(gx, gy).ravel()
+    ang = ((np.degrees(np.arctan2(gy, gx)) % 360.0) / 10.0).ravel()
+    b0 = np.floor(ang).astype(np.int64) % 36
+    w1 = (ang - np.floor(ang)) * mag
+    h, w = g.shape
+    maps = np.zeros((h * w, 36), np.float32)
+    rows = np.arange(h * w)
+    maps[rows, b0] = mag - w1
+    maps[rows, (b0 + 1) % 36] += w1
+    return cv2.integral(maps.reshape(h, w, 36), sdepth=cv2.CV_32F)  # 6x numpy's cumsum
+
+
+def dominant_orientations(integral: np.ndarray, pts: np.ndarray, window: float) -> np.ndarray:
+    """SIFT-style dominant gradient orientation (degrees, atan2(dy, dx), y down) at each point:
+    the peak of the 36-bin orientation histogram over a ``window`` x ``window`` box, refined by
+    a parabola. Box sums from :func:`orientation_integral` cost the same at every scale."""
+    h, w = integral.shape[0] - 1, integral.shape[1] - 1
+    r = max(1, int(round(window / 2)))
+    cx, cy = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
+    x0, x1 = np.clip(cx - r, 0, w), np.clip(cx + r + 1, 0, w)
+    y0, y1 = np.clip(cy - r, 0, h), np.clip(cy + r + 1, 0, h)
+    hist = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
     hist = (hist + np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) / 3  # smooth, as SIFT does
     k = hist.argmax(1)
-    lo, mid, hi = (
-        hist[np.arange(len(k)), (k - 1) % 36],
-        hist[np.arange(len(k)), k],
-        hist[np.arange(len(k)), (k + 1) % 36],
-    )
+    idx = np.arange(len(k))
+    lo, mid, hi = hist[idx, (k - 1) % 36], hist[idx, k], hist[idx, (k + 1) % 36]
     den = lo - 2 * mid + hi
     off = np.where(np.abs(den) > 1e-9, 0.5 * (lo - hi) / np.where(den == 0, 1, den), 0.0)
     return ((k + 0.5 + off) * 10.0) % 360.0
@@ -87,6 +96,7 @@ def dense_rootsift(
     size = gray.shape[0]
     c = (size - 1) / 2
     descs, centres = [], []
+    integral = orientation_integral(gray) if orientation == "dominant" else None
     for p in patches:
         pts = dense_grid(size, step, p, radius_frac)
         if orientation == "upright":
@@ -94,7 +104,8 @@ def dense_rootsift(
         elif orientation == "radial":
             angles = np.degrees(np.arctan2(pts[:, 1] - c, pts[:, 0] - c)) % 360.0
         else:
-            angles = dominant_orientations(gray, pts, sigma=p / 6)
+            assert integral is not None
+            angles = dominant_orientations(integral, pts, window=p / 2)
         # KeyPoint.angle is atan2(dy, dx) in image coordinates (y down), as computed here.
         kps = [
             cv2.KeyPoint(float(x), float(y), p / 6, float(a))
