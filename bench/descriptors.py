@@ -30,9 +30,9 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "dominant-k64-pca64": dict(orientation="dominant", pca_dim=64, words=64),
     "dominant-k32-pca64-rings2": dict(orientation="dominant", pca_dim=64, rings=2),
     "dominant-k32-pca64-rings3": dict(orientation="dominant", pca_dim=64, rings=3),
-    "lbp-only": dict(orientation="dominant", pca_dim=64, lbp_weight=1.0, vlad_off=True),
-    "radial-hist-only": dict(orientation="dominant", pca_dim=64, radial_weight=1.0, vlad_off=True),
-    "fourier-only": dict(orientation="dominant", pca_dim=64, fourier_weight=1.0, vlad_off=True),
+    "lbp-riu2-only": dict(lbp_weight=1.0, vlad_off=True),
+    "radial-gradient-rings-only": dict(radial_weight=1.0, vlad_off=True),
+    "polar-fourier-only": dict(fourier_weight=1.0, vlad_off=True),
     "dominant-k32-pca64+lbp+radial": dict(
         orientation="dominant", pca_dim=64, lbp_weight=0.5, radial_weight=0.5
     ),

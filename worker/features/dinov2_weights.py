@@ -16,6 +16,7 @@ import json
 import math
 import re
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 
 import torch
@@ -60,9 +61,16 @@ class LoadedWeights:
 
 
 def hash_files(files: tuple[Path, ...]) -> str:
+    """sha256 over the files' bytes (GBs for ViT-g: cached per path, size and mtime)."""
+    stats = tuple((str(f.resolve()), f.stat().st_size, f.stat().st_mtime_ns) for f in files)
+    return _hash_files(stats)
+
+
+@lru_cache(maxsize=16)
+def _hash_files(stats: tuple[tuple[str, int, int], ...]) -> str:
     h = hashlib.sha256()
-    for f in files:
-        with open(f, "rb") as fh:
+    for path, _, _ in stats:
+        with open(path, "rb") as fh:
             while chunk := fh.read(1 << 22):
                 h.update(chunk)
     return h.hexdigest()
