@@ -20,7 +20,15 @@ from pathlib import Path
 import faiss
 import numpy as np
 
-from worker.gallery.index import IndexParams, build_index, choose_params
+from worker.gallery.index import (
+    HNSW_EF_CONSTRUCTION,
+    HNSW_M,
+    HNSW_PCA_DIM,
+    IndexParams,
+    build_index,
+    choose_params,
+    hnsw_of,
+)
 
 
 def synthetic(n: int, d: int, n_queries: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
@@ -90,6 +98,7 @@ def bench_search(
     hnsw_m: int,
     hnsw_efc: int,
     skip_ivf: bool,
+    pca_dim: int,
 ) -> None:
     print(f"D={d}, {n_queries} queries, k=10, faiss threads={faiss.omp_get_max_threads()}")
     print(f"{'N':>8s} {'index':24s} {'build s':>8s} {'ms/query':>9s} {'recall@10':>9s}")
@@ -109,15 +118,22 @@ def bench_search(
             _bench_ivf(x, ids, q, truth, n, choose_params(n, d, "ivf"))
 
         if n <= hnsw_max:
-            hp = IndexParams("hnsw", m=hnsw_m, ef_construction=hnsw_efc)
+            hp = IndexParams("hnsw", m=hnsw_m, ef_construction=hnsw_efc, pca_dim=pca_dim)
             t = time.perf_counter()
             hnsw = build_index(x, ids, hp)
             tb = time.perf_counter() - t
-            inner = faiss.downcast_index(faiss.downcast_index(hnsw).index)
+            default = choose_params(n, d)
             for ef in (64, 128, 256):
-                inner.hnsw.efSearch = ef
+                hnsw_of(hnsw).hnsw.efSearch = ef
                 _, found = hnsw.search(q, 10)
-                tag = f"hnsw{hnsw_m} efC={hnsw_efc} ef={ef}"
+                pca = f"PCA{pca_dim}," if 0 < pca_dim < d else ""
+                star = (
+                    " *"
+                    if (ef, hp.m, hp.pca_dim, hp.ef_construction)
+                    == (default.ef_search, default.m, default.pca_dim, default.ef_construction)
+                    else ""
+                )
+                tag = f"{pca}HNSW{hnsw_m} efC={hnsw_efc} ef={ef}{star}"
                 print(
                     f"{n:8d} {tag:24s} {tb:8.1f} {latency_ms(hnsw, q):9.2f} "
                     f"{recall_at(found, truth):9.3f}",
@@ -176,8 +192,9 @@ def main() -> None:
     s.add_argument("--dim", type=int, default=768)
     s.add_argument("--queries", type=int, default=200)
     s.add_argument("--hnsw-max", type=int, default=100_000, help="skip HNSW builds above this")
-    s.add_argument("--hnsw-m", type=int, default=32)
-    s.add_argument("--hnsw-efc", type=int, default=80)
+    s.add_argument("--hnsw-m", type=int, default=HNSW_M)
+    s.add_argument("--hnsw-efc", type=int, default=HNSW_EF_CONSTRUCTION)
+    s.add_argument("--pca", type=int, default=HNSW_PCA_DIM, help="HNSW in PCA dims (0: none)")
     s.add_argument("--skip-ivf", action="store_true")
     t = sub.add_parser("throughput")
     t.add_argument("--tiles", type=int, default=32)
@@ -192,6 +209,7 @@ def main() -> None:
             args.hnsw_m,
             args.hnsw_efc,
             args.skip_ivf,
+            args.pca,
         )
     else:
         bench_throughput(args.tiles, args.size)

@@ -105,19 +105,24 @@ def test_remove_and_recover_lost_index(tmp_path: Path, db: str) -> None:
     assert g3.search(_vectors(3, seed=5)[2], k=1)[0][0].tile_id == "t00102"
 
 
-@pytest.mark.parametrize("kind", ["hnsw", "ivf"])
+@pytest.mark.parametrize(("kind", "pca"), [("hnsw", 0), ("hnsw", 8), ("ivf", 0)])
 def test_approximate_index_above_threshold(
-    tmp_path: Path, db: str, monkeypatch: pytest.MonkeyPatch, kind: str
+    tmp_path: Path, db: str, monkeypatch: pytest.MonkeyPatch, kind: str, pca: int
 ) -> None:
     monkeypatch.setattr(index_mod, "EXACT_MAX_FLOATS", 500 * 16)
     monkeypatch.setattr(index_mod, "APPROX_KIND", kind)
+    monkeypatch.setattr(index_mod, "HNSW_PCA_DIM", pca)
     g = Gallery.open(tmp_path, db)
     # Clustered data (like real descriptors), queries are slightly perturbed gallery vectors.
     rng = np.random.default_rng(0)
     centres = rng.normal(size=(40, 16))
-    vecs = l2_normalise(centres[rng.integers(0, 40, 3000)] + 0.3 * rng.normal(size=(3000, 16)))
-    g.add(_tiles(3000), vecs, RandomProjection())
+    vecs = l2_normalise(centres[rng.integers(0, 40, 2000)] + 0.3 * rng.normal(size=(2000, 16)))
+    g.add(_tiles(2000), vecs, RandomProjection())
     assert g.params is not None and g.params.kind == kind
+    if pca:  # graph over PCA vectors, exact re-ranking with the full ones
+        assert isinstance(
+            index_mod.faiss.downcast_index(g.index.index), index_mod.faiss.IndexRefine
+        )
     q = l2_normalise(vecs[:200] + 0.02 * rng.normal(size=(200, 16)))
     top1 = [h[0].tile_id for h in g.search(q, k=1)]
     assert np.mean([t == f"t{i:05d}" for i, t in enumerate(top1)]) >= 0.95
@@ -125,7 +130,7 @@ def test_approximate_index_above_threshold(
     assert reopened.params == g.params
     assert [h[0].tile_id for h in reopened.search(q[:20], k=1)] == top1[:20]
     reopened.remove(["t00001"])  # HNSW rebuilds, IVF deletes in place
-    assert len(reopened) == 2999 and reopened.index.ntotal == 2999
+    assert len(reopened) == 1999 and reopened.index.ntotal == 1999
     assert reopened.search(vecs[1], k=1)[0][0].tile_id != "t00001"
 
 

@@ -1,11 +1,13 @@
 """FAISS inner-product index over unit vectors (cosine), with ids = vector rows.
 
 Exact search (``IndexFlatIP``) while a query scans at most ``EXACT_MAX_FLOATS`` floats (a few
-ms on one core); above that HNSW, chosen over IVF-Flat by ``bench/gallery.py``: its recall@10
-holds (>= 0.95) on data where IVF needs to probe a large share of its lists, it adds vectors
-incrementally without retraining, and its build time (minutes per million on 2 cores) is small
-next to extracting features of a million tiles. HNSW cannot delete: ``remove`` rebuilds it.
-Every kind stores explicit ids so removed rows leave holes instead of renumbering.
+ms on one core); above that an HNSW graph over PCA-reduced vectors whose candidates are
+re-ranked with the exact full vectors (``PCA128,HNSW32,RFlat``). ``bench/gallery.py`` chose it
+over IVF-Flat (whose recall@10 stays far below 0.95 at nprobe = nlist/16 on our test data) and
+over HNSW on the full vectors (same recall, several times the build time on 2 cores: graph
+construction cost grows with D). It adds vectors incrementally without retraining; HNSW cannot
+delete, so ``remove`` rebuilds it. Every kind stores explicit ids so removed rows leave holes
+instead of renumbering.
 """
 
 from __future__ import annotations
@@ -23,7 +25,10 @@ EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query (~5 ms
 APPROX_KIND: IndexKind = "hnsw"
 IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
 IVF_PROBE_FRACTION = 1 / 32  # lists probed; bench/gallery.py: recall@10 >= 0.95
-HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 80, 128
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 128
+HNSW_PCA_DIM = 128  # graph built in this many PCA dimensions (0: full vectors)
+REFINE_K_FACTOR = 8  # exact re-ranking of k * this graph candidates
+PCA_TRAIN_MAX = 100_000
 
 
 @dataclass(frozen=True)
@@ -34,6 +39,8 @@ class IndexParams:
     m: int = HNSW_M  # HNSW
     ef_construction: int = HNSW_EF_CONSTRUCTION
     ef_search: int = HNSW_EF_SEARCH
+    pca_dim: int = HNSW_PCA_DIM
+    k_factor: int = REFINE_K_FACTOR
 
     def to_json(self) -> dict[str, object]:
         return asdict(self)
@@ -51,6 +58,15 @@ def choose_params(n: int, d: int, kind: IndexKind | None = None) -> IndexParams:
         # 1M x 768 (4 sqrt(n) lists would cost 16x that for little latency gain).
         nlist = 2 ** max(4, round(math.log2(math.sqrt(max(n, 1)))))
         return IndexParams("ivf", nlist, max(1, round(nlist * IVF_PROBE_FRACTION)))
+    if kind == "hnsw":  # module settings read at call time (tests and benches vary them)
+        return IndexParams(
+            "hnsw",
+            m=HNSW_M,
+            ef_construction=HNSW_EF_CONSTRUCTION,
+            ef_search=HNSW_EF_SEARCH,
+            pca_dim=HNSW_PCA_DIM,
+            k_factor=REFINE_K_FACTOR,
+        )
     return IndexParams(kind)
 
 
@@ -62,10 +78,23 @@ def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> fa
     if params.kind == "flat":
         index: faiss.Index = faiss.IndexIDMap2(faiss.IndexFlatIP(d))
     elif params.kind == "hnsw":
-        hnsw = faiss.IndexHNSWFlat(d, params.m, faiss.METRIC_INNER_PRODUCT)
+        use_pca = 0 < params.pca_dim < d and len(vectors) >= 4 * params.pca_dim
+        hnsw = faiss.IndexHNSWFlat(
+            params.pca_dim if use_pca else d, params.m, faiss.METRIC_INNER_PRODUCT
+        )
         hnsw.hnsw.efConstruction = params.ef_construction
         hnsw.hnsw.efSearch = params.ef_search
-        index = faiss.IndexIDMap2(hnsw)
+        if use_pca:
+            pca = faiss.PCAMatrix(d, params.pca_dim)
+            pre = faiss.IndexPreTransform(pca, hnsw)
+            refine = faiss.IndexRefineFlat(pre)  # keeps the full vectors for re-ranking
+            refine.k_factor = params.k_factor
+            n_train = min(len(vectors), PCA_TRAIN_MAX)
+            sample = np.random.default_rng(0).choice(len(vectors), n_train, replace=False)
+            refine.train(vectors[np.sort(sample)])
+            index = faiss.IndexIDMap2(refine)
+        else:
+            index = faiss.IndexIDMap2(hnsw)
     else:
         quantizer = faiss.IndexFlatIP(d)
         ivf = faiss.IndexIVFFlat(quantizer, d, params.nlist, faiss.METRIC_INNER_PRODUCT)
@@ -87,4 +116,15 @@ def set_search_params(index: faiss.Index, params: IndexParams) -> None:
     if params.kind == "ivf":
         faiss.extract_index_ivf(index).nprobe = params.nprobe
     elif params.kind == "hnsw":
-        faiss.downcast_index(faiss.downcast_index(index).index).hnsw.efSearch = params.ef_search
+        hnsw_of(index).hnsw.efSearch = params.ef_search
+        inner = faiss.downcast_index(faiss.downcast_index(index).index)
+        if isinstance(inner, faiss.IndexRefine):
+            inner.k_factor = params.k_factor
+
+
+def hnsw_of(index: faiss.Index) -> faiss.IndexHNSW:
+    """The HNSW graph inside an index made by :func:`build_index` (``kind="hnsw"``)."""
+    inner = faiss.downcast_index(faiss.downcast_index(index).index)
+    if isinstance(inner, faiss.IndexRefine):
+        inner = faiss.downcast_index(faiss.downcast_index(inner.base_index).index)
+    return inner

@@ -349,7 +349,10 @@ class Gallery:
             return [[] for _ in range(len(q))]
         if q.shape[1] != self.dim:
             raise GalleryError(f"query dimension {q.shape[1]} != gallery dimension {self.dim}")
-        scores, rows = self.index.search(q, min(k, len(self)))
+        # At least 10 so a PCA graph hands >= 10 * k_factor candidates to the exact re-ranking.
+        k_eff = min(max(k, 10), len(self))
+        scores, rows = self.index.search(q, k_eff)
+        scores, rows = scores[:, :k], rows[:, :k]
         found = {int(r) for r in rows.ravel() if r >= 0}
         meta = self._metadata_by_row(found)
         return [
