@@ -96,7 +96,8 @@ def index_gallery(
     scan = scan_gallery(path, layout, csv)
     gallery = Gallery.open(settings)
     name = extractor or gallery.extractor_name or settings.extractor
-    weights = weights if weights is not None else settings.weights
+    if weights is None and name.startswith("dinov2"):  # GEOLOC_WEIGHTS is DINOv2's
+        weights = settings.weights
     device = settings.resolved_device
     log.info(
         "index %s (%s, csv=%s) with %s on %s", scan.root, scan.layout, scan.csv_path, name, device
