@@ -75,6 +75,9 @@ class TrainConfig:
     seed: int = 0
     backend: Backend = "auto"
     log_every: int = 1  # progress callback period (iterations)
+    # torch intra-op threads while training (restored afterwards). The per-iteration torch ops
+    # are small; on a busy 2-core machine 2 threads made an iteration 2-6x slower than 1.
+    torch_threads: int | None = 1
 
     def resolved(self) -> dict[str, int]:
         if self.iterations < 1:
@@ -171,6 +174,18 @@ def train(
     ``progress(iteration, loss, num_gaussians)`` is called every ``config.log_every`` iterations.
     """
     cfg = config or TrainConfig()
+    threads = torch.get_num_threads()
+    if cfg.torch_threads is not None:
+        torch.set_num_threads(cfg.torch_threads)
+    try:
+        return _train(views, init, cfg, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(
+    views: list[TrainView], init: GaussianModel, cfg: TrainConfig, progress: ProgressFn | None
+) -> GaussianModel:
     sched = cfg.resolved()
     if not views:
         raise ValueError("need at least one training view")
