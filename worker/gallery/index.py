@@ -25,7 +25,7 @@ EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query (~5 ms
 APPROX_KIND: IndexKind = "hnsw"
 IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
 IVF_PROBE_FRACTION = 1 / 32  # lists probed; bench/gallery.py: recall@10 >= 0.95
-HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 128
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 256  # bench: recall@10 0.97 at 100k
 HNSW_PCA_DIM = 128  # graph built in this many PCA dimensions (0: full vectors)
 REFINE_K_FACTOR = 8  # exact re-ranking of k * this graph candidates
 PCA_TRAIN_MAX = 100_000
