@@ -30,6 +30,8 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "dominant-k64-pca64": dict(orientation="dominant", pca_dim=64, words=64),
     "dominant-k32-pca64-rings2": dict(orientation="dominant", pca_dim=64, rings=2),
     "dominant-k32-pca64-rings3": dict(orientation="dominant", pca_dim=64, rings=3),
+    "dominant-k64-pca64-rings2": dict(orientation="dominant", pca_dim=64, words=64, rings=2),
+    "radial-k32-pca64-rings2": dict(orientation="radial", pca_dim=64, rings=2),
     "lbp-riu2-only": dict(lbp_weight=1.0, vlad_off=True),
     "radial-gradient-rings-only": dict(radial_weight=1.0, vlad_off=True),
     "polar-fourier-only": dict(fourier_weight=1.0, vlad_off=True),

@@ -39,9 +39,11 @@ def dense_grid(size: int, step: int, patch: int, radius_frac: float) -> np.ndarr
     return pts[r + patch / 2 <= radius_frac * size]
 
 
-def orientation_integral(gray: np.ndarray) -> np.ndarray:
-    """Integral image [H+1, W+1, 36] of magnitude-weighted gradient-orientation bin maps
-    (10-degree bins, each vote split linearly between its two nearest bins)."""
+def orientation_maps(gray: np.ndarray) -> np.ndarray:
+    """Magnitude-weighted gradient-orientation votes [H/2, W/2, 36] (10-degree bins, each vote
+    split linearly between its two nearest bins), area-averaged to half resolution: the
+    orientation windows are Gaussians of sigma >= 4 px, so blurring at half resolution gives the
+    same histograms ~10x faster than 36 full-resolution blurs per scale."""
     g = gray.astype(np.float32)
     gx = cv2.Sobel(g, cv2.CV_32F, 1, 0, ksize=3)
     gy = cv2.Sobel(g, cv2.CV_32F, 0, 1, ksize=3)
@@ -54,20 +56,19 @@ def orientation_integral(gray: np.ndarray) -> np.ndarray:
     rows = np.arange(h * w)
     maps[rows, b0] = mag - w1
     maps[rows, (b0 + 1) % 36] += w1
-    return cv2.integral(maps.reshape(h, w, 36), sdepth=cv2.CV_32F)  # 6x numpy's cumsum
+    return cv2.resize(maps.reshape(h, w, 36), (w // 2, h // 2), interpolation=cv2.INTER_AREA)
 
 
-def dominant_orientations(integral: np.ndarray, pts: np.ndarray, window: float) -> np.ndarray:
+def dominant_orientations(maps: np.ndarray, pts: np.ndarray, sigma: float) -> np.ndarray:
     """SIFT-style dominant gradient orientation (degrees, atan2(dy, dx), y down) at each point:
-    the peak of the 36-bin orientation histogram over a ``window`` x ``window`` box, refined by
-    a parabola. Box sums from :func:`orientation_integral` cost the same at every scale."""
-    h, w = integral.shape[0] - 1, integral.shape[1] - 1
-    r = max(1, int(round(window / 2)))
-    cx, cy = np.round(pts[:, 0]).astype(int), np.round(pts[:, 1]).astype(int)
-    x0, x1 = np.clip(cx - r, 0, w), np.clip(cx + r + 1, 0, w)
-    y0, y1 = np.clip(cy - r, 0, h), np.clip(cy + r + 1, 0, h)
-    hist = integral[y1, x1] - integral[y0, x1] - integral[y1, x0] + integral[y0, x0]
-    hist = (hist + np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) / 3  # smooth, as SIFT does
+    the peak of the 36-bin histogram in a Gaussian window of ``sigma`` (full-resolution pixels)
+    over :func:`orientation_maps`, smoothed and refined by a parabola as SIFT does."""
+    blurred = cv2.GaussianBlur(maps, (0, 0), sigma / 2)
+    hh, ww = maps.shape[:2]
+    xi = np.clip(np.round((pts[:, 0] - 0.5) / 2).astype(int), 0, ww - 1)
+    yi = np.clip(np.round((pts[:, 1] - 0.5) / 2).astype(int), 0, hh - 1)
+    hist = blurred[yi, xi]
+    hist = (hist + np.roll(hist, 1, 1) + np.roll(hist, -1, 1)) / 3
     k = hist.argmax(1)
     idx = np.arange(len(k))
     lo, mid, hi = hist[idx, (k - 1) % 36], hist[idx, k], hist[idx, (k + 1) % 36]
@@ -96,7 +97,7 @@ def dense_rootsift(
     size = gray.shape[0]
     c = (size - 1) / 2
     descs, centres = [], []
-    integral = orientation_integral(gray) if orientation == "dominant" else None
+    maps = orientation_maps(gray) if orientation == "dominant" else None
     for p in patches:
         pts = dense_grid(size, step, p, radius_frac)
         if orientation == "upright":
@@ -104,8 +105,8 @@ def dense_rootsift(
         elif orientation == "radial":
             angles = np.degrees(np.arctan2(pts[:, 1] - c, pts[:, 0] - c)) % 360.0
         else:
-            assert integral is not None
-            angles = dominant_orientations(integral, pts, window=p / 2)
+            assert maps is not None
+            angles = dominant_orientations(maps, pts, sigma=p / 6)
         # KeyPoint.angle is atan2(dy, dx) in image coordinates (y down), as computed here.
         kps = [
             cv2.KeyPoint(float(x), float(y), p / 6, float(a))
