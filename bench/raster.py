@@ -6,7 +6,7 @@ Pinhole: 53 deg FOV; ortho: the box's 2.4 units span the image. Both backends ge
 float32 inputs; the loss is a random weighting of image and alpha. Times are medians (wall
 clock) after a warm-up call that compiles the kernels; the reference is timed on fewer runs.
 
-    python bench/raster.py [--reps 15] [--ref-reps 2] [--sizes 128 256] [--counts 5000 20000 50000]
+    python bench/raster.py [--reps 15] [--ref-reps 2] [--sizes 128 256] [--threads 1 2]
 """
 
 from __future__ import annotations
@@ -63,26 +63,40 @@ def main() -> None:
     ap.add_argument("--ref-reps", type=int, default=2)
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--counts", type=int, nargs="+", default=[5000, 20000, 50000])
+    ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
+                    help="numba thread counts to time the compiled backend with")
     args = ap.parse_args()
+    import numba
+
+    # Single-threaded torch for both: the glue around the kernels and the reference's small
+    # per-tile ops both ran faster with 1 thread than 2 on this (shared) 2-core machine.
+    torch.set_num_threads(1)
 
     load0 = os.getloadavg()[0]
     warm = scene(500)
     for model in ("pinhole", "ortho"):  # compile (or load from cache) before timing
         time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1)
 
-    print(f"torch threads: {torch.get_num_threads()}, cpus: {os.cpu_count()}, "
-          f"load average at start: {load0:.1f}")  # fmt: skip
-    print("| camera | size | Gaussians | tile pairs | cpu fwd+bwd (ms) | torch ref (ms) | speed-up |")
-    print("|---|---:|---:|---:|---:|---:|---:|")
+    print(f"cpus: {os.cpu_count()}, torch threads: 1, load average at start: {load0:.1f}")
+    head = "".join(f" cpu {t}T (ms) |" for t in args.threads)
+    ratio = "".join(f" speed-up {t}T |" for t in args.threads)
+    print(f"| camera | size | Gaussians | tile pairs |{head} torch ref (ms) |{ratio}")
+    print("|---|---:|---:|---:|" + "---:|" * (2 * len(args.threads) + 1))
     for model in ("pinhole", "ortho"):
         for size in args.sizes:
             K = camera(size, model)
             for n in args.counts:
                 params = scene(n)
-                t_cpu, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
+                t_cpu = []
+                for t in args.threads:
+                    numba.set_num_threads(t)
+                    dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
+                    t_cpu.append(dt)
                 t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
-                print(f"| {model} | {size} | {n} | {n_isect} | {1e3 * t_cpu:.1f} | "
-                      f"{1e3 * t_ref:.0f} | {t_ref / t_cpu:.0f}x |", flush=True)  # fmt: skip
+                cells = "".join(f" {1e3 * t:.1f} |" for t in t_cpu)
+                ratios = "".join(f" {t_ref / t:.0f}x |" for t in t_cpu)
+                print(f"| {model} | {size} | {n} | {n_isect} |{cells} {1e3 * t_ref:.0f} |{ratios}",
+                      flush=True)  # fmt: skip
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 

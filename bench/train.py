@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import time
 
 import numpy as np
@@ -124,9 +125,11 @@ def main() -> None:
     ap.add_argument("--size", type=int, default=256)
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--sh-degree", type=int, default=3)
+    ap.add_argument("--save", help="write the trained model to this .ply")
     args = ap.parse_args()
 
     torch.manual_seed(0)
+    load0 = os.getloadavg()[0]
     scene = make_scene()
     t0 = time.perf_counter()
     train_views = ring_views(scene, args.views, args.size, 1.4, 0.0)
@@ -144,6 +147,7 @@ def main() -> None:
     log: list[tuple[int, float, int]] = []
     every = max(1, args.iterations // 10)
     t0 = time.perf_counter()
+    c0 = time.process_time()
     model = train(
         train_views,
         init,
@@ -151,6 +155,9 @@ def main() -> None:
         progress=lambda i, loss, n: log.append((i, loss, n)) if i % every == 0 else None,
     )
     t_train = time.perf_counter() - t0
+    cpu_train = time.process_time() - c0
+    if args.save:
+        model.save_ply(args.save)
 
     bg = torch.tensor([0.6, 0.7, 0.85])
     with torch.no_grad():
@@ -165,13 +172,14 @@ def main() -> None:
     for i, loss, n in log:
         print(f"{i:>6} {loss:>8.4f} {n:>10}")
     print()
-    print(
-        "| iterations | train time (s) | ms/iter | final Gaussians | held-out PSNR (dB) | init PSNR |"
-    )
-    print("|---:|---:|---:|---:|---:|---:|")
+    # CPU time (all threads) is reported too: on a shared machine wall time includes waiting.
+    print(f"load average: {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
+    print("| iterations | wall (s) | ms/iter | CPU (s) | final Gaussians | held-out PSNR (dB) "
+          "| init PSNR |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|")
     print(f"| {args.iterations} | {t_train:.1f} | {1e3 * t_train / args.iterations:.1f} | "
-          f"{model.num_gaussians} | {np.mean(scores):.2f} | {np.mean(init_scores):.2f} |")  # fmt: skip
-
+          f"{cpu_train:.1f} | {model.num_gaussians} | {np.mean(scores):.2f} | "
+          f"{np.mean(init_scores):.2f} |")  # fmt: skip
 
 if __name__ == "__main__":
     main()

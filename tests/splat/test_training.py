@@ -21,7 +21,11 @@ from worker.splat import (
 
 
 def _scene(n: int = 900) -> dict[str, torch.Tensor]:
-    """A 2 x 2 textured ground plane made of flat ground-truth Gaussians, plus one block."""
+    """A 2 x 2 textured ground plane made of flat ground-truth Gaussians, plus one block.
+
+    Ground truth is rendered by the compiled backend (test_gradients checks it against the
+    reference) because the reference would dominate this test's run time.
+    """
     side = int(math.sqrt(n))
     g = (torch.arange(side) + 0.5) / side * 2 - 1
     gx, gy = torch.meshgrid(g, g, indexing="ij")
@@ -53,7 +57,7 @@ def _views(scene: dict[str, torch.Tensor], n: int, phase: float, size: int = 48)
         with torch.no_grad():
             img, _, _ = rasterize(scene["means"], scene["quats"], scene["scales"],
                                   scene["opacities"], scene["colors"], vm, K, size, size,
-                                  backend="torch")  # fmt: skip
+                                  backend="cpu")  # fmt: skip
         out.append(TrainView(img, vm, K, size, size))
     # One top-down orthographic view: the trainer handles both camera models.
     vm = look_at(torch.tensor([0.0, 0.0, 3.0]), torch.zeros(3), up=torch.tensor([0.0, 1.0, 0.0]))
@@ -61,7 +65,7 @@ def _views(scene: dict[str, torch.Tensor], n: int, phase: float, size: int = 48)
     with torch.no_grad():
         img, _, _ = rasterize(*(scene[k] for k in ("means", "quats", "scales", "opacities",
                                                    "colors")),
-                              vm, Ko, size, size, camera_model="ortho", backend="torch")  # fmt: skip
+                              vm, Ko, size, size, camera_model="ortho", backend="cpu")  # fmt: skip
     out.append(TrainView(img, vm, Ko, size, size, camera_model="ortho"))
     return out
 
