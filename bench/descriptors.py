@@ -38,6 +38,9 @@ CANDIDATES: dict[str, dict[str, object]] = {
     "dominant-k32-pca64+lbp+radial": dict(
         orientation="dominant", pca_dim=64, lbp_weight=0.5, radial_weight=0.5
     ),
+    "dominant-k64-pca64-rings2+lbp+radial": dict(
+        orientation="dominant", pca_dim=64, words=64, rings=2, lbp_weight=0.5, radial_weight=0.5
+    ),
 }
 
 

@@ -138,8 +138,9 @@ def lbp_riu2_hist(gray: np.ndarray, radii: tuple[int, ...] = (1, 2, 4), p: int =
         for i in range(p):
             a = 2 * np.pi * i / p
             dx, dy = rad * np.cos(a), -rad * np.sin(a)
-            mapx = (np.arange(m, size - m, dtype=np.float32) + dx)[None].repeat(size - 2 * m, 0)
-            mapy = (np.arange(m, size - m, dtype=np.float32) + dy)[:, None].repeat(size - 2 * m, 1)
+            span = np.arange(m, size - m, dtype=np.float32)
+            mapx = np.repeat((span + np.float32(dx))[None], size - 2 * m, 0)
+            mapy = np.repeat((span + np.float32(dy))[:, None], size - 2 * m, 1)
             nb = cv2.remap(g, mapx, mapy, cv2.INTER_LINEAR)
             codes[..., i] = nb >= centre + 1.0  # +1 grey level: flat noise is not texture
         transitions = (codes != np.roll(codes, 1, axis=2)).sum(2)

@@ -35,9 +35,9 @@ class OfflineConfig:
     orientation: Orientation = "dominant"
     step: int = 8
     patches: tuple[int, ...] = (24, 40, 64)  # descriptor supports, pixels
-    words: int = 32
+    words: int = 64
     pca_dim: int = 64  # 0 keeps RootSIFT's 128 dimensions
-    rings: int = 1  # equal-area concentric rings for VLAD pooling
+    rings: int = 2  # equal-area concentric rings for VLAD pooling
     lbp_weight: float = 0.0
     radial_weight: float = 0.0
     fourier_weight: float = 0.0
