@@ -8,8 +8,8 @@ concatenated with rotation-invariant texture statistics. The default configurati
 ``bench/descriptors.py`` among the alternatives this module implements (R@1 on ideal renders,
 +-15 m / any yaw / other lighting; and on a hard variant, +-40 m, 60 overlapping tiles, blurred
 noisy renders): upright 14 % / 8 %, radial orientation 100 % / 47 %, dominant k32 88-94 % /
-52 %, dominant k64 + 2 rings (default) 100 % / 60 % (R@5 97 %); LBP, radial-gradient rings and
-polar-Fourier statistics alone reach 5-17 % and add nothing in combination.
+52 %, dominant k64 + 2 rings (default) 100 % / 60 % (R@5 97 %); alone, LBP riu2 6 % / 5 %,
+radial-gradient rings 36 % / 10 %, polar Fourier 32 % / 7 %; adding LBP + rings changes nothing.
 """
 
 from __future__ import annotations

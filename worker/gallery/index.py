@@ -5,9 +5,11 @@ ms on one core); above that an HNSW graph over PCA-reduced vectors whose candida
 re-ranked with the exact full vectors (``PCA128,HNSW32,RFlat``). ``bench/gallery.py`` chose it
 over IVF-Flat (whose recall@10 stays far below 0.95 at nprobe = nlist/16 on our test data) and
 over HNSW on the full vectors (same recall, several times the build time on 2 cores: graph
-construction cost grows with D). It adds vectors incrementally without retraining; HNSW cannot
-delete, so ``remove`` rebuilds it. Every kind stores explicit ids so removed rows leave holes
-instead of renumbering.
+construction cost grows with D). Measured recall@10 vs exact, 768-d, on 2 shared cores:
+0.998 at 10k, 0.969 at 100k (1.1 ms/query), but only 0.78 at 1M (ef 256, build 620 s) on the
+benchmark's pessimistic data: 1M tiles need a larger graph (M, efConstruction) than was built.
+It adds vectors incrementally without retraining; HNSW cannot delete, so ``remove`` rebuilds
+it. Every kind stores explicit ids so removed rows leave holes instead of renumbering.
 """
 
 from __future__ import annotations
