@@ -21,44 +21,46 @@ def rgb_to_sh(rgb: torch.Tensor) -> torch.Tensor:
     return (rgb - 0.5) / C0
 
 
+def sh_basis(degree: int, dirs: torch.Tensor) -> torch.Tensor:  # [N, 3] -> [N, (degree+1)^2]
+    """Real SH basis functions (3DGS sign convention) at unit directions."""
+    if not 0 <= degree <= 3:
+        raise ValueError(f"SH degree must be 0..3, got {degree}")
+    x, y, z = dirs.unbind(-1)
+    cols = [torch.full_like(x, C0)]
+    if degree >= 1:
+        cols += [-C1 * y, C1 * z, -C1 * x]
+    if degree >= 2:
+        xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
+        cols += [C2[0] * xy, C2[1] * yz, C2[2] * (2.0 * zz - xx - yy), C2[3] * xz,
+                 C2[4] * (xx - yy)]  # fmt: skip
+    if degree >= 3:
+        cols += [
+            C3[0] * y * (3.0 * xx - yy),
+            C3[1] * xy * z,
+            C3[2] * y * (4.0 * zz - xx - yy),
+            C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy),
+            C3[4] * x * (4.0 * zz - xx - yy),
+            C3[5] * z * (xx - yy),
+            C3[6] * x * (xx - yy),
+        ]
+    return torch.stack(cols, dim=-1)
+
+
 def eval_sh(
     degree: int,
     sh: torch.Tensor,  # [N, K, D], K >= (degree + 1)^2
     dirs: torch.Tensor,  # [N, 3] unit view directions (camera -> Gaussian)
 ) -> torch.Tensor:  # [N, D]
-    """Sum of the first (degree+1)^2 SH bands, without the 3DGS +0.5 offset."""
-    if not 0 <= degree <= 3:
-        raise ValueError(f"SH degree must be 0..3, got {degree}")
-    if sh.shape[1] < num_sh_bases(degree):
-        raise ValueError(f"degree {degree} needs {num_sh_bases(degree)} SH coefficients")
-    out = C0 * sh[:, 0]
-    if degree == 0:
-        return out
-    x, y, z = (dirs[:, i : i + 1] for i in range(3))
-    out = out - C1 * y * sh[:, 1] + C1 * z * sh[:, 2] - C1 * x * sh[:, 3]
-    if degree == 1:
-        return out
-    xx, yy, zz, xy, yz, xz = x * x, y * y, z * z, x * y, y * z, x * z
-    out = (
-        out
-        + C2[0] * xy * sh[:, 4]
-        + C2[1] * yz * sh[:, 5]
-        + C2[2] * (2.0 * zz - xx - yy) * sh[:, 6]
-        + C2[3] * xz * sh[:, 7]
-        + C2[4] * (xx - yy) * sh[:, 8]
-    )
-    if degree == 2:
-        return out
-    return (
-        out
-        + C3[0] * y * (3.0 * xx - yy) * sh[:, 9]
-        + C3[1] * xy * z * sh[:, 10]
-        + C3[2] * y * (4.0 * zz - xx - yy) * sh[:, 11]
-        + C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[:, 12]
-        + C3[4] * x * (4.0 * zz - xx - yy) * sh[:, 13]
-        + C3[5] * z * (xx - yy) * sh[:, 14]
-        + C3[6] * x * (xx - yy) * sh[:, 15]
-    )
+    """Sum of the first (degree+1)^2 SH bands, without the 3DGS +0.5 offset.
+
+    One batched product with the basis: autograd then needs a single op's backward instead of
+    dozens of [N, D] elementwise ones (the difference dominated CPU training time).
+    """
+    k = num_sh_bases(degree)
+    if sh.shape[1] < k:
+        raise ValueError(f"degree {degree} needs {k} SH coefficients")
+    basis = sh_basis(degree, dirs).to(sh.dtype)
+    return torch.bmm(basis[:, None, :], sh[:, :k]).squeeze(1)
 
 
 def sh_to_colors(
@@ -67,11 +69,14 @@ def sh_to_colors(
     viewmat: torch.Tensor,  # [4, 4] world-to-camera
     degree: int,
     camera_model: str = "pinhole",
+    direction_grad: bool = True,
 ) -> torch.Tensor:  # [N, D]
     """View-dependent colours for ``rasterize``: clamp_min(SH(dir) + 0.5, 0) as in 3DGS/gsplat.
 
     Directions run from the camera centre to each Gaussian (pinhole); under an orthographic
     camera all rays are parallel, so every Gaussian sees the camera's forward axis.
+    ``direction_grad=False`` stops the gradient through the view direction into ``means``
+    (cheaper; the trainer uses it, the term is tiny next to the rasterizer's).
     """
     if degree == 0:
         return torch.clamp_min(C0 * sh[:, 0] + 0.5, 0.0)
@@ -80,5 +85,7 @@ def sh_to_colors(
         dirs = rot[2].expand_as(means)
     else:
         centre = -rot.T @ viewmat[:3, 3].to(means.dtype)
-        dirs = torch.nn.functional.normalize(means - centre, dim=-1)
+        dirs = torch.nn.functional.normalize(
+            (means if direction_grad else means.detach()) - centre, dim=-1
+        )
     return torch.clamp_min(eval_sh(degree, sh, dirs) + 0.5, 0.0)

@@ -252,7 +252,8 @@ def _train(
             colors = sh_to_colors(p["sh_dc"], p["means"], view.viewmat, 0)
         else:
             sh = torch.cat([p["sh_dc"], p["sh_rest"][:, : num_sh_bases(degree) - 1]], dim=1)
-            colors = sh_to_colors(sh, p["means"], view.viewmat, degree, view.camera_model)
+            colors = sh_to_colors(sh, p["means"], view.viewmat, degree, view.camera_model,
+                                  direction_grad=False)  # fmt: skip
         image, _, info = rasterize(
             p["means"],
             p["quats"],
