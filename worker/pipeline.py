@@ -12,6 +12,7 @@ back to the paper's single-image path and says so in ``notes``.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable, Sequence
@@ -69,6 +70,7 @@ class PipelineConfig:
     ranking_size: int = 100
     extractor: str | None = None  # must match the gallery's; None: the gallery's
     prior: dict[str, float] | None = None  # {"lat", "lon", "radius_m"}: only tiles within it
+    reuse: bool = True  # keep a finished reconstruction + splats of the same input and settings
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
@@ -243,8 +245,15 @@ def localize_scene(
 
     t0 = time.perf_counter()
     report("reconstructing", 0.0, {})
-    record = None
-    if cfg.mode in ("render", "full"):
+    record = model = None
+    stamp = _stamp(images_dir, cfg)
+    if cfg.mode in ("render", "full") and cfg.reuse:
+        record, model = _reuse(recon_dir, stamp)
+        if record is not None:
+            images = [v.path for v in record.views]
+            notes.append("reused the reconstruction and splats of an earlier run")
+    if cfg.mode in ("render", "full") and record is None:
+        (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
         from worker.ingest import IngestError
         from worker.scene import reconstruct_scene
         from worker.sfm import SfMFailure
@@ -289,7 +298,9 @@ def localize_scene(
         report("retrieving", 1.0, {"iteration": 0})
         return LocalizationResult(mode_used, _scores(hits), location, iterations, timings, notes)
 
-    model = _train_splats(record, cfg, report, timings)
+    if model is None:
+        model = _train_splats(record, cfg, report, timings)
+        (recon_dir / STAMP_NAME).write_text(json.dumps(stamp))
     renderer = SplatRenderer(model, cfg.render_size)
 
     report("retrieving", 0.0, {"iteration": 0})
@@ -336,6 +347,37 @@ def localize_scene(
     return LocalizationResult(
         mode_used, _scores(final.ranking), location, iterations, timings, notes
     )
+
+
+STAMP_NAME = "pipeline_stamp.json"
+
+
+def _stamp(images_dir: Path, cfg: PipelineConfig) -> dict[str, Any]:
+    """What the reconstruction and splats depend on: same stamp, same result."""
+    src = Path(images_dir).resolve()
+    files = sorted(p for p in src.rglob("*") if p.is_file()) if src.is_dir() else [src]
+    return {
+        "source": str(src),
+        "files": [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in files],
+        "views": cfg.views,
+        "work_size": cfg.work_size,
+        "splat_iterations": cfg.splat_iterations,
+    }
+
+
+def _reuse(recon_dir: Path, stamp: dict[str, Any]) -> tuple[Any, Any]:
+    from worker.scene import SPLATS_RELPATH, SceneRecord
+    from worker.splat.model import GaussianModel
+
+    path = recon_dir / STAMP_NAME
+    splats = recon_dir / SPLATS_RELPATH
+    try:
+        if not path.is_file() or json.loads(path.read_text()) != stamp or not splats.is_file():
+            return None, None
+        return SceneRecord.load(recon_dir), GaussianModel.load_ply(splats)
+    except (OSError, ValueError, KeyError) as exc:  # a half-written earlier run: redo it
+        log.warning("cannot reuse %s (%s); reconstructing again", recon_dir, exc)
+        return None, None
 
 
 def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: dict) -> Any:

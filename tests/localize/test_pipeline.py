@@ -78,6 +78,17 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     assert {"reconstructing", "training", "retrieving"} <= set(stages)
     assert set(result.timings) >= {"reconstruct_s", "train_s", "retrieve_s"}
 
+    # Same input and reconstruction settings: the second run (another mode) reuses the splats.
+    again = localize_scene(
+        _scene_dir(town),
+        tmp_path / "job",
+        {"mode": "render", "views": 20, "splat_iterations": 150},
+        gallery=g,
+        extractor=extractor,
+    )
+    assert any("reused" in n for n in again.notes) and "train_s" not in again.timings
+    assert [t.tile_id for t in again.ranking] == [t.tile_id for t in result.iterations[0].ranking]
+
 
 def test_two_images_take_the_single_image_path(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     g, extractor = gallery
