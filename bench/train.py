@@ -6,7 +6,7 @@ the compiled rasterizer from 30 oblique cameras on a ring (height 1.4, radius 2.
 6 held-out views sit between them at another height. Training starts, as after SfM, from 6000
 points sampled on the true surfaces with 5 mm position noise and noisy colours.
 
-    python bench/train.py [--iterations 2000] [--size 256]
+    python bench/train.py [--iterations 2000] [--size 256] [--max-gaussians 300000]
 """
 
 from __future__ import annotations
@@ -126,6 +126,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--sh-degree", type=int, default=3)
     ap.add_argument("--save", help="write the trained model to this .ply")
+    ap.add_argument("--max-gaussians", type=int, default=TrainConfig.max_gaussians)
     args = ap.parse_args()
 
     torch.manual_seed(0)
@@ -143,7 +144,7 @@ def main() -> None:
     init = GaussianModel.from_points(xyz, rgb, max_sh_degree=args.sh_degree)
 
     cfg = TrainConfig(iterations=args.iterations, sh_degree=args.sh_degree,
-                      background=(0.6, 0.7, 0.85))  # fmt: skip
+                      background=(0.6, 0.7, 0.85), max_gaussians=args.max_gaussians)  # fmt: skip
     log: list[tuple[int, float, int]] = []
     every = max(1, args.iterations // 10)
     t0 = time.perf_counter()

@@ -24,9 +24,10 @@ from worker.splat.sh import num_sh_bases, sh_to_colors
 
 ProgressFn = Callable[[int, float, int], None]
 
-# Chosen by measurement (bench/train.py): on 2 CPU cores 2000 iterations of a 30-view 256 px
-# scene take ~1 minute and reach > 25 dB held-out PSNR; the paper's 7000 would take ~4x longer
-# for ~1-2 dB more.
+# Chosen by measurement (bench/train.py, 30 views at 256 px, effectively one free core): the
+# held-out PSNR is 31.4 dB after 300 iterations and 39.8 dB after 2000, by when densification
+# (first half of the run) has long finished; 2000 iterations took 240 s there (~120 ms each with
+# ~47k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
 DEFAULT_ITERATIONS = 2000
 
 
