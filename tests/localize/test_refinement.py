@@ -1,0 +1,131 @@
+"""The refinement loop on an ideal scene: the synthetic town rendered top-down at any camera.
+
+No SfM or splats: the scene frame is the town's own (x east, y north), so the true tile's camera
+is known exactly and the loop's pull towards it can be measured in metres and degrees.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+import pytest
+
+from worker.localize.matching_verification import TileFeatureCache
+from worker.localize.refinement import (
+    Hit,
+    IterationState,
+    RefinementConfig,
+    Render,
+    refine,
+    verify_candidates,
+)
+from worker.virtual_camera import VirtualCamera
+
+SIZE = 256
+EXTENT = 240.0
+
+
+class IdealRenderer:
+    def __init__(self, town) -> None:  # type: ignore[no-untyped-def]
+        self.town = town
+
+    def render(self, camera: VirtualCamera) -> Render:
+        from worker.synth import DRONE_LIGHTING, render_topdown
+
+        img = render_topdown(
+            self.town,
+            camera.center_xy,
+            camera.extent_w,
+            SIZE,
+            math.degrees(camera.yaw),
+            DRONE_LIGHTING,
+        )
+        return Render(img, np.ones(img.shape[:2], bool))
+
+
+class MemoryGallery:
+    """Exact inner-product search over tiles held in memory."""
+
+    def __init__(self, ids: list[str], images: list[np.ndarray], extractor) -> None:  # type: ignore[no-untyped-def]
+        self.ids, self.images = ids, dict(zip(ids, images, strict=True))
+        self.vectors = extractor.extract(images)
+
+    def search(self, vectors: np.ndarray, k: int) -> list[list[Hit]]:
+        scores = np.atleast_2d(vectors) @ self.vectors.T
+        return [[Hit(self.ids[i], float(row[i])) for i in np.argsort(-row)[:k]] for row in scores]
+
+    def vectors_of(self, tile_ids: Sequence[str]) -> np.ndarray:
+        return self.vectors[[self.ids.index(t) for t in tile_ids]]
+
+    def tile_image(self, tile_id: str, size: int) -> np.ndarray:
+        assert size == SIZE
+        return self.images[tile_id]
+
+
+@pytest.fixture(scope="module")
+def world():  # type: ignore[no-untyped-def]
+    from worker.features import get_extractor
+    from worker.synth import SATELLITE_LIGHTING, make_town, render_topdown
+
+    town = make_town(21)
+    true_xy = (40.0, -30.0)
+    centres = {"true": true_xy, "d1": (-250.0, 200.0), "d2": (260.0, 240.0), "d3": (-230.0, -260.0)}
+    ids = list(centres)
+    images = [render_topdown(town, centres[t], EXTENT, SIZE, 0.0, SATELLITE_LIGHTING) for t in ids]
+    extractor = get_extractor("offline")
+    extractor.fit(images)
+    return town, true_xy, MemoryGallery(ids, images, extractor), extractor
+
+
+def _start(town, extractor, gallery, camera: VirtualCamera) -> IterationState:  # type: ignore[no-untyped-def]
+    render = IdealRenderer(town).render(camera)
+    feat = extractor.extract([render.image])[0]
+    return IterationState(0, camera, render, feat, gallery.search(feat[None], 10)[0])
+
+
+def test_refinement_pulls_a_perturbed_camera_onto_the_true_tile(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    start = VirtualCamera(
+        np.eye(4),
+        (true_xy[0] + 35.0, true_xy[1] - 25.0),
+        math.radians(70),
+        1.15 * EXTENT,
+        1.15 * EXTENT,
+        100.0,
+    )
+    cfg = RefinementConfig(iterations=2, render_size=SIZE)
+    states = refine(
+        _start(town, extractor, gallery, start),
+        IdealRenderer(town),
+        extractor,
+        gallery,
+        cfg,
+        TileFeatureCache(),
+    )
+    assert [s.iteration for s in states] == [0, 1, 2]
+    assert states[1].accepted and states[1].accepted[0] == "true"
+    assert states[1].inliers["true"] >= cfg.matching.min_inliers
+    # a = 0.8 per iteration: the residual offset shrinks by ~5x each time.
+    errs = [math.dist(s.camera.center_xy, true_xy) for s in states]
+    print("centre errors (m):", [round(e, 2) for e in errs], "inliers:", states[1].inliers)
+    assert errs[0] > 40 and errs[1] < 0.35 * errs[0] and errs[2] < 3.0, errs
+    yaw_err = abs((math.degrees(states[-1].camera.yaw) + 180) % 360 - 180)
+    assert yaw_err < 4.0
+    assert states[-1].camera.extent_w == pytest.approx(EXTENT, rel=0.03)
+    assert states[-1].ranking[0].tile_id == "true"
+
+
+def test_candidates_below_n_m_are_rejected_and_the_camera_is_kept(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    # Looking at a patch of town that no tile shows: nothing can verify.
+    cam = VirtualCamera(np.eye(4), (-420.0, 20.0), 0.3, EXTENT, EXTENT, 100.0)
+    state = _start(town, extractor, gallery, cam)
+    cfg = RefinementConfig(iterations=1, render_size=SIZE)
+    checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
+    assert len(checks) == 4 and all(v.camera is None for v in checks)
+    assert all("N_m=50" in v.reason for v in checks)
+    states = refine(state, IdealRenderer(town), extractor, gallery, cfg)
+    assert states[1].camera is cam and states[1].feature is state.feature
+    assert states[1].accepted == []
