@@ -118,7 +118,11 @@ def main() -> None:
     runs: list[tuple[str, dict]] = []
     for mode in args.modes:
         if mode == "full":
-            runs += [(f"full_K{k}", {"mode": "full", "top_k": k}) for k in args.ks]
+            for k in args.ks:
+                runs.append((f"full_K{k}", {"mode": "full", "top_k": k}))
+                runs.append(
+                    (f"full_K{k}_rerank", {"mode": "full", "top_k": k, "rerank": "inliers"})
+                )
         else:
             runs.append((mode, {"mode": mode}))
     records, secs = {}, {}

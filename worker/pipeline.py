@@ -38,6 +38,7 @@ from worker.localize.refinement import (
     RefinementConfig,
     Render,
     refine,
+    rerank_by_inliers,
 )
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
 from worker.virtual_camera import VirtualCamera
@@ -71,6 +72,7 @@ class PipelineConfig:
     extractor: str | None = None  # must match the gallery's; None: the gallery's
     prior: dict[str, float] | None = None  # {"lat", "lon", "radius_m"}: only tiles within it
     reuse: bool = True  # keep a finished reconstruction + splats of the same input and settings
+    rerank: Literal["none", "inliers"] = "none"  # final order: fused cosine, or verified first
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
@@ -89,6 +91,8 @@ class PipelineConfig:
             raise ValueError("iterations must be >= 0, top_k >= 1 and views >= 1")
         if not 0.0 <= cfg.interpolation <= 1.0 or not 0.0 <= cfg.lambda_s <= 1.0:
             raise ValueError("interpolation and lambda_s must be in [0, 1]")
+        if cfg.rerank not in ("none", "inliers"):
+            raise ValueError(f"rerank must be none|inliers, got {cfg.rerank!r}")
         if cfg.prior is not None and (
             set(cfg.prior) != {"lat", "lon", "radius_m"} or cfg.prior["radius_m"] <= 0
         ):
@@ -315,6 +319,7 @@ def localize_scene(
         IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
     )
     states = [state0]
+    cache = TileFeatureCache()
     if cfg.mode == "full" and cfg.iterations > 0:
 
         def on_iteration(state: IterationState) -> None:
@@ -331,17 +336,13 @@ def localize_scene(
             )
             report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
 
-        states = refine(
-            state0,
-            renderer,
-            extractor,
-            tiles,
-            cfg.refinement(),
-            TileFeatureCache(),
-            on_iteration,
-        )
+        states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
     timings["retrieve_s"] = time.perf_counter() - t0
     final = states[-1]
+    if cfg.mode == "full" and cfg.rerank == "inliers":
+        ranking, inl = rerank_by_inliers(final, tiles, cache, cfg.refinement())
+        final = replace(final, ranking=ranking, inliers=inl)
+        notes.append("final ranking: tiles verified against the last render first (by inliers)")
     location = _geofix(record, final, tiles, cfg)
     report("retrieving", 1.0, {"iteration": final.iteration})
     return LocalizationResult(

@@ -40,6 +40,9 @@ class JobOptions(BaseModel):
     splat_iterations: int | None = Field(
         None, ge=1, le=30000, description="3DGS training steps (default: the measured CPU one)."
     )
+    rerank: Literal["none", "inliers"] | None = Field(
+        None, description="Final order: fused cosine (paper) or verified tiles first."
+    )
     prior: Prior | None = Field(None, description="Approximate location to restrict retrieval.")
 
 

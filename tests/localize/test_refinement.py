@@ -19,6 +19,7 @@ from worker.localize.refinement import (
     RefinementConfig,
     Render,
     refine,
+    rerank_by_inliers,
     verify_candidates,
 )
 from worker.virtual_camera import VirtualCamera
@@ -129,3 +130,18 @@ def test_candidates_below_n_m_are_rejected_and_the_camera_is_kept(world) -> None
     states = refine(state, IdealRenderer(town), extractor, gallery, cfg)
     assert states[1].camera is cam and states[1].feature is state.feature
     assert states[1].accepted == []
+
+
+def test_rerank_puts_the_verified_tile_first(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 10, true_xy[1]), 0.5, EXTENT, EXTENT, 100.0)
+    state = _start(town, extractor, gallery, cam)
+    # Pretend the global descriptor ranked the true tile last.
+    state.ranking = [h for h in state.ranking if h.tile_id != "true"] + [
+        h for h in state.ranking if h.tile_id == "true"
+    ]
+    ranking, inliers = rerank_by_inliers(
+        state, gallery, TileFeatureCache(), RefinementConfig(render_size=SIZE)
+    )
+    assert ranking[0].tile_id == "true" and inliers["true"] >= 50
+    assert [h.tile_id for h in ranking[1:]] == [h.tile_id for h in state.ranking[:-1]]

@@ -186,3 +186,28 @@ def refine(
             on_iteration(state)
         prev = state
     return states
+
+
+def rerank_by_inliers(
+    state: IterationState,
+    gallery: TileGallery,
+    cache: TileFeatureCache,
+    config: RefinementConfig,
+) -> tuple[list[Hit], dict[str, int]]:
+    """Final re-ranking (our option, not the paper's): the top-K tiles that pass matching
+    verification against the final render move to the front, most inliers first; the rest keep
+    their cosine order. Global descriptors without training often leave the true tile a few
+    ranks down while its verified inliers stand far above every wrong tile's.
+    """
+    checks = verify_candidates(state, gallery, cache, config)
+    inliers = {v.tile_id: v.match.inliers for v in checks}
+    verified = sorted(
+        (v for v in checks if v.match.accepted(config.matching)),
+        key=lambda v: -v.match.inliers,
+    )
+    front = {v.tile_id for v in verified}
+    by_id = {h.tile_id: h for h in state.ranking}
+    ranking = [by_id[v.tile_id] for v in verified] + [
+        h for h in state.ranking if h.tile_id not in front
+    ]
+    return ranking, inliers
