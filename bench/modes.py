@@ -6,7 +6,8 @@ metre errors stay honest). Every scene is localized in each mode; reconstruction
 trained once per scene and reused by the other modes and K values (pipeline stamp).
 
     python bench/modes.py --out /tmp/geoloc-modes [--seeds 101 102 103 104 105]
-        [--scenes-per-town 4] [--views 30] [--splat-iterations 1000] [--ks 10 25 50 100]
+        [--scenes-per-town 3] [--views 30] [--splat-iterations 1000] [--ks 10 25 50 100]
+        [--min-inliers 50 15]
 Prints a markdown table (R@1, R@5, R@10, AP, metre errors, seconds per scene) per mode.
 """
 
@@ -90,6 +91,13 @@ def main() -> None:
         default=[10, 25, 50, 100],
         help="K values for the full mode (first one is the 'full' row)",
     )
+    ap.add_argument(
+        "--min-inliers",
+        type=int,
+        nargs="+",
+        default=[50],
+        help="N_m values for the full mode (the paper's is 50)",
+    )
     args = ap.parse_args()
 
     args.out.mkdir(parents=True, exist_ok=True)
@@ -118,11 +126,12 @@ def main() -> None:
     runs: list[tuple[str, dict]] = []
     for mode in args.modes:
         if mode == "full":
-            for k in args.ks:
-                runs.append((f"full_K{k}", {"mode": "full", "top_k": k}))
-                runs.append(
-                    (f"full_K{k}_rerank", {"mode": "full", "top_k": k, "rerank": "inliers"})
-                )
+            for nm in args.min_inliers:
+                for k in args.ks:
+                    base = f"full_K{k}" + ("" if nm == 50 else f"_Nm{nm}")
+                    opts = {"mode": "full", "top_k": k, "min_inliers": nm}
+                    runs.append((base, opts))
+                    runs.append((f"{base}_rerank", {**opts, "rerank": "inliers"}))
         else:
             runs.append((mode, {"mode": mode}))
     records, secs = {}, {}

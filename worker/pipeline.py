@@ -54,8 +54,20 @@ class PipelineError(RuntimeError):
     """The scene cannot be localized; the message is the reason stored with the job."""
 
 
+# Named presets (hloc-style). "paper" is the paper's §IV-B values, our defaults. "cpu" is
+# measured by bench/modes.py on 24 synthetic scenes with 400-step CPU splats at 256 px: there
+# the true tile's verified inliers (21-35) stand far above any wrong tile's (<= 6) but below the
+# paper's N_m = 50, so nothing verifies and refinement never moves; N_m = 15 with K = 50 lifts
+# R@1 from 12.5 % to 91 %.
+PRESETS: dict[str, dict[str, Any]] = {
+    "paper": {},
+    "cpu": {"top_k": 50, "min_inliers": 15},
+}
+
+
 @dataclass(frozen=True)
 class PipelineConfig:
+    preset: str = "paper"
     mode: Mode = "full"
     views: int | None = 50  # N_v, sampled evenly
     iterations: int = 2  # T
@@ -78,6 +90,10 @@ class PipelineConfig:
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
         """Validated config from a job's JSON options; unknown keys are an error, not ignored."""
         options = dict(options or {})
+        preset = options.get("preset", "paper")
+        if preset not in PRESETS:
+            raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
+        options = {**PRESETS[preset], **options}
         known = {f.name for f in fields(cls)}
         unknown = sorted(set(options) - known)
         if unknown:

@@ -33,7 +33,11 @@ class JobOptions(BaseModel):
     mode: Literal["single", "mean", "render", "full"] | None = Field(
         None, description="Pipeline mode (Table III ablation): single, mean, render or full."
     )
+    preset: Literal["paper", "cpu"] | None = Field(
+        None, description="Named settings: the paper's (default) or measured CPU ones."
+    )
     top_k: int | None = Field(None, ge=1, le=1000, description="K: candidates verified.")
+    min_inliers: int | None = Field(None, ge=4, le=10000, description="N_m: inliers to verify.")
     fusion: Literal["none", "self", "cross", "both"] | None = Field(
         None, description="Consistency terms used by the feature fusion (Eq. 11)."
     )

@@ -30,7 +30,9 @@ from service.config import Settings
 )
 @click.option("--iterations", type=int, default=2, show_default=True)
 @click.option("--fusion", type=click.Choice(["none", "self", "cross", "both"]), default="both")
-@click.option("--top-k", type=int, default=10, show_default=True)
+@click.option("--preset", type=click.Choice(["paper", "cpu"]), default="paper", show_default=True)
+@click.option("--top-k", type=int, default=None, help="K (preset's).")
+@click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
 @click.option("--splat-iterations", type=int, default=None)
 @click.option("--limit", type=int, default=None, help="Only the first N scenes.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
@@ -44,7 +46,9 @@ def command(
     modes: tuple[str, ...],
     iterations: int,
     fusion: str,
-    top_k: int,
+    preset: str,
+    top_k: int | None,
+    min_inliers: int | None,
     splat_iterations: int | None,
     limit: int | None,
     out_dir: Path,
@@ -91,13 +95,15 @@ def command(
             "iterations": iterations,
             "mode": mode,
             "fusion": fusion,
-            "top_k": top_k,
+            "preset": preset,
             "splat_iterations": splat_iterations,
         }
+        options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
         bar = tqdm(total=len(scenes), desc=mode, unit="scene")
 
-        def localize(scene, options=options, mode=mode):  # type: ignore[no-untyped-def]
-            work = out_dir / "work" / mode / scene.scene_id
+        def localize(scene, options=options):  # type: ignore[no-untyped-def]
+            # One work dir per scene: modes after the first reuse its reconstruction and splats.
+            work = out_dir / "work" / scene.scene_id
             return localize_scene(
                 scene.images[0].parent, work, options, gallery=gallery, extractor=extractor
             )

@@ -33,7 +33,15 @@ def _progress(stage: str, fraction: float, detail: dict) -> None:
     default="both",
     show_default=True,
 )
-@click.option("--top-k", type=int, default=10, show_default=True, help="K candidates verified.")
+@click.option(
+    "--preset",
+    type=click.Choice(["paper", "cpu"]),
+    default="paper",
+    show_default=True,
+    help="paper: the paper's K/N_m; cpu: measured for CPU-trained splats.",
+)
+@click.option("--top-k", type=int, default=None, help="K candidates verified (preset's).")
+@click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
 @click.option("--splat-iterations", type=int, default=None, help="3DGS steps (default: measured).")
 @click.option(
     "--work-dir",
@@ -50,7 +58,9 @@ def command(
     iterations: int,
     mode: str,
     fusion: str,
-    top_k: int,
+    preset: str,
+    top_k: int | None,
+    min_inliers: int | None,
     splat_iterations: int | None,
     work_dir: Path | None,
     as_json: bool,
@@ -65,13 +75,14 @@ def command(
             f"no gallery indexed in {settings.gallery_dir}: run `geoloc index-gallery` first"
         )
     options = {
+        "preset": preset,
         "views": views,
         "iterations": iterations,
         "mode": mode,
         "fusion": fusion,
-        "top_k": top_k,
         "splat_iterations": splat_iterations,
     }
+    options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
     tmp = None
     if work_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="geoloc-localize-")

@@ -146,5 +146,9 @@ def test_options_round_trip_defaults_match_paper() -> None:
         0.5,
         50,
     )
-    assert cfg.render_size == 384
+    assert cfg.render_size == 384 and cfg.preset == "paper"
+    cpu = PipelineConfig.from_options({"preset": "cpu", "top_k": 30})
+    assert (cpu.top_k, cpu.min_inliers) == (30, 15)  # explicit options win over the preset
+    with pytest.raises(ValueError, match="preset"):
+        PipelineConfig.from_options({"preset": "fast"})
     assert np.isclose(cfg.refinement().interpolation, 0.8)
