@@ -26,6 +26,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--tiles", type=int, default=50)
     ap.add_argument("--splat-iterations", type=int, default=None)
+    ap.add_argument("--preset", choices=["paper", "cpu"], default="cpu")
     ap.add_argument("--seed", type=int, default=5)
     args = ap.parse_args()
 
@@ -57,7 +58,9 @@ def main() -> None:
 
         rows = []
         for mode in ("mean", "full"):
-            opts = {"mode": mode, "views": args.views, "splat_iterations": args.splat_iterations}
+            opts = {"mode": mode, "views": args.views, "preset": args.preset}
+            if args.splat_iterations:
+                opts["splat_iterations"] = args.splat_iterations
             t = time.perf_counter()
             res = localize_scene(
                 images, root / "work" / mode, opts, gallery=gallery, extractor=extractor
@@ -69,7 +72,7 @@ def main() -> None:
             rows.append((mode, total, res.timings, rank, res.notes))
 
     print(
-        f"synthetic scene: {args.views} views x 256 px, gallery {args.tiles} tiles "
+        f"preset {args.preset}; synthetic scene: {args.views} views x 256 px, {args.tiles} tiles "
         f"(synth {synth_s:.1f} s, indexing {index_s:.1f} s)"
     )
     print("| mode | total s | reconstruct s | train s | retrieve s | true tile rank |")

@@ -59,10 +59,11 @@ class PipelineError(RuntimeError):
 # the true tile's verified inliers (21-35) stand far above any wrong tile's (<= 6) but below the
 # paper's N_m = 50, so nothing verifies and refinement never moves; N_m = 15 with K = 50 lifts
 # R@1 from 12.5 % to 91.7 % (K = 100 adds nothing, K = 25 gives 58 %), and re-ranking the final
-# top-K by verified inliers to 95.8 %, for about 4 s of retrieval per scene.
+# top-K by verified inliers to 95.8 %, for about 4 s of retrieval per scene. Those runs trained
+# 400 splat steps (~35 s at 256 px), which the preset keeps.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "cpu": {"top_k": 50, "min_inliers": 15, "rerank": "inliers"},
+    "cpu": {"top_k": 50, "min_inliers": 15, "rerank": "inliers", "splat_iterations": 400},
 }
 
 
