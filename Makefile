@@ -26,8 +26,17 @@ lint: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/geoloc demo
 
+# Heavy measurements (tens of minutes on 2 cores); each script also runs on its own with --help.
 bench: $(STAMP)
-	for b in bench/*.py; do $(BIN)/python $$b || exit 1; done
+	$(BIN)/python bench/raster.py
+	$(BIN)/python bench/train.py
+	$(BIN)/python bench/reconstruct.py
+	$(BIN)/python bench/descriptors.py
+	$(BIN)/python bench/gallery.py throughput
+	$(BIN)/python bench/gallery.py search
+	$(BIN)/python bench/localize.py --preset cpu
+	$(BIN)/python bench/modes.py --out bench/out/modes --splat-iterations 400 --min-inliers 50 15
+	$(BIN)/python bench/service.py
 
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache
