@@ -10,10 +10,11 @@ University-1652 layout, plus ``gallery_satellite.csv`` and ``ground_truth.json``
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
+
+from worker.ingest import natural_key
 
 Layout = Literal["university1652", "sues200"]
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
@@ -40,13 +41,9 @@ class Dataset:
     scenes: tuple[Scene, ...]
 
 
-def _natural_key(p: Path) -> list[object]:
-    return [int(s) if s.isdigit() else s for s in re.split(r"(\d+)", p.name)]
-
-
 def _images_in(folder: Path) -> tuple[Path, ...]:
     files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
-    return tuple(sorted(files, key=_natural_key))
+    return tuple(sorted(files, key=lambda p: natural_key(p.name)))
 
 
 def _load_truth(folder: Path) -> dict[str, dict]:

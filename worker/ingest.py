@@ -61,7 +61,7 @@ class IngestResult:
         return len(set(self.sizes)) == 1
 
 
-def _natural_key(name: str) -> list:
+def natural_key(name: str) -> list:
     return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
 
 
@@ -133,7 +133,7 @@ def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) 
             skipped.append((rel.as_posix(), "not a JPEG/PNG file"))
             continue
         candidates.append((rel.as_posix(), p))
-    candidates.sort(key=lambda c: _natural_key(c[0]))
+    candidates.sort(key=lambda c: natural_key(c[0]))
 
     decoded: list[tuple[str, np.ndarray]] = []
     for name, p in candidates:
