@@ -76,3 +76,33 @@ def test_sh_degree0_and_gradients_flow():
     coeffs = torch.zeros(20000, 16, 1)
     coeffs[:, 1:] = 1.0
     assert float(eval_sh(3, coeffs, dirs).mean().abs()) < 0.05
+
+
+def test_sh_colors_kernel_matches_torch_values_and_gradients():
+    """The numba SH path against sh_to_colors (no direction gradient), every degree, both
+    camera models, including clamped (negative) colours."""
+    from worker.splat.cameras import look_at
+    from worker.splat.sh import sh_colors
+
+    gen = torch.Generator().manual_seed(3)
+    n = 257
+    means = torch.randn(n, 3, generator=gen) * 2.0
+    vm = look_at(torch.tensor([3.0, -4.0, 5.0]), torch.tensor([0.2, 0.1, 0.0]))
+    w = torch.randn(n, 3, generator=gen)
+    for model in ("pinhole", "ortho"):
+        for degree in range(4):
+            dc = torch.randn(n, 1, 3, generator=gen).requires_grad_(True)
+            rest = (0.5 * torch.randn(n, 15, 3, generator=gen)).requires_grad_(True)
+            got = sh_colors(dc, rest, means, vm, degree, model)
+            assert bool((got == 0).any()) and bool((got > 0).any())  # both branches exercised
+            (got * w).sum().backward()
+            dc_r = dc.detach().clone().requires_grad_(True)
+            rest_r = rest.detach().clone().requires_grad_(True)
+            sh = torch.cat([dc_r, rest_r], dim=1)
+            ref = sh_to_colors(sh, means, vm, degree, model, direction_grad=False)
+            (ref * w).sum().backward()
+            torch.testing.assert_close(got, ref, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(dc.grad, dc_r.grad, atol=1e-5, rtol=1e-5)
+            torch.testing.assert_close(rest.grad, rest_r.grad, atol=1e-5, rtol=1e-5)
+            k = (degree + 1) ** 2 - 1
+            assert float(rest.grad[:, k:].abs().sum()) == 0.0

@@ -147,3 +147,26 @@ def test_ply_round_trip(tmp_path, degree):
         v = PlyData.read(str(path))["vertex"]
         assert float(v["f_rest_1"][0]) == float(m.sh_rest[0, 1, 0])
         assert float(v["f_rest_15"][0]) == float(m.sh_rest[0, 0, 1])
+
+
+def test_fused_adam_matches_torch_arithmetic():
+    """The numba Adam step (float32 CPU tensors) against the torch ops (float64 path)."""
+    from worker.splat.trainer import _Adam
+
+    gen = torch.Generator().manual_seed(0)
+    p0 = {"a": torch.randn(1000, 3, generator=gen), "b": torch.randn(1000, 15, 3, generator=gen)}
+    lrs = {"a": 1e-2, "b": 3e-3}
+    fused = _Adam({k: v.clone().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
+    ref = _Adam({k: v.double().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
+    for _ in range(5):
+        grads = {k: torch.randn(v.shape, generator=gen) for k, v in p0.items()}
+        for opt, dt in ((fused, torch.float32), (ref, torch.float64)):
+            for k, g in grads.items():
+                opt.params[k].grad = g.to(dt)
+            opt.step()
+    for k in p0:
+        moved = (ref.params[k].detach() - p0[k].double()).abs().max()
+        assert float(moved) > 1e-3
+        torch.testing.assert_close(fused.params[k].detach().double(), ref.params[k].detach(),
+                                   atol=1e-6, rtol=1e-5)  # fmt: skip
+        assert fused.params[k].grad is None

@@ -132,10 +132,8 @@ class _Rasterize(torch.autograd.Function):
         m2, cn, op, col, offsets, ids, final_t, last = ctx.arrays
         width, height = ctx.size
         n, dch = col.shape
-        g_m2 = np.zeros((n, 2), np.float32)
-        g_cn = np.zeros((n, 3), np.float32)
-        g_op = np.zeros(n, np.float32)
-        g_col = np.zeros((n, dch), np.float32)
+        # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D).
+        g_all = np.zeros((n, 6 + dch), np.float32)
         if ids.shape[0]:
             kn = _kernels()
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
@@ -143,13 +141,14 @@ class _Rasterize(torch.autograd.Function):
                 m2, cn, op, col, offsets, ids, width, height, final_t, last,
                 _np(g_color), _np(g_alpha[..., 0]), g_isect,
             )  # fmt: skip
-            kn.reduce_isect(ids, g_isect, g_m2, g_cn, g_op, g_col)
+            kn.reduce_isect(ids, g_isect, g_all)
+        g_t = torch.from_numpy(g_all)
         d_m2, d_cn, d_op, d_col = ctx.dtypes
         return (
-            torch.from_numpy(g_m2).to(d_m2),
-            torch.from_numpy(g_cn).to(d_cn),
-            torch.from_numpy(g_op).to(d_op),
-            torch.from_numpy(g_col).to(d_col),
+            g_t[:, 0:2].to(d_m2).contiguous(),
+            g_t[:, 2:5].to(d_cn).contiguous(),
+            g_t[:, 5].to(d_op).contiguous(),
+            g_t[:, 6:].to(d_col).contiguous(),
             None, None, None, None,
         )  # fmt: skip
 

@@ -27,3 +27,11 @@ def kernels() -> ModuleType:
     from worker.splat import _kernels
 
     return _kernels
+
+
+def train_kernels() -> ModuleType:
+    """The trainer's kernels (``_train_kernels``), with the same threading layer."""
+    kernels()
+    from worker.splat import _train_kernels
+
+    return _train_kernels

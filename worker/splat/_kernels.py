@@ -196,6 +196,40 @@ def project_fwd(
 
 
 @njit(cache=True)
+def _depth_order(depths, radii):
+    """Indices of the visible Gaussians (radius > 0) by increasing depth, ties by index.
+
+    LSD radix sort of the float bits (visible depths are > 0, where the bit pattern orders like
+    the value): stable like a merge sort, ~5x faster than ``np.argsort`` at 50k Gaussians.
+    """
+    n = depths.shape[0]
+    keys = depths.view(np.uint32)
+    idx = np.empty(n, np.int32)
+    m = 0
+    for i in range(n):
+        if radii[i] > 0:
+            idx[m] = i
+            m += 1
+    idx = idx[:m]
+    tmp = np.empty(m, np.int32)
+    cnt = np.empty(257, np.int64)
+    for shift in range(0, 32, 8):
+        cnt[:] = 0
+        for i in range(m):
+            cnt[((keys[idx[i]] >> shift) & 255) + 1] += 1
+        if cnt[1:].max() == m:  # every key shares this byte: the pass would not reorder
+            continue
+        for b in range(256):
+            cnt[b + 1] += cnt[b]
+        for i in range(m):
+            b = (keys[idx[i]] >> shift) & 255
+            tmp[cnt[b]] = idx[i]
+            cnt[b] += 1
+        idx, tmp = tmp, idx
+    return idx
+
+
+@njit(cache=True)
 def bin_tiles(rects, depths, radii, n_tiles, tiles_x):
     """Counting sort of (tile, Gaussian) pairs by tile; depth order (stable) within each tile.
 
@@ -211,15 +245,14 @@ def bin_tiles(rects, depths, radii, n_tiles, tiles_x):
     offsets = np.cumsum(counts)
     ids = np.empty(offsets[n_tiles], np.int32)
     cursor = offsets[:n_tiles].copy()
-    order = np.argsort(depths, kind="mergesort")
-    for k in range(n):
+    order = _depth_order(depths, radii)
+    for k in range(order.shape[0]):
         i = order[k]
-        if radii[i] > 0:
-            for ty in range(rects[i, 1], rects[i, 3]):
-                for tx in range(rects[i, 0], rects[i, 2]):
-                    t = ty * tiles_x + tx
-                    ids[cursor[t]] = i
-                    cursor[t] += 1
+        for ty in range(rects[i, 1], rects[i, 3]):
+            for tx in range(rects[i, 0], rects[i, 2]):
+                t = ty * tiles_x + tx
+                ids[cursor[t]] = i
+                cursor[t] += 1
     return offsets, ids
 
 
@@ -262,6 +295,22 @@ def _sigma(mx, my, ca, cb, cc, pcx, pcy):
     return _F05 * (ca * dx * dx + cc * dy * dy) + cb * dx * dy, dx, dy
 
 
+@njit(inline="always", fastmath=_FM)
+def _composite(mx, my, ca, cb, cc, op, pcx, pcy, t_old):
+    """One pixel's step of front-to-back compositing: (stored T, weight a T, ends, used).
+
+    A pixel that would drop below T_EPS ends without compositing and stores -T (finished).
+    """
+    sigma, _, _ = _sigma(mx, my, ca, cb, cc, pcx, pcy)
+    a = min(_AMAX, op * _exp_neg(max(sigma, _F0)))
+    t_new = t_old * (_F1 - a)
+    live = (sigma >= _F0) & (a >= _AMIN) & (t_old > _F0)
+    term = live & (t_new < _TEPS)
+    use = live & (t_new >= _TEPS)
+    t_store = t_new if use else (-t_old if term else t_old)
+    return t_store, a * t_old if use else _F0, term, use
+
+
 @njit(parallel=True, fastmath=_FM, cache=True)
 def raster_fwd(
     means2d, conics, opacities, colors, offsets, ids, width, height, out_color, out_t, out_last
@@ -276,6 +325,10 @@ def raster_fwd(
     Tile buffers are flat and indexed with unsigned ints: no wraparound branches in the loops.
     """
     dch = colors.shape[1]
+    # RGB accumulates inside the lane loop: a separate pass per channel cost 1.6x the time.
+    # (Offsets are literals: a constant computed outside prange reaches the loop as a runtime
+    # value and the loop stopped vectorising, 7x slower.)
+    rgb = dch == 3
     tiles_x = (width + TILE - 1) // TILE
     n_tiles = offsets.shape[0] - 1
     for t in prange(n_tiles):
@@ -308,6 +361,9 @@ def raster_fwd(
             kk = np.int32(k - start + 1)
             if px1 <= px0:
                 continue
+            c0 = colors[g, 0] if rgb else _F0
+            c1 = colors[g, 1] if rgb else _F0
+            c2 = colors[g, 2] if rgb else _F0
             for py in range(py0, py1):
                 if row_open[py - y0] == 0:
                     continue
@@ -316,28 +372,36 @@ def raster_fwd(
                 # Boolean flags, not counters: an int64 counter halves the vector width.
                 any_term = False
                 any_use = False
-                for lx in range(TILE):
-                    j = base + np.uint64(lx)
-                    pcx = np.float32(x0 + lx) + _F05
-                    sigma, _, _ = _sigma(mx, my, ca, cb, cc, pcx, pcy)
-                    a = min(_AMAX, op * _exp_neg(max(sigma, _F0)))
-                    t_old = tr[j]
-                    t_new = t_old * (_F1 - a)
-                    live = (sigma >= _F0) & (a >= _AMIN) & (t_old > _F0)
-                    term = live & (t_new < _TEPS)
-                    use = live & (t_new >= _TEPS)
-                    any_term = any_term | term
-                    any_use = any_use | use
-                    wrow[lx] = a * t_old if use else _F0
-                    tr[j] = t_new if use else (-t_old if term else t_old)
-                    last[j] = kk if use else last[j]
+                # Two copies of the lane loop: a branch on ``rgb`` inside it stops vectorisation.
+                if rgb:
+                    for lx in range(TILE):
+                        j = base + np.uint64(lx)
+                        pcx = np.float32(x0 + lx) + _F05
+                        t_st, wv, term, use = _composite(mx, my, ca, cb, cc, op, pcx, pcy, tr[j])
+                        any_term = any_term | term
+                        any_use = any_use | use
+                        acc[j] += wv * c0
+                        acc[j + np.uint64(TILE * TILE)] += wv * c1
+                        acc[j + np.uint64(2 * TILE * TILE)] += wv * c2
+                        tr[j] = t_st
+                        last[j] = kk if use else last[j]
+                else:
+                    for lx in range(TILE):
+                        j = base + np.uint64(lx)
+                        pcx = np.float32(x0 + lx) + _F05
+                        t_st, wv, term, use = _composite(mx, my, ca, cb, cc, op, pcx, pcy, tr[j])
+                        any_term = any_term | term
+                        any_use = any_use | use
+                        wrow[lx] = wv
+                        tr[j] = t_st
+                        last[j] = kk if use else last[j]
                 if any_term:
                     still = 0
                     for lx in range(TILE):
                         still += tr[base + np.uint64(lx)] > _F0
                     n_open -= row_open[py - y0] - still
                     row_open[py - y0] = still
-                if any_use:
+                if any_use and not rgb:
                     for d in range(dch):
                         c = colors[g, d]
                         dbase = np.uint64(d * TILE * TILE) + base
@@ -491,18 +555,16 @@ def raster_bwd(
 
 
 @njit(cache=True)
-def reduce_isect(ids, g_isect, g_means2d, g_conics, g_opac, g_colors):
-    dch = g_colors.shape[1]
+def reduce_isect(ids, g_isect, out):
+    """out[g] += every row of ``g_isect`` that belongs to Gaussian g (out: [N, 6 + D]).
+
+    One interleaved row per Gaussian: each scattered add touches one cache line, not five.
+    """
+    m = g_isect.shape[1]
     for k in range(ids.shape[0]):
         g = ids[k]
-        g_means2d[g, 0] += g_isect[k, 0]
-        g_means2d[g, 1] += g_isect[k, 1]
-        g_conics[g, 0] += g_isect[k, 2]
-        g_conics[g, 1] += g_isect[k, 3]
-        g_conics[g, 2] += g_isect[k, 4]
-        g_opac[g] += g_isect[k, 5]
-        for d in range(dch):
-            g_colors[g, d] += g_isect[k, 6 + d]
+        for j in range(m):
+            out[g, j] += g_isect[k, j]
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)

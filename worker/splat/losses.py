@@ -99,10 +99,12 @@ def psnr(x: torch.Tensor, y: torch.Tensor) -> float:
 
 
 class _L1DSSIMCPU(torch.autograd.Function):
-    """(1 - lam) L1 + lam (1 - SSIM) with an analytic backward (numpy + the numba blur).
+    """(1 - lam) L1 + lam (1 - SSIM) with an analytic backward, by numba kernels.
 
     Through autograd the same loss costs ~20 elementwise ops on [9, H, W] plus their backward;
-    fused, it is 2 blur calls and a few numpy passes per iteration.
+    fused, it is two parallel passes and one blur each way. The per-pixel derivative maps are
+    computed in the forward pass (they do not depend on the incoming gradient, only scale
+    with it), so the backward is one blur and one pass.
     """
 
     @staticmethod
@@ -115,44 +117,41 @@ class _L1DSSIMCPU(torch.autograd.Function):
         lam: float,
         g: torch.Tensor,  # [K]
     ) -> torch.Tensor:
-        x = np.ascontiguousarray(image.detach().to(torch.float32).numpy().transpose(2, 0, 1))
-        y = np.ascontiguousarray(target.to(torch.float32).numpy().transpose(2, 0, 1))
-        my = mu_y[0].to(torch.float32).numpy()
-        vy = var_y[0].to(torch.float32).numpy()
-        c = x.shape[0]
-        blurred = _blur_np(torch.from_numpy(np.concatenate([x, x * x, x * y])), g).numpy()
-        mx, mxx, mxy = blurred[:c], blurred[c : 2 * c], blurred[2 * c :]
-        a = 2.0 * mx * my + _C1
-        b = 2.0 * (mxy - mx * my) + _C2
-        cc = mx * mx + my * my + _C1
-        d = (mxx - mx * mx) + vy + _C2
-        s = (a * b) / (cc * d)
-        diff = x - y
-        loss = (1.0 - lam) * np.abs(diff).mean() + lam * (1.0 - s.mean())
-        ctx.saved = (x, y, mx, my, a, b, cc, d, s, np.sign(diff))
-        ctx.lam, ctx.g, ctx.dtype = lam, g, image.dtype
+        from worker.splat._jit import kernels, train_kernels
+
+        kn, tk = kernels(), train_kernels()
+        x = image.detach().to(torch.float32).contiguous().numpy()
+        y = target.to(torch.float32).contiguous().numpy()
+        h, w, c = x.shape
+        stacked = np.empty((3 * c, h, w), np.float32)
+        tk.ssim_inputs(x, y, stacked)
+        blurred = np.empty_like(stacked)
+        gk = g.to(torch.float32).numpy()
+        kn.blur_separable(stacked, gk, blurred)
+        g_maps = stacked  # reused: the inputs are no longer needed
+        my = mu_y[0].to(torch.float32).contiguous().numpy()
+        vy = var_y[0].to(torch.float32).contiguous().numpy()
+        s_sum, l1_sum = tk.ssim_terms(blurred, x, y, my, vy, np.float32(_C1), np.float32(_C2),
+                                      g_maps)  # fmt: skip
+        n = x.size
+        loss = (1.0 - lam) * l1_sum / n + lam * (1.0 - s_sum / n)
+        ctx.saved = (x, y, g_maps, blurred, gk)
+        ctx.lam, ctx.dtype = lam, image.dtype
         return torch.tensor(float(loss), dtype=image.dtype)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        x, y, mx, my, a, b, cc, d, s, sgn = ctx.saved
+        from worker.splat._jit import kernels, train_kernels
+
+        x, y, g_maps, buf, gk = ctx.saved
         lam, go = ctx.lam, float(grad)
         n = x.size
-        w = -lam * go / n
-        inv = 1.0 / (cc * d)
-        ds_da = b * inv
-        ds_db = a * inv
-        ds_dc = -s / cc
-        ds_dd = -s / d
-        g_mu = w * (2.0 * my * (ds_da - ds_db) + 2.0 * mx * (ds_dc - ds_dd))
-        g_mxx = w * ds_dd
-        g_mxy = w * 2.0 * ds_db
-        c = x.shape[0]
-        bl = _blur_np(torch.from_numpy(np.concatenate([g_mu, g_mxx, g_mxy])), ctx.g).numpy()
-        dx = bl[:c] + 2.0 * x * bl[c : 2 * c] + y * bl[2 * c :] + ((1.0 - lam) * go / n) * sgn
-        out = torch.from_numpy(np.ascontiguousarray(dx.transpose(1, 2, 0))).to(ctx.dtype)
-        return out, None, None, None, None, None
+        kernels().blur_separable(g_maps, gk, buf)
+        out = np.empty_like(x)
+        train_kernels().ssim_grad(buf, x, y, np.float32(-lam * go / n),
+                                  np.float32((1.0 - lam) * go / n), out)  # fmt: skip
+        return torch.from_numpy(out).to(ctx.dtype), None, None, None, None, None
 
 
 def l1_dssim(

@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+from typing import Any
+
+import numpy as np
 import torch
+from torch.autograd.function import once_differentiable
 
 C0 = 0.28209479177387814
 C1 = 0.4886025119029199
@@ -89,3 +93,71 @@ def sh_to_colors(
             (means if direction_grad else means.detach()) - centre, dim=-1
         )
     return torch.clamp_min(eval_sh(degree, sh, dirs) + 0.5, 0.0)
+
+
+class _SHColorsCPU(torch.autograd.Function):
+    """``sh_colors`` by the numba kernels; gradients to sh_dc and sh_rest only."""
+
+    @staticmethod
+    def forward(
+        ctx: Any,
+        sh_dc: torch.Tensor,  # [N, 1, D]
+        sh_rest: torch.Tensor,  # [N, R, D]
+        means: torch.Tensor,  # [N, 3]
+        viewmat: torch.Tensor,  # [4, 4]
+        degree: int,
+        ortho: bool,
+    ) -> torch.Tensor:
+        from worker.splat._jit import train_kernels
+
+        rot = viewmat[:3, :3].detach().to(torch.float32)
+        campos = (-rot.T @ viewmat[:3, 3].detach().to(torch.float32)).contiguous()
+        fwd = rot[2].contiguous()
+        m = means.detach().to(torch.float32).contiguous().numpy()
+        out = np.empty((sh_dc.shape[0], sh_dc.shape[2]), np.float32)
+        args = (m, campos.numpy(), fwd.numpy(), ortho, degree)
+        train_kernels().sh_colors_fwd(_f32(sh_dc), _f32(sh_rest), m, *args[1:], out)
+        ctx.args, ctx.out, ctx.rest_shape = args, out, tuple(sh_rest.shape)
+        return torch.from_numpy(out)
+
+    @staticmethod
+    @once_differentiable
+    def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        from worker.splat._jit import train_kernels
+
+        n, r, d = ctx.rest_shape
+        g_dc = np.empty((n, 1, d), np.float32)
+        g_rest = np.empty((n, r, d), np.float32)
+        train_kernels().sh_colors_bwd(ctx.out, _f32(g), *ctx.args, g_dc, g_rest)
+        return torch.from_numpy(g_dc), torch.from_numpy(g_rest), None, None, None, None
+
+
+def _f32(t: torch.Tensor) -> np.ndarray:
+    return t.detach().to(torch.float32).contiguous().numpy()
+
+
+def sh_colors(
+    sh_dc: torch.Tensor,  # [N, 1, D]
+    sh_rest: torch.Tensor,  # [N, R, D], R >= (degree + 1)^2 - 1
+    means: torch.Tensor,  # [N, 3]
+    viewmat: torch.Tensor,  # [4, 4] world-to-camera
+    degree: int,
+    camera_model: str = "pinhole",
+) -> torch.Tensor:  # [N, D]
+    """``sh_to_colors`` of the coefficients [sh_dc, sh_rest] without the direction gradient,
+    taking the two coefficient blocks separately (the trainer's layout, no concatenation).
+
+    On CPU float32 tensors one numba kernel computes the colours and one their gradient; the
+    torch version (anywhere else) is the specification it is tested against.
+    """
+    if not 0 <= degree <= 3:
+        raise ValueError(f"SH degree must be 0..3, got {degree}")
+    if degree and sh_rest.shape[1] < num_sh_bases(degree) - 1:
+        raise ValueError(f"degree {degree} needs {num_sh_bases(degree) - 1} sh_rest coefficients")
+    cpu = all(t.device.type == "cpu" and t.dtype == torch.float32 for t in (sh_dc, sh_rest, means))
+    if cpu and sh_dc.shape[0]:
+        return _SHColorsCPU.apply(sh_dc, sh_rest, means, viewmat, degree, camera_model == "ortho")
+    if degree == 0:
+        return sh_to_colors(sh_dc, means, viewmat, 0)
+    sh = torch.cat([sh_dc, sh_rest[:, : num_sh_bases(degree) - 1]], dim=1)
+    return sh_to_colors(sh, means, viewmat, degree, camera_model, direction_grad=False)

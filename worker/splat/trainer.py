@@ -20,7 +20,7 @@ from worker.splat.cameras import camera_centre
 from worker.splat.losses import SSIM, l1_dssim
 from worker.splat.model import GaussianModel
 from worker.splat.rasterization import Backend, CameraModel, rasterize
-from worker.splat.sh import num_sh_bases, sh_to_colors
+from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]
 
@@ -127,9 +127,20 @@ class _Adam:
             if g is None:
                 continue
             m, v = self.m[k], self.v[k]
-            m.mul_(b1).add_(g, alpha=1.0 - b1)
-            v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
-            p.addcdiv_(m, v.sqrt().div_(bc2).add_(self.eps), value=-self.lrs[k] / bc1)
+            if _fused(p, g, m, v):
+                # One parallel pass instead of seven torch ops over the largest tensors.
+                from worker.splat._jit import train_kernels
+
+                f32 = np.float32
+                train_kernels().adam_step(
+                    p.detach().view(-1).numpy(), g.view(-1).numpy(), m.view(-1).numpy(),
+                    v.view(-1).numpy(), f32(b1), f32(b2), f32(self.lrs[k] / bc1), f32(bc2),
+                    f32(self.eps),
+                )  # fmt: skip
+            else:
+                m.mul_(b1).add_(g, alpha=1.0 - b1)
+                v.mul_(b2).addcmul_(g, g, value=1.0 - b2)
+                p.addcdiv_(m, v.sqrt().div_(bc2).add_(self.eps), value=-self.lrs[k] / bc1)
             p.grad = None
 
     def edit(self, keep: torch.Tensor | None, new: dict[str, torch.Tensor] | None) -> None:
@@ -145,6 +156,12 @@ class _Adam:
                 v = torch.cat([v, torch.zeros_like(extra)])
             self.params[k] = p.contiguous().requires_grad_(True)
             self.m[k], self.v[k] = m.contiguous(), v.contiguous()
+
+
+def _fused(*ts: torch.Tensor) -> bool:
+    return all(
+        t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in ts
+    )
 
 
 def scene_extent(views: list[TrainView]) -> float:
@@ -249,12 +266,8 @@ def _train(
         if cfg.random_background and masks[vi] is not None:
             gt = gt * masks[vi] + (1.0 - masks[vi]) * bg
 
-        if degree == 0:
-            colors = sh_to_colors(p["sh_dc"], p["means"], view.viewmat, 0)
-        else:
-            sh = torch.cat([p["sh_dc"], p["sh_rest"][:, : num_sh_bases(degree) - 1]], dim=1)
-            colors = sh_to_colors(sh, p["means"], view.viewmat, degree, view.camera_model,
-                                  direction_grad=False)  # fmt: skip
+        colors = sh_colors(p["sh_dc"], p["sh_rest"], p["means"], view.viewmat, degree,
+                           view.camera_model)  # fmt: skip
         image, _, info = rasterize(
             p["means"],
             p["quats"],
