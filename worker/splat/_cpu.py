@@ -116,9 +116,11 @@ class _Rasterize(torch.autograd.Function):
         final_t = np.ones((height, width), np.float32)
         last = np.zeros((height, width), np.int32)
         m2, cn, op, col = _np(means2d), _np(conics), _np(opacities), _np(colors)
+        row_used = np.zeros(ids.shape[0], np.uint16)
         if ids.shape[0]:
-            kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t, last)
-        ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last)
+            kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t, last,
+                          row_used)  # fmt: skip
+        ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last, row_used)
         ctx.size = (width, height)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, colors.dtype)
         alpha = torch.from_numpy(1.0 - final_t).unsqueeze(-1)
@@ -129,7 +131,7 @@ class _Rasterize(torch.autograd.Function):
     def backward(
         ctx: FunctionCtx, g_color: torch.Tensor, g_alpha: torch.Tensor
     ) -> tuple[torch.Tensor | None, ...]:
-        m2, cn, op, col, offsets, ids, final_t, last = ctx.arrays
+        m2, cn, op, col, offsets, ids, final_t, last, row_used = ctx.arrays
         width, height = ctx.size
         n, dch = col.shape
         # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D).
@@ -138,7 +140,7 @@ class _Rasterize(torch.autograd.Function):
             kn = _kernels()
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
             kn.raster_bwd(
-                m2, cn, op, col, offsets, ids, width, height, final_t, last,
+                m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
                 _np(g_color), _np(g_alpha[..., 0]), g_isect,
             )  # fmt: skip
             kn.reduce_isect(ids, g_isect, g_all)

@@ -313,8 +313,9 @@ def _composite(mx, my, ca, cb, cc, op, pcx, pcy, t_old):
 
 @njit(parallel=True, fastmath=_FM, cache=True)
 def raster_fwd(
-    means2d, conics, opacities, colors, offsets, ids, width, height, out_color, out_t, out_last
-):
+    means2d, conics, opacities, colors, offsets, ids, width, height, out_color, out_t, out_last,
+    row_used,
+):  # fmt: skip
     """Front-to-back compositing, one tile per task, Gaussian-major inside the tile.
 
     Looping Gaussians outside and pixels inside lets each Gaussian touch only the tile rows of its
@@ -322,6 +323,9 @@ def raster_fwd(
     the result) is that of the pixel-major loop of 3DGS. A finished pixel keeps -T (negative) so
     later Gaussians skip it, and fully finished rows are skipped.
     ``out_last[y, x]`` is 1 + the in-tile index of the last composited Gaussian (0: none).
+    ``row_used[k]`` (uint16, zeroed by the caller) gets bit r set when pair k composited a pixel
+    of tile row r: about half the footprint rows composite nothing, and the backward pass
+    skips them instead of recomputing that.
     Tile buffers are flat and indexed with unsigned ints: no wraparound branches in the loops.
     """
     dch = colors.shape[1]
@@ -395,6 +399,8 @@ def raster_fwd(
                         wrow[lx] = wv
                         tr[j] = t_st
                         last[j] = kk if use else last[j]
+                if any_use:
+                    row_used[k] |= np.uint16(1 << (py - y0))
                 if any_term:
                     still = 0
                     for lx in range(TILE):
@@ -421,7 +427,7 @@ def raster_fwd(
 @njit(parallel=True, fastmath=_FM, cache=True)
 def raster_bwd(
     means2d, conics, opacities, colors, offsets, ids, width, height, final_t, last,
-    g_color, g_alpha, g_isect,
+    row_used, g_color, g_alpha, g_isect,
 ):  # fmt: skip
     """Back-to-front replay of each pixel's composite (transmittance rebuilt by division).
 
@@ -457,7 +463,6 @@ def raster_bwd(
         pcxs = np.empty(TILE, np.float32)
         for lx in range(TILE):
             pcxs[lx] = np.float32(x0 + lx) + _F05
-        row_last = np.zeros(TILE, np.int32)
         kmax = 0
         for py in range(y0, y1):
             for px in range(x0, x1):
@@ -467,7 +472,6 @@ def raster_bwd(
                 nl = last[py, px]
                 nlast[j] = nl
                 kmax = max(kmax, nl)
-                row_last[py - y0] = max(row_last[py - y0], nl)
                 ga[j] = g_alpha[py, px]
                 for d in range(dch):
                     gc[d * npix + j] = g_color[py, px, d]
@@ -481,8 +485,9 @@ def raster_bwd(
             cb = conics[g, 1]
             cc = conics[g, 2]
             op = opacities[g]
+            used = np.int32(row_used[k])
             px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
-            if px1 <= px0:
+            if px1 <= px0 or used == 0:
                 py1 = py0
             gmx = _F0
             gmy = _F0
@@ -493,7 +498,7 @@ def raster_bwd(
             for d in range(dch):
                 g_isect[k, 6 + d] = 0.0
             for py in range(py0, py1):
-                if kk >= row_last[py - y0]:
+                if not (used >> (py - y0)) & 1:
                     continue
                 base = np.uint64((py - y0) * TILE)
                 pcy = np.float32(py) + _F05
