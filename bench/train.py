@@ -6,7 +6,7 @@ the compiled rasterizer from 30 oblique cameras on a ring (height 1.4, radius 2.
 6 held-out views sit between them at another height. Training starts, as after SfM, from 6000
 points sampled on the true surfaces with 5 mm position noise and noisy colours.
 
-    python bench/train.py [--iterations 2000] [--size 256] [--max-gaussians 300000]
+    python bench/train.py [--iterations 2000] [--size 256] [--max-gaussians N]
 """
 
 from __future__ import annotations
@@ -29,6 +29,7 @@ from worker.splat import (
     rasterize,
     train,
 )
+from worker.splat.trainer import resolve_max_gaussians
 
 
 def _texture(x: np.ndarray, y: np.ndarray, rng: np.random.Generator) -> np.ndarray:
@@ -126,7 +127,8 @@ def main() -> None:
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--sh-degree", type=int, default=3)
     ap.add_argument("--save", help="write the trained model to this .ply")
-    ap.add_argument("--max-gaussians", type=int, default=TrainConfig.max_gaussians)
+    ap.add_argument("--max-gaussians", type=int, default=None,
+                    help="Gaussian budget (default: the trainer's per-pixel default)")  # fmt: skip
     args = ap.parse_args()
 
     torch.manual_seed(0)
@@ -175,11 +177,12 @@ def main() -> None:
     print()
     # CPU time (all threads) is reported too: on a shared machine wall time includes waiting.
     print(f"load average: {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
-    print("| iterations | wall (s) | ms/iter | CPU (s) | final Gaussians | held-out PSNR (dB) "
-          "| init PSNR |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| {args.iterations} | {t_train:.1f} | {1e3 * t_train / args.iterations:.1f} | "
-          f"{cpu_train:.1f} | {model.num_gaussians} | {np.mean(scores):.2f} | "
+    budget = resolve_max_gaussians(cfg, train_views)
+    print("| iterations | budget | wall (s) | ms/iter | CPU (s) | final Gaussians "
+          "| held-out PSNR (dB) | init PSNR |")  # fmt: skip
+    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
+    print(f"| {args.iterations} | {budget} | {t_train:.1f} | {1e3 * t_train / args.iterations:.1f}"
+          f" | {cpu_train:.1f} | {model.num_gaussians} | {np.mean(scores):.2f} | "
           f"{np.mean(init_scores):.2f} |")  # fmt: skip
 
 if __name__ == "__main__":

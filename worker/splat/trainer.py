@@ -29,6 +29,11 @@ ProgressFn = Callable[[int, float, int], None]
 # (first half of the run) has long finished; 2000 iterations took 240 s there (~120 ms each with
 # ~47k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
 DEFAULT_ITERATIONS = 2000
+# Default Gaussian budget per training-image pixel. Rendering cost grows with the Gaussian
+# count, and densification on 256 px views settles near 0.7 per pixel (47k) if unbounded.
+# bench/train.py (30 views, 256 px, 2000 iterations): capped at 25k (0.38/px) the held-out
+# PSNR is 38.6 dB against 39.8 dB unbounded, at about half the training time.
+GAUSSIANS_PER_PIXEL = 0.4
 
 
 @dataclass
@@ -69,7 +74,8 @@ class TrainConfig:
     # After the first opacity reset also prune Gaussians whose 2D radius exceeded this fraction
     # of the image size (3DGS uses 20 px on ~1000 px images), or wider than 0.1 x extent.
     prune_screen_fraction: float | None = 0.1
-    max_gaussians: int = 300_000
+    # None: GAUSSIANS_PER_PIXEL x the mean training-image pixel count (a CPU budget).
+    max_gaussians: int | None = None
     background: tuple[float, float, float] = (0.0, 0.0, 0.0)
     random_background: bool = False
     scene_extent: float | None = None  # None: 1.1 x radius of the camera centres (3DGS)
@@ -158,6 +164,16 @@ class _Adam:
             self.m[k], self.v[k] = m.contiguous(), v.contiguous()
 
 
+def resolve_max_gaussians(cfg: TrainConfig, views: list[TrainView]) -> int:
+    """``cfg.max_gaussians``, or the per-pixel default budget for these views."""
+    if cfg.max_gaussians is not None:
+        if cfg.max_gaussians < 1:
+            raise ValueError(f"max_gaussians must be >= 1, got {cfg.max_gaussians}")
+        return int(cfg.max_gaussians)
+    pixels = sum(v.width * v.height for v in views) / max(1, len(views))
+    return max(1000, round(GAUSSIANS_PER_PIXEL * pixels))
+
+
 def _fused(*ts: torch.Tensor) -> bool:
     return all(
         t.device.type == "cpu" and t.dtype == torch.float32 and t.is_contiguous() for t in ts
@@ -213,6 +229,7 @@ def _train(
         )
     gen = torch.Generator().manual_seed(cfg.seed)
     extent = cfg.scene_extent or scene_extent(views)
+    max_gaussians = resolve_max_gaussians(cfg, views)
     ssim = SSIM()
     targets = [_as_image(v.image, "view.image", v.height, v.width, 3) for v in views]
     masks = [
@@ -305,7 +322,7 @@ def _train(
                 if it > sched["densify_from"] and it % sched["densify_interval"] == 0:
                     prune_big = it > sched["opacity_reset_interval"]
                     _densify_and_prune(adam, cfg, extent, grad_accum, denom, max_radii,
-                                       prune_big, gen)  # fmt: skip
+                                       prune_big, gen, max_gaussians)  # fmt: skip
                     n = adam.params["means"].shape[0]
                     grad_accum = torch.zeros(n)
                     denom = torch.zeros(n)
@@ -349,6 +366,7 @@ def _densify_and_prune(
     max_radii: torch.Tensor,
     prune_big: bool,
     gen: torch.Generator,
+    max_gaussians: int,
 ) -> None:
     p = {k: t.detach() for k, t in adam.params.items()}
     n = p["means"].shape[0]
@@ -356,7 +374,7 @@ def _densify_and_prune(
     scales = torch.exp(p["log_scales"])
     smax = scales.max(dim=1).values
     high = grads >= cfg.densify_grad_threshold
-    budget = cfg.max_gaussians - n
+    budget = max_gaussians - n
     if int(high.sum()) > max(budget, 0):  # over the cap: grow only the strongest candidates
         keep_k = max(budget, 0)
         top = torch.zeros(n, dtype=torch.bool)
