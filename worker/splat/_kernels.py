@@ -368,11 +368,24 @@ def raster_fwd(
             c0 = colors[g, 0] if rgb else _F0
             c1 = colors[g, 1] if rgb else _F0
             c2 = colors[g, 2] if rgb else _F0
+            # Per row, the footprint ellipse's x-interval: rows of the bounding box where it
+            # misses the tile (corners of tilted ellipses) are skipped, ~20% of the time.
+            # The margins (0.05 in log alpha, 1/2 px) keep every pixel with alpha >= 1/255.
+            smax_r = np.float32(math.log(op / ALPHA_MIN)) + np.float32(0.05)
+            ia = _F1 / ca
             for py in range(py0, py1):
                 if row_open[py - y0] == 0:
                     continue
                 base = np.uint64((py - y0) * TILE)
                 pcy = np.float32(py) + _F05
+                dyr = my - pcy
+                rem = smax_r - _F05 * (cc - cb * cb * ia) * dyr * dyr
+                if rem < _F0:
+                    continue
+                xs = mx + cb * dyr * ia
+                hw = np.float32(math.sqrt(np.float32(2.0) * rem * ia)) + _F05
+                if xs + hw < np.float32(x0) or xs - hw > np.float32(x1):
+                    continue
                 # Boolean flags, not counters: an int64 counter halves the vector width.
                 any_term = False
                 any_use = False
