@@ -105,7 +105,7 @@ def test_remove_and_recover_lost_index(tmp_path: Path, db: str) -> None:
     assert g3.search(_vectors(3, seed=5)[2], k=1)[0][0].tile_id == "t00102"
 
 
-@pytest.mark.parametrize(("kind", "pca"), [("hnsw", 0), ("hnsw", 8), ("ivf", 0)])
+@pytest.mark.parametrize(("kind", "pca"), [("pq", 0), ("hnsw", 0), ("hnsw", 8), ("ivf", 0)])
 def test_approximate_index_above_threshold(
     tmp_path: Path, db: str, monkeypatch: pytest.MonkeyPatch, kind: str, pca: int
 ) -> None:
@@ -119,7 +119,7 @@ def test_approximate_index_above_threshold(
     vecs = l2_normalise(centres[rng.integers(0, 40, 2000)] + 0.3 * rng.normal(size=(2000, 16)))
     g.add(_tiles(2000), vecs, RandomProjection())
     assert g.params is not None and g.params.kind == kind
-    if pca:  # graph over PCA vectors, exact re-ranking with the full ones
+    if pca or kind == "pq":  # codes or graph over PCA vectors, exact re-ranking with the full ones
         assert isinstance(
             index_mod.faiss.downcast_index(g.index.index), index_mod.faiss.IndexRefine
         )
@@ -129,9 +129,41 @@ def test_approximate_index_above_threshold(
     reopened = Gallery.open(tmp_path, db)
     assert reopened.params == g.params
     assert [h[0].tile_id for h in reopened.search(q[:20], k=1)] == top1[:20]
-    reopened.remove(["t00001"])  # HNSW rebuilds, IVF deletes in place
+    reopened.remove(["t00001"])  # HNSW rebuilds, IVF and PQ delete in place
     assert len(reopened) == 1999 and reopened.index.ntotal == 1999
     assert reopened.search(vecs[1], k=1)[0][0].tile_id != "t00001"
+    reopened.add(_tiles(1, start=5000), vecs[1:2], RandomProjection())  # after a removal
+    assert reopened.search(vecs[1], k=1)[0][0].tile_id == "t05000"
+
+
+def test_pq_gallery_adds_incrementally_and_migrates_old_hnsw(
+    tmp_path: Path, db: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    monkeypatch.setattr(index_mod, "EXACT_MAX_FLOATS", 500 * 16)
+    rng = np.random.default_rng(1)
+    centres = rng.normal(size=(40, 16))
+    vecs = l2_normalise(centres[rng.integers(0, 40, 3000)] + 0.3 * rng.normal(size=(3000, 16)))
+    # A gallery indexed by the previous default (HNSW over PCA vectors) keeps working ...
+    monkeypatch.setattr(index_mod, "APPROX_KIND", "hnsw")
+    monkeypatch.setattr(index_mod, "HNSW_PCA_DIM", 8)
+    Gallery.open(tmp_path, db).add(_tiles(1000), vecs[:1000], RandomProjection())
+    monkeypatch.setattr(index_mod, "APPROX_KIND", "pq")
+    old = Gallery.open(tmp_path, db)
+    assert old.params is not None and old.params.kind == "hnsw"
+    assert old.search(vecs[5], k=1)[0][0].tile_id == "t00005"
+    # ... and switches to the PQ index on its next add.
+    old.add(_tiles(1000, start=1000), vecs[1000:2000], RandomProjection())
+    g = Gallery.open(tmp_path, db)
+    assert g.params is not None and g.params.kind == "pq" and g.manifest["trained_n"] == 2000
+    # Adds within RETRAIN_GROWTH x the training size go into the trained index as they are.
+    before = g.index
+    g.add(_tiles(1000, start=2000), vecs[2000:], RandomProjection())
+    assert g.index is before and g.index.ntotal == 3000 and g.manifest["trained_n"] == 2000
+    q = l2_normalise(vecs[::30] + 0.02 * rng.normal(size=(100, 16)))
+    top1 = [h[0].tile_id for h in Gallery.open(tmp_path, db).search(q, k=1)]
+    assert (
+        np.mean([t == f"t{i:05d}" for i, t in zip(range(0, 3000, 30), top1, strict=True)]) >= 0.95
+    )
 
 
 def test_wrong_database_is_detected(tmp_path: Path, db: str) -> None:

@@ -1,15 +1,67 @@
 """FAISS inner-product index over unit vectors (cosine), with ids = vector rows.
 
 Exact search (``IndexFlatIP``) while a query scans at most ``EXACT_MAX_FLOATS`` floats (a few
-ms on one core); above that an HNSW graph over PCA-reduced vectors whose candidates are
-re-ranked with the exact full vectors (``PCA128,HNSW32,RFlat``). ``bench/gallery.py`` chose it
-over IVF-Flat (whose recall@10 stays far below 0.95 at nprobe = nlist/16 on our test data) and
-over HNSW on the full vectors (same recall, several times the build time on 2 cores: graph
-construction cost grows with D). Measured recall@10 vs exact, 768-d, on 2 shared cores:
-0.998 at 10k, 0.969 at 100k (1.1 ms/query), but only 0.78 at 1M (ef 256, build 620 s) on the
-benchmark's pessimistic data: 1M tiles need a larger graph (M, efConstruction) than was built.
-It adds vectors incrementally without retraining; HNSW cannot delete, so ``remove`` rebuilds
-it. Every kind stores explicit ids so removed rows leave holes instead of renumbering.
+ms on one core). Above that (``APPROX_KIND = "pq"``) a compressed exhaustive scan whose
+candidates are re-ranked exactly:
+
+1. PCA to ``pca_dim`` = 128 dimensions plus a random rotation (spreads the variance evenly
+   over the sub-quantizers: recall as with OPQ, at no training cost);
+2. 4-bit product quantization, ``pq_m`` = 64 sub-quantizers of 2 dimensions (32 bytes per
+   vector), scanned exhaustively with faiss' SIMD fast-scan kernels (``IndexPQFastScan``),
+   ranking candidates by L2 distance between the (centred) projections;
+3. exact inner-product re-ranking of ``k * k_factor`` candidates (``k_factor`` = 100: 1000
+   for k = 10; at most ``max(RERANK_MAX, k)``) with the full vectors (``IndexRefineFlat``).
+
+``bench/gallery.py search --sizes 10000 100000 1000000 --dim 768`` (its default data: 64-d
+intrinsic dimension plus noise, queries = noisy gallery vectors; recall@10 against exact
+search on the same 200 queries; ms/query = median single query on 1 faiss thread; build on 2
+shared cores):
+
+    N      index                                 build s  ms/query  recall@10
+    10k    flat (exact, chosen)                      0.0      1.06     1.000
+    10k    PCAR128,PQ64x4fs,RFlat L2 kf=100          0.8      0.28     1.000
+    100k   PCAR128,PQ64x4fs,RFlat L2 kf=100 (ch.)    1.8      0.67     0.999
+    1M     PCAR128,PQ64x4fs,RFlat L2 kf=100 (ch.)   14.0      2.16     0.995
+    1M     ... kf=40 / kf=150                       14.0  1.80 / 2.70  0.970 / 0.998
+    1M     flat (exact)                              8.5    226        1.000
+
+Chosen over, in the same run at 1M: IVF-Flat (``kind="ivf"``, 1024 lists: recall@10 0.81 at
+32 ms, 0.99 only at 127 ms); an inverted file in front of the same PQ scan (IVF1024: 0.93 at
+nprobe 256, 1.67 ms: the 10 neighbours of a query sit at cosine ~0.35, spread over too many
+lists); HNSW over PCA-128 vectors (``kind="hnsw"``, the previous default: 0.97 at 100k; 0.78
+at 1M with a 620 s build, measured before; a graph good enough for 0.95 at 1M costs several
+times that build). The same scan ranking candidates by inner product (faiss'
+``PCAR128,PQ64x4fs,RFlat``) scores 1.000 at 1M on this data, but descriptors share a mean
+direction, and there inner products of projections (centred: a per-vector bias term;
+uncentred: PQ error scaled by the mean) rank badly. ``--data shared-mean`` (90% of the energy
+in one shared direction, magnitude +-30%), kf=100: 100k: L2 0.985, inner product 0.056, the
+old HNSW 0.002; 1M: L2 0.907 (0.942 at kf=150), inner product 0.010 (a stress test: below
+the target, but not broken). L2 between centred projections is translation invariant and,
+for unit vectors, orders as the inner product does up to the energy the projection leaves
+out: hence the deeper re-ranking (kf 100, not 40) on the default data. The scan is linear in
+N (~1.6 ms per 1M vectors on one core, plus ~0.6 ms re-ranking): the 5 ms budget holds to
+~2M vectors; beyond that an inverted file costs recall (above).
+
+Memory and disk per vector: 32 bytes of codes plus the re-ranking copy of ``refine_dim`` * 4
+bytes (1M x 768: 3 GB in RAM and in ``index.faiss``, as large as ``vectors.f32``; a float16
+copy, ``Refine(SQfp16)``, gave the same recall at half that and ~0.3 ms more per query in a
+separate test, not adopted). Vectors wider than ``REFINE_MAX_DIM`` (the offline extractor's
+8192) are first projected to 768 dimensions inside the index, by an uncentred PCA (top
+eigenvectors of E[x xᵀ], so projections keep inner products; randomized subspace iteration
+above ``EIGH_MAX_DIM``: 20 s at 8192-d, not 2 min), so it never holds N x 8192 floats (1M
+offline tiles: 3 GB, not 32 GB; re-ranking then scores the 768-d projections: exact only up to
+the energy left out). ``build_index`` reads its input in chunks of ``ADD_CHUNK`` rows, and
+``store.py`` passes it the rows of ``vectors.f32`` memory-mapped, so a rebuild holds no
+N x D copy. Build: PCA and PQ trained on <= ``PCA_TRAIN_MAX`` vectors (fewer above 768-d: the
+second-moment matrix costs n d²), then encoding: 14 s at 1M x 768 on 2 cores (24 s on 1).
+Vectors are added incrementally without retraining (``store.py`` retrains once a gallery has
+grown ``RETRAIN_GROWTH`` times past its training); removal is in place and re-encodes the
+codes of the vectors left (~5 s at 1M).
+
+The other kinds stay available (``choose_params(n, d, kind)``) and readable from older
+manifests: ``"ivf"`` (IVF-Flat) and ``"hnsw"`` (HNSW cannot delete, so ``remove`` rebuilds
+it); a gallery with an older kind switches to ``"pq"`` on its next add. Every kind stores
+explicit ids so removed rows leave holes instead of renumbering.
 """
 
 from __future__ import annotations
@@ -21,15 +73,26 @@ from typing import Any, Literal
 import faiss
 import numpy as np
 
-IndexKind = Literal["flat", "ivf", "hnsw"]
+IndexKind = Literal["flat", "ivf", "hnsw", "pq"]
 
 EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query (~5 ms, 1 core)
-APPROX_KIND: IndexKind = "hnsw"
+APPROX_KIND: IndexKind = "pq"
+ADD_CHUNK = 65_536  # rows converted and added at a time (a memory map is read in pieces)
+RETRAIN_GROWTH = 4  # store.py rebuilds a trained kind (ivf, pq) once it holds 4x its training
+
+PQ_PCA_DIM = 128  # dimensions the PQ codes are computed in
+PQ_M = 64  # 4-bit sub-quantizers: 2 dims each, 32 bytes per vector
+PQ_K_FACTOR = 100  # k * this candidates re-ranked exactly (1000 for k = 10)
+RERANK_MAX = 2000  # ... but at most this many (k = 100: recall@100 0.97 at 1M, 3.4 ms)
+REFINE_MAX_DIM = 768  # wider vectors are re-ranked in a PCA projection to this many dims
+PCA_TRAIN_FLOPS = 1.1e12  # n_train * d * d for the second-moment matrix (~10 s on one core)
+EIGH_MAX_DIM = 2048  # eigendecomposition up to this, randomized above (8192: 20 s, not 2 min)
+
 IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
-IVF_PROBE_FRACTION = 1 / 32  # lists probed; bench/gallery.py: recall@10 >= 0.95
+IVF_PROBE_FRACTION = 1 / 32
 HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 256  # bench: recall@10 0.97 at 100k
 HNSW_PCA_DIM = 128  # graph built in this many PCA dimensions (0: full vectors)
-REFINE_K_FACTOR = 8  # exact re-ranking of k * this graph candidates
+REFINE_K_FACTOR = 8  # HNSW: exact re-ranking of k * this graph candidates
 PCA_TRAIN_MAX = 100_000
 
 
@@ -41,8 +104,10 @@ class IndexParams:
     m: int = HNSW_M  # HNSW
     ef_construction: int = HNSW_EF_CONSTRUCTION
     ef_search: int = HNSW_EF_SEARCH
-    pca_dim: int = HNSW_PCA_DIM
-    k_factor: int = REFINE_K_FACTOR
+    pca_dim: int = HNSW_PCA_DIM  # HNSW, PQ
+    k_factor: int = REFINE_K_FACTOR  # HNSW, PQ
+    pq_m: int = 0  # PQ: sub-quantizers
+    refine_dim: int = 0  # PQ: dims of the re-ranking vectors (0 or d: the vectors themselves)
 
     def to_json(self) -> dict[str, object]:
         return asdict(self)
@@ -55,12 +120,19 @@ class IndexParams:
 def choose_params(n: int, d: int, kind: IndexKind | None = None) -> IndexParams:
     """Index kind and parameters for ``n`` vectors of dimension ``d`` (``kind`` forces one)."""
     kind = kind or ("flat" if n * d <= EXACT_MAX_FLOATS else APPROX_KIND)
+    if kind == "pq":  # module settings read at call time (tests and benches vary them)
+        refine_dim = min(d, REFINE_MAX_DIM)
+        pq_m = max(1, min(PQ_M, refine_dim // 2))
+        pca_dim = min(PQ_PCA_DIM, refine_dim) // pq_m * pq_m
+        return IndexParams(
+            "pq", pca_dim=pca_dim, pq_m=pq_m, k_factor=PQ_K_FACTOR, refine_dim=refine_dim
+        )
     if kind == "ivf":
         # ~sqrt(n) lists, a power of two: k-means training on 2 cores stays about a minute at
         # 1M x 768 (4 sqrt(n) lists would cost 16x that for little latency gain).
         nlist = 2 ** max(4, round(math.log2(math.sqrt(max(n, 1)))))
         return IndexParams("ivf", nlist, max(1, round(nlist * IVF_PROBE_FRACTION)))
-    if kind == "hnsw":  # module settings read at call time (tests and benches vary them)
+    if kind == "hnsw":
         return IndexParams(
             "hnsw",
             m=HNSW_M,
@@ -72,13 +144,33 @@ def choose_params(n: int, d: int, kind: IndexKind | None = None) -> IndexParams:
     return IndexParams(kind)
 
 
-def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> faiss.Index:
-    """A new index holding ``vectors`` [N, D] (float32, unit norm) under ``ids`` [N] (int64)."""
-    vectors = np.ascontiguousarray(vectors, dtype=np.float32)
+def outgrown(params: IndexParams, n: int, trained_n: int) -> bool:
+    """Whether an index trained on ``trained_n`` vectors should be retrained for ``n``."""
+    return params.kind in ("ivf", "pq") and n > RETRAIN_GROWTH * trained_n
+
+
+def _sample(vectors: Any, n_max: int) -> np.ndarray:
+    """A deterministic training sample (a rebuild gives the same index), as float32."""
+    n = len(vectors)
+    rows = np.sort(np.random.default_rng(0).choice(n, min(n, n_max), replace=False))
+    return np.ascontiguousarray(vectors[rows], dtype=np.float32)
+
+
+def _add(index: faiss.Index, vectors: Any, ids: np.ndarray) -> None:
+    for i in range(0, len(vectors), ADD_CHUNK):
+        chunk = np.ascontiguousarray(vectors[i : i + ADD_CHUNK], dtype=np.float32)
+        index.add_with_ids(chunk, ids[i : i + ADD_CHUNK])
+
+
+def build_index(vectors: Any, ids: np.ndarray, params: IndexParams) -> faiss.Index:
+    """A new index holding ``vectors`` [N, D] (float32, unit norm; an array or a memory map,
+    read in chunks) under ``ids`` [N] (int64)."""
     ids = np.ascontiguousarray(ids, dtype=np.int64)
     d = vectors.shape[1]
     if params.kind == "flat":
         index: faiss.Index = faiss.IndexIDMap2(faiss.IndexFlatIP(d))
+    elif params.kind == "pq":
+        index = _build_pq(vectors, d, params)
     elif params.kind == "hnsw":
         use_pca = 0 < params.pca_dim < d and len(vectors) >= 4 * params.pca_dim
         hnsw = faiss.IndexHNSWFlat(
@@ -91,37 +183,148 @@ def build_index(vectors: np.ndarray, ids: np.ndarray, params: IndexParams) -> fa
             pre = faiss.IndexPreTransform(pca, hnsw)
             refine = faiss.IndexRefineFlat(pre)  # keeps the full vectors for re-ranking
             refine.k_factor = params.k_factor
-            n_train = min(len(vectors), PCA_TRAIN_MAX)
-            sample = np.random.default_rng(0).choice(len(vectors), n_train, replace=False)
-            refine.train(vectors[np.sort(sample)])
+            refine.train(_sample(vectors, PCA_TRAIN_MAX))
             index = faiss.IndexIDMap2(refine)
         else:
             index = faiss.IndexIDMap2(hnsw)
     else:
         quantizer = faiss.IndexFlatIP(d)
         ivf = faiss.IndexIVFFlat(quantizer, d, params.nlist, faiss.METRIC_INNER_PRODUCT)
-        n_train = min(len(vectors), params.nlist * IVF_TRAIN_PER_LIST)
-        if n_train < params.nlist:
+        if len(vectors) < params.nlist:
             raise ValueError(f"IVF with {params.nlist} lists needs >= {params.nlist} vectors")
-        # Deterministic training sample, so a rebuild gives the same index.
-        sample = np.random.default_rng(0).choice(len(vectors), n_train, replace=False)
-        ivf.train(vectors[np.sort(sample)])
+        ivf.train(_sample(vectors, params.nlist * IVF_TRAIN_PER_LIST))
         ivf.nprobe = params.nprobe
         index = ivf
-    if len(vectors):
-        index.add_with_ids(vectors, ids)
+    _add(index, vectors, ids)
     return index
+
+
+def _top_eigenvectors(x: np.ndarray, r: int) -> np.ndarray:
+    """[D, r]: the top-``r`` eigenvectors of the uncentred second moment xᵀx of ``x`` [n, D]:
+    the r-dimensional subspace that keeps the most of the vectors' energy, so inner products
+    of the projections approximate those of the vectors (a centred PCA's offset would add a
+    per-vector term to every inner product)."""
+    d = x.shape[1]
+    c = np.zeros((d, d), np.float64)
+    for i in range(0, len(x), 16_384):
+        c += x[i : i + 16_384].T @ x[i : i + 16_384]
+    if d <= EIGH_MAX_DIM:
+        return np.linalg.eigh(c)[1][:, ::-1][:, :r].astype(np.float32)
+    # Wide vectors: a full eigendecomposition of 8192 x 8192 takes minutes on one core;
+    # randomized subspace iteration finds the top-r subspace in seconds.
+    c32 = c.astype(np.float32)
+    q = np.linalg.qr(c32 @ np.random.default_rng(0).standard_normal((d, r + 64), np.float32))[0]
+    for _ in range(3):
+        q = np.linalg.qr(c32 @ q)[0]
+    w, v = np.linalg.eigh((q.T @ c32 @ q).astype(np.float64))
+    return (q @ v[:, ::-1][:, :r].astype(np.float32)).astype(np.float32)
+
+
+def _linear(a: np.ndarray) -> faiss.LinearTransform:
+    """y = a x as a faiss transform (``a`` [d_out, d_in], no bias)."""
+    lt = faiss.LinearTransform(a.shape[1], a.shape[0], False)
+    faiss.copy_array_to_vector(np.ascontiguousarray(a, dtype=np.float32).ravel(), lt.A)
+    lt.is_trained = True
+    return lt
+
+
+def _build_pq(vectors: Any, d: int, params: IndexParams) -> faiss.Index:
+    """IDMap2([PreTransform(uncentred PCA to refine_dim)], RefineFlat_IP(PreTransform(PCA +
+    rotation to pca_dim, PQFastScan_L2))): the structure :func:`_refine_of` walks."""
+    p, rd = params.pca_dim, params.refine_dim or d
+    if not (0 < p <= rd <= d) or p % params.pq_m:
+        raise ValueError(f"bad PQ shape: {d} -> {rd} -> {p} dims in {params.pq_m} parts")
+    if len(vectors) < 16 * 39:  # 16 centroids per sub-quantizer; faiss warns below 39 each
+        raise ValueError(f"a PQ index needs >= {16 * 39} vectors to train, got {len(vectors)}")
+    n_train = int(min(PCA_TRAIN_MAX, max(4 * rd, PCA_TRAIN_FLOPS // (d * d))))
+    sample = _sample(vectors, n_train)
+    outer = None
+    if rd < d:
+        outer = _linear(_top_eigenvectors(sample, rd).T)  # [rd, d]
+        sample = outer.apply(sample)
+    # Candidates by L2 between centred PCA projections: translation invariant, so a mean that
+    # all descriptors share does not swamp the PQ error (as it does for inner products of
+    # uncentred or centred projections); for unit vectors it ranks as the inner product does.
+    pca = faiss.PCAMatrix(rd, p, 0, True)  # random rotation: even variance per sub-quantizer
+    pq = faiss.IndexPQFastScan(p, params.pq_m, 4, faiss.METRIC_INNER_PRODUCT)
+    base = faiss.IndexPreTransform(pca, pq)
+    refine = faiss.IndexRefineFlat(base)  # keeps the (rd-dim) vectors for exact re-ranking
+    # IndexRefine wants one metric, but re-scores every candidate with its refine index and
+    # sorts by its own metric (inner product): the coarse stage may rank by another one.
+    pq.metric_type = base.metric_type = faiss.METRIC_L2
+    base.train(sample)  # the PCA, then the PQ (k-means subsamples to 256 points per centroid)
+    refine.is_trained = True
+    refine.k_factor = params.k_factor
+    return faiss.IndexIDMap2(faiss.IndexPreTransform(outer, refine) if outer else refine)
+
+
+def _refine_of(index: faiss.Index) -> faiss.IndexRefine:
+    inner = faiss.downcast_index(faiss.downcast_index(index).index)
+    if isinstance(inner, faiss.IndexPreTransform):
+        inner = faiss.downcast_index(inner.index)
+    if not isinstance(inner, faiss.IndexRefine):
+        raise TypeError(f"not a re-ranking index: {type(inner).__name__}")
+    return inner
 
 
 def set_search_params(index: faiss.Index, params: IndexParams) -> None:
     """Search-time knobs are not all serialised by faiss; set them after reading an index."""
     if params.kind == "ivf":
         faiss.extract_index_ivf(index).nprobe = params.nprobe
+    elif params.kind == "pq":
+        _refine_of(index).k_factor = params.k_factor
     elif params.kind == "hnsw":
         hnsw_of(index).hnsw.efSearch = params.ef_search
         inner = faiss.downcast_index(faiss.downcast_index(index).index)
         if isinstance(inner, faiss.IndexRefine):
             inner.k_factor = params.k_factor
+
+
+def search(
+    index: faiss.Index, params: IndexParams, q: np.ndarray, k: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """``index.search(q, k)`` with the re-ranking depth of ``params`` for this ``k``:
+    ``k * k_factor`` candidates, but at most ``max(RERANK_MAX, k)`` (large ``k``, as the
+    prior filter's over-fetch asks for, would otherwise re-rank tens of thousands)."""
+    q = np.ascontiguousarray(q, dtype=np.float32)
+    if params.kind != "pq" or k < 1:
+        return index.search(q, k)
+    # No more candidates than vectors (the scan would pad with -1 labels).
+    k_base = max(k, min(k * params.k_factor, max(RERANK_MAX, k), index.ntotal))
+    sp: Any = faiss.IndexRefineSearchParameters(k_factor=k_base / k)
+    if isinstance(faiss.downcast_index(faiss.downcast_index(index).index), faiss.IndexPreTransform):
+        sp = faiss.SearchParametersPreTransform(index_params=sp)
+    return index.search(q, k, params=sp)
+
+
+def remove_ids(index: faiss.Index, params: IndexParams, ids: np.ndarray) -> int:
+    """Remove ``ids`` in place (not ``hnsw``: rebuild that); returns how many were held."""
+    ids = np.ascontiguousarray(ids, dtype=np.int64)
+    if params.kind != "pq":
+        return int(index.remove_ids(ids))
+    # IndexRefine has no remove_ids: drop the positions from its re-ranking vectors, re-encode
+    # the PQ codes from the vectors that are left (IndexPQFastScan.remove_ids compacts, but in
+    # faiss 1.15.1 vectors added after it are lost), then drop the ids from the id map.
+    idmap = faiss.downcast_index(index)
+    id_map = faiss.vector_to_array(idmap.id_map)
+    drop = np.isin(id_map, ids)
+    if not drop.any():
+        return 0
+    refine = _refine_of(index)
+    flat = faiss.downcast_index(refine.refine_index)
+    flat.remove_ids(faiss.IDSelectorBatch(np.flatnonzero(drop).astype(np.int64)))
+    left = faiss.rev_swig_ptr(flat.get_xb(), flat.ntotal * flat.d).reshape(flat.ntotal, flat.d)
+    refine.base_index.reset()
+    for i in range(0, len(left), ADD_CHUNK):
+        refine.base_index.add(np.ascontiguousarray(left[i : i + ADD_CHUNK]))
+    refine.ntotal = flat.ntotal
+    outer = faiss.downcast_index(idmap.index)
+    if isinstance(outer, faiss.IndexPreTransform):
+        outer.ntotal = refine.ntotal
+    faiss.copy_array_to_vector(id_map[~drop], idmap.id_map)
+    idmap.ntotal = refine.ntotal
+    idmap.construct_rev_map()
+    return int(drop.sum())
 
 
 def hnsw_of(index: faiss.Index) -> faiss.IndexHNSW:

@@ -32,7 +32,15 @@ from service.config import Settings
 from service.db import session_scope
 from service.models.gallery import GalleryTile
 from worker.features import FeatureExtractor, get_extractor
-from worker.gallery.index import IndexParams, build_index, choose_params, set_search_params
+from worker.gallery.index import (
+    IndexParams,
+    build_index,
+    choose_params,
+    outgrown,
+    remove_ids,
+    set_search_params,
+)
+from worker.gallery.index import search as index_search
 from worker.gallery.ingest import TileRecord
 
 MANIFEST_VERSION = 1
@@ -47,6 +55,19 @@ class SearchHit:
     tile_id: str
     score: float
     metadata: dict[str, Any]
+
+
+def _atomic_write_index(path: Path, index: faiss.Index) -> None:
+    """Like :func:`_atomic_write`, streaming the index to the file (no in-memory copy of a
+    multi-GB index)."""
+    tmp = path.with_name(path.name + ".tmp")
+    faiss.write_index(index, str(tmp))
+    fd = os.open(tmp, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+    os.replace(tmp, path)
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
@@ -153,19 +174,23 @@ class Gallery:
         if self.index is None or self.index.ntotal != len(rows):
             self._rebuild()  # a crash between SQL commit and index write, or a lost index file
 
-    def _read_rows(self, rows: np.ndarray) -> np.ndarray:
+    def _row_reader(self, rows: np.ndarray) -> _Rows:
         d = self.dim or 0
         if not len(rows):
-            return np.zeros((0, d), np.float32)
+            return _Rows(np.zeros((0, d), np.float32), rows)
         mm = np.memmap(self._vectors_path, dtype=np.float32, mode="r")
         if int(rows.max()) >= mm.size // d:
             raise GalleryError(f"{self._vectors_path} is shorter than the database's rows")
-        return np.asarray(mm.reshape(-1, d)[rows])
+        return _Rows(mm[: mm.size // d * d].reshape(-1, d), rows)
+
+    def _read_rows(self, rows: np.ndarray) -> np.ndarray:
+        return self._row_reader(rows)[:]
 
     def _rebuild(self, params: IndexParams | None = None) -> None:
         rows = np.array(sorted(self._tile_of), dtype=np.int64)
         params = params or choose_params(len(rows), self.dim or 0)
-        self.index = build_index(self._read_rows(rows), rows, params)
+        # Read in chunks by build_index: a rebuild never holds all N x D vectors in memory.
+        self.index = build_index(self._row_reader(rows), rows, params)
         self.manifest["index"] = params.to_json()
         self.manifest["trained_n"] = len(rows)
         self._write_index()
@@ -175,7 +200,7 @@ class Gallery:
         per tile). A deferred or lost index file is rebuilt from ``vectors.f32`` on open."""
         assert self.index is not None
         if persist_index:
-            _atomic_write(self._index_path, faiss.serialize_index(self.index).tobytes())
+            _atomic_write_index(self._index_path, self.index)
         self.manifest.update(count=len(self), version=MANIFEST_VERSION)
         self.manifest["index_kind"] = self.manifest["index"]["kind"]
         self.manifest["generation"] = self.manifest.get("generation", 0) + 1
@@ -304,12 +329,12 @@ class Gallery:
     def _update_index(self, vectors: np.ndarray, rows: np.ndarray, persist: bool) -> None:
         want = choose_params(len(self), self.dim or 0)
         have = self.params
-        # Rebuild when the kind changes or an IVF has outgrown its training (4x more vectors).
+        # Rebuild when the kind changes or a trained index (IVF, PQ) has outgrown its training.
         if (
             self.index is None
             or have is None
             or want.kind != have.kind
-            or (have.kind == "ivf" and len(self) > 4 * self.manifest.get("trained_n", 0))
+            or outgrown(have, len(self), self.manifest.get("trained_n", 0))
         ):
             self._rebuild(want)
             return
@@ -334,10 +359,10 @@ class Gallery:
             for t, r in zip(tile_ids, rows, strict=True):
                 del self._row_of[t], self._tile_of[int(r)]
             assert self.index is not None
-            if self.params is not None and self.params.kind == "hnsw":
+            if self.params is None or self.params.kind == "hnsw":
                 self._rebuild()  # HNSW cannot delete
             else:
-                self.index.remove_ids(rows)
+                remove_ids(self.index, self.params, rows)
                 self._write_index()
         return len(tile_ids)
 
@@ -349,9 +374,11 @@ class Gallery:
             return [[] for _ in range(len(q))]
         if q.shape[1] != self.dim:
             raise GalleryError(f"query dimension {q.shape[1]} != gallery dimension {self.dim}")
-        # At least 10 so a PCA graph hands >= 10 * k_factor candidates to the exact re-ranking.
+        # At least 10 so an approximate index hands >= 10 * k_factor candidates to the exact
+        # re-ranking.
         k_eff = min(max(k, 10), len(self))
-        scores, rows = self.index.search(q, k_eff)
+        assert self.params is not None
+        scores, rows = index_search(self.index, self.params, q, k_eff)
         scores, rows = scores[:, :k], rows[:, :k]
         found = {int(r) for r in rows.ravel() if r >= 0}
         meta = self._metadata_by_row(found)
@@ -387,6 +414,24 @@ class Gallery:
     def image_path(self, tile_id: str) -> Path:
         """The tile's image file (for local-feature verification of candidates)."""
         return Path(self.metadata(tile_id)["source_path"])
+
+
+class _Rows:
+    """Rows ``rows`` of a [R, D] memory map, read when indexed (``build_index`` reads a
+    training sample, then chunks)."""
+
+    def __init__(self, mm: np.ndarray, rows: np.ndarray) -> None:
+        self._mm, self._rows = mm, rows
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return len(self._rows), self._mm.shape[1]
+
+    def __len__(self) -> int:
+        return len(self._rows)
+
+    def __getitem__(self, key: Any) -> np.ndarray:
+        return np.asarray(self._mm[self._rows[key]], dtype=np.float32)
 
 
 def _atomic_write_npz(path: Path, state: dict[str, np.ndarray]) -> None:
