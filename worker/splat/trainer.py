@@ -24,15 +24,15 @@ from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]
 
-# Chosen by measurement (bench/train.py, 30 views at 256 px, effectively one free core): the
-# held-out PSNR is 31.4 dB after 300 iterations and 39.8 dB after 2000, by when densification
-# (first half of the run) has long finished; 2000 iterations took 240 s there (~120 ms each with
-# ~47k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
+# Chosen by measurement (bench/train.py, 30 views at 256 px): the held-out PSNR is 31.4 dB after
+# 300 iterations and 38.7 dB after 2000, by when densification (first half of the run) has long
+# finished; 2000 iterations take 84 s on 2 idle cores with the default Gaussian budget (~42 ms
+# each at 26k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
 DEFAULT_ITERATIONS = 2000
 # Default Gaussian budget per training-image pixel. Rendering cost grows with the Gaussian
 # count, and densification on 256 px views settles near 0.7 per pixel (47k) if unbounded.
-# bench/train.py (30 views, 256 px, 2000 iterations): capped at 25k (0.38/px) the held-out
-# PSNR is 38.6 dB against 39.8 dB unbounded, at about half the training time.
+# bench/train.py (30 views, 256 px, 2000 iterations, 2 idle cores): with this budget (26k) the
+# held-out PSNR is 38.7 dB in 84 s; unbounded (47k) 39.9 dB in 114 s.
 GAUSSIANS_PER_PIXEL = 0.4
 
 
