@@ -86,3 +86,31 @@ def test_screen_space_gradient_is_exposed(camera):
     visible = info["radii"] > 0
     assert float(g2[visible].abs().sum()) > 0
     assert float(g2[~visible].abs().sum()) == 0
+
+
+@pytest.mark.parametrize("model", ["pinhole", "ortho"])
+def test_needles_across_tiles_match_reference(camera, model):
+    """Long thin rotated Gaussians crossing tile borders: the rows of their bounding box where
+    the ellipse misses a tile are skipped, which must not drop a pixel or a gradient."""
+    g = torch.Generator().manual_seed(7)
+    n = 60
+    means = torch.randn(n, 3, generator=g) * torch.tensor([0.5, 0.4, 0.2]) + torch.tensor(
+        [0.0, 0.0, 4.0]
+    )
+    quats = torch.randn(n, 4, generator=g)
+    scales = torch.stack(
+        [torch.rand(n, generator=g) * 0.5 + 0.3, torch.full((n,), 0.015), torch.full((n,), 0.015)],
+        dim=1,
+    )
+    opacities = torch.rand(n, generator=g) * 0.6 + 0.3
+    colors = torch.rand(n, 3, generator=g)
+    params = [means, quats, scales, opacities, colors]
+    K = camera[f"K_{model}"]
+    args = (camera["viewmat"], K, camera["width"], camera["height"], model)
+    img, alpha, info, grads = _run(params, *args, "cpu", torch.float32)
+    img_r, alpha_r, _, grads_r = _run(params, *args, "torch", torch.float64)
+    assert info["n_isect"] > 3 * info["n_visible"]  # most needles span several tiles
+    torch.testing.assert_close(img.double(), img_r, atol=1e-5, rtol=1e-4)
+    torch.testing.assert_close(alpha.double(), alpha_r, atol=1e-5, rtol=1e-4)
+    for name, gc, gr in zip(NAMES, grads, grads_r, strict=False):
+        assert _rel(gc, gr) < 1e-3, f"{model} d{name}: rel err {_rel(gc, gr):.2e}"
