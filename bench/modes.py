@@ -83,6 +83,8 @@ def main() -> None:
     ap.add_argument("--distractors", type=int, default=6)
     ap.add_argument("--views", type=int, default=30)
     ap.add_argument("--splat-iterations", type=int, default=1000)
+    ap.add_argument("--splat-max-gaussians", type=int, default=None,
+                    help="Gaussian budget (default: the trainer's per-pixel one)")  # fmt: skip
     ap.add_argument("--modes", nargs="+", default=["single", "mean", "render", "full"])
     ap.add_argument(
         "--ks",
@@ -136,7 +138,8 @@ def main() -> None:
             runs.append((mode, {"mode": mode}))
     records, secs = {}, {}
     for name, opts in runs:
-        opts = {**opts, "views": args.views, "splat_iterations": args.splat_iterations}
+        opts = {**opts, "views": args.views, "splat_iterations": args.splat_iterations,
+                "splat_max_gaussians": args.splat_max_gaussians}  # fmt: skip
         t = time.perf_counter()
 
         def localize(scene, opts=opts):  # type: ignore[no-untyped-def]

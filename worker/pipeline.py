@@ -60,10 +60,17 @@ class PipelineError(RuntimeError):
 # paper's N_m = 50, so nothing verifies and refinement never moves; N_m = 15 with K = 50 lifts
 # R@1 from 12.5 % to 91.7 % (K = 100 adds nothing, K = 25 gives 58 %), and re-ranking the final
 # top-K by verified inliers to 95.8 %, for about 4 s of retrieval per scene. Those runs trained
-# 400 splat steps (~35 s at 256 px), which the preset keeps.
+# 400 splat steps without a Gaussian budget, which the preset keeps: with the trainer's default
+# budget (0.4 per pixel, ~25k Gaussians at 256 px) the same 24 scenes gave R@1 87.5 %.
 PRESETS: dict[str, dict[str, Any]] = {
     "paper": {},
-    "cpu": {"top_k": 50, "min_inliers": 15, "rerank": "inliers", "splat_iterations": 400},
+    "cpu": {
+        "top_k": 50,
+        "min_inliers": 15,
+        "rerank": "inliers",
+        "splat_iterations": 400,
+        "splat_max_gaussians": 300_000,
+    },
 }
 
 
@@ -81,6 +88,7 @@ class PipelineConfig:
     render_size: int = 384
     work_size: int | None = 512  # drone images are downscaled to this for SfM and training
     splat_iterations: int | None = None  # None: the trainer's measured CPU default
+    splat_max_gaussians: int | None = None  # None: the trainer's per-pixel CPU budget
     seed: int = 0  # picks the drone image behind f_0
     ranking_size: int = 100
     extractor: str | None = None  # must match the gallery's; None: the gallery's
@@ -91,7 +99,9 @@ class PipelineConfig:
     @classmethod
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
         """Validated config from a job's JSON options; unknown keys are an error, not ignored."""
-        options = dict(options or {})
+        # None means "not given" on every option surface (CLI flags, API fields): it must not
+        # override a preset's value.
+        options = {k: v for k, v in (options or {}).items() if v is not None}
         preset = options.get("preset", "paper")
         if preset not in PRESETS:
             raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
@@ -109,6 +119,8 @@ class PipelineConfig:
             raise ValueError("iterations must be >= 0, top_k >= 1 and views >= 1")
         if not 0.0 <= cfg.interpolation <= 1.0 or not 0.0 <= cfg.lambda_s <= 1.0:
             raise ValueError("interpolation and lambda_s must be in [0, 1]")
+        if cfg.splat_max_gaussians is not None and cfg.splat_max_gaussians < 1000:
+            raise ValueError(f"splat_max_gaussians must be >= 1000, got {cfg.splat_max_gaussians}")
         if cfg.rerank not in ("none", "inliers"):
             raise ValueError(f"rerank must be none|inliers, got {cfg.rerank!r}")
         if cfg.prior is not None and (
@@ -381,6 +393,7 @@ def _stamp(images_dir: Path, cfg: PipelineConfig) -> dict[str, Any]:
         "views": cfg.views,
         "work_size": cfg.work_size,
         "splat_iterations": cfg.splat_iterations,
+        "splat_max_gaussians": cfg.splat_max_gaussians,
     }
 
 
@@ -417,7 +430,9 @@ def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: d
         )
         for v in record.views
     ]
-    tcfg = TrainConfig() if cfg.splat_iterations is None else TrainConfig(cfg.splat_iterations)
+    tcfg = TrainConfig(max_gaussians=cfg.splat_max_gaussians)
+    if cfg.splat_iterations is not None:
+        tcfg = replace(tcfg, iterations=cfg.splat_iterations)
     total = tcfg.iterations
     tcfg = replace(tcfg, log_every=max(1, total // 50))
     report("training", 0.0, {"iterations": total})

@@ -44,6 +44,10 @@ class JobOptions(BaseModel):
     splat_iterations: int | None = Field(
         None, ge=1, le=30000, description="3DGS training steps (default: the measured CPU one)."
     )
+    splat_max_gaussians: int | None = Field(
+        None, ge=1000, le=5_000_000,
+        description="3DGS Gaussian budget (default: 0.4 per training-image pixel).",
+    )
     rerank: Literal["none", "inliers"] | None = Field(
         None, description="Final order: fused cosine (paper) or verified tiles first."
     )

@@ -34,6 +34,10 @@ from service.config import Settings
 @click.option("--top-k", type=int, default=None, help="K (preset's).")
 @click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
 @click.option("--splat-iterations", type=int, default=None)
+@click.option(
+    "--splat-max-gaussians", type=int, default=None,
+    help="3DGS Gaussian budget (default: 0.4 per training pixel).",
+)
 @click.option("--limit", type=int, default=None, help="Only the first N scenes.")
 @click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
 @click.pass_obj
@@ -50,6 +54,7 @@ def command(
     top_k: int | None,
     min_inliers: int | None,
     splat_iterations: int | None,
+    splat_max_gaussians: int | None,
     limit: int | None,
     out_dir: Path,
 ) -> None:
@@ -97,6 +102,7 @@ def command(
             "fusion": fusion,
             "preset": preset,
             "splat_iterations": splat_iterations,
+            "splat_max_gaussians": splat_max_gaussians,
         }
         options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
         bar = tqdm(total=len(scenes), desc=mode, unit="scene")

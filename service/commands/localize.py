@@ -44,6 +44,10 @@ def _progress(stage: str, fraction: float, detail: dict) -> None:
 @click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
 @click.option("--splat-iterations", type=int, default=None, help="3DGS steps (default: measured).")
 @click.option(
+    "--splat-max-gaussians", type=int, default=None,
+    help="3DGS Gaussian budget (default: 0.4 per training pixel).",
+)
+@click.option(
     "--work-dir",
     type=click.Path(path_type=Path),
     default=None,
@@ -62,6 +66,7 @@ def command(
     top_k: int | None,
     min_inliers: int | None,
     splat_iterations: int | None,
+    splat_max_gaussians: int | None,
     work_dir: Path | None,
     as_json: bool,
 ) -> None:
@@ -81,6 +86,7 @@ def command(
         "mode": mode,
         "fusion": fusion,
         "splat_iterations": splat_iterations,
+        "splat_max_gaussians": splat_max_gaussians,
     }
     options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
     tmp = None

@@ -152,3 +152,12 @@ def test_options_round_trip_defaults_match_paper() -> None:
     with pytest.raises(ValueError, match="preset"):
         PipelineConfig.from_options({"preset": "fast"})
     assert np.isclose(cfg.refinement().interpolation, 0.8)
+
+
+def test_unset_options_keep_the_preset_and_budget_is_validated() -> None:
+    # CLI flags and API fields left out arrive as None: they must not erase a preset's value.
+    cpu = PipelineConfig.from_options({"preset": "cpu", "splat_iterations": None, "top_k": None})
+    assert (cpu.splat_iterations, cpu.top_k) == (400, 50)
+    assert PipelineConfig.from_options({"splat_max_gaussians": 20000}).splat_max_gaussians == 20000
+    with pytest.raises(ValueError, match="splat_max_gaussians"):
+        PipelineConfig.from_options({"splat_max_gaussians": 10})
