@@ -36,7 +36,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/gallery.py search
 	$(BIN)/python bench/localize.py --preset cpu
 	$(BIN)/python bench/localize.py --preset paper
-	$(BIN)/python bench/modes.py --out bench/out/modes --splat-iterations 400 --min-inliers 50 15
+	$(BIN)/python bench/modes.py --out bench/out/modes --splat-iterations 400 --splat-max-gaussians 300000 --min-inliers 50 15
 	$(BIN)/python bench/service.py
 
 clean:
