@@ -18,7 +18,7 @@ from __future__ import annotations
 import fcntl
 import json
 import os
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -57,11 +57,11 @@ class SearchHit:
     metadata: dict[str, Any]
 
 
-def _atomic_write_index(path: Path, index: faiss.Index) -> None:
-    """Like :func:`_atomic_write`, streaming the index to the file (no in-memory copy of a
-    multi-GB index)."""
-    tmp = path.with_name(path.name + ".tmp")
-    faiss.write_index(index, str(tmp))
+def _atomic_replace(path: Path, write: Callable[[Path], None], suffix: str = ".tmp") -> None:
+    """Have ``write`` fill a temporary file, fsync it, then rename it over ``path``: readers
+    see the old file or the new one, never a torn one."""
+    tmp = path.with_name(path.name + suffix)
+    write(tmp)
     fd = os.open(tmp, os.O_RDONLY)
     try:
         os.fsync(fd)
@@ -71,12 +71,12 @@ def _atomic_write_index(path: Path, index: faiss.Index) -> None:
 
 
 def _atomic_write(path: Path, data: bytes) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    with open(tmp, "wb") as fh:
-        fh.write(data)
-        fh.flush()
-        os.fsync(fh.fileno())
-    os.replace(tmp, path)
+    _atomic_replace(path, lambda tmp: tmp.write_bytes(data))
+
+
+def _atomic_write_index(path: Path, index: faiss.Index) -> None:
+    # Streamed by faiss: no in-memory copy of a multi-GB index.
+    _atomic_replace(path, lambda tmp: faiss.write_index(index, str(tmp)))
 
 
 class Gallery:
@@ -435,6 +435,4 @@ class _Rows:
 
 
 def _atomic_write_npz(path: Path, state: dict[str, np.ndarray]) -> None:
-    tmp = path.with_name(path.name + ".tmp.npz")
-    np.savez(tmp, **state)
-    os.replace(tmp, path)
+    _atomic_replace(path, lambda tmp: np.savez(tmp, **state), ".tmp.npz")
