@@ -323,9 +323,9 @@ def raster_fwd(
     the result) is that of the pixel-major loop of 3DGS. A finished pixel keeps -T (negative) so
     later Gaussians skip it, and fully finished rows are skipped.
     ``out_last[y, x]`` is 1 + the in-tile index of the last composited Gaussian (0: none).
-    ``row_used[k]`` (uint16, zeroed by the caller) gets bit r set when pair k composited a pixel
-    of tile row r: about half the footprint rows composite nothing, and the backward pass
-    skips them instead of recomputing that.
+    ``row_used[k]`` (uint16: one bit per row of a 16-row tile, zeroed by the caller) gets bit r
+    set when pair k composited a pixel of tile row r: about half the footprint rows composite
+    nothing, and the backward pass skips them instead of recomputing that.
     Tile buffers are flat and indexed with unsigned ints: no wraparound branches in the loops.
     """
     dch = colors.shape[1]
@@ -446,7 +446,8 @@ def raster_bwd(
 
     Writes the gradient of every (tile, Gaussian) pair into its own row of ``g_isect``
     [n_isect, 6 + D] = (d mean2d x, y, d conic A, B, C, d opacity, d colour...), so tiles never
-    race; ``reduce_isect`` sums the rows per Gaussian. Each footprint row is done in three
+    race; ``reduce_isect`` sums the rows per Gaussian. Only the rows ``raster_fwd`` marked in
+    ``row_used`` are replayed (no other row composited anything). Each is done in three
     vectorisable passes: alpha and T, the colour channels, then the geometry gradients.
     """
     dch = colors.shape[1]

@@ -108,32 +108,29 @@ class _SHColorsCPU(torch.autograd.Function):
         degree: int,
         ortho: bool,
     ) -> torch.Tensor:
+        from worker.splat._cpu import _np
         from worker.splat._jit import train_kernels
 
         rot = viewmat[:3, :3].detach().to(torch.float32)
-        campos = (-rot.T @ viewmat[:3, 3].detach().to(torch.float32)).contiguous()
-        fwd = rot[2].contiguous()
-        m = means.detach().to(torch.float32).contiguous().numpy()
+        campos = -rot.T @ viewmat[:3, 3].detach().to(torch.float32)
+        # Shared by both kernels: the view direction of each Gaussian is recomputed, not stored.
+        args = (_np(means), _np(campos), _np(rot[2]), ortho, degree)
         out = np.empty((sh_dc.shape[0], sh_dc.shape[2]), np.float32)
-        args = (m, campos.numpy(), fwd.numpy(), ortho, degree)
-        train_kernels().sh_colors_fwd(_f32(sh_dc), _f32(sh_rest), m, *args[1:], out)
+        train_kernels().sh_colors_fwd(_np(sh_dc), _np(sh_rest), *args, out)
         ctx.args, ctx.out, ctx.rest_shape = args, out, tuple(sh_rest.shape)
         return torch.from_numpy(out)
 
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, g: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+        from worker.splat._cpu import _np
         from worker.splat._jit import train_kernels
 
         n, r, d = ctx.rest_shape
         g_dc = np.empty((n, 1, d), np.float32)
         g_rest = np.empty((n, r, d), np.float32)
-        train_kernels().sh_colors_bwd(ctx.out, _f32(g), *ctx.args, g_dc, g_rest)
+        train_kernels().sh_colors_bwd(ctx.out, _np(g), *ctx.args, g_dc, g_rest)
         return torch.from_numpy(g_dc), torch.from_numpy(g_rest), None, None, None, None
-
-
-def _f32(t: torch.Tensor) -> np.ndarray:
-    return t.detach().to(torch.float32).contiguous().numpy()
 
 
 def sh_colors(
