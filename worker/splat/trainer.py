@@ -24,7 +24,7 @@ from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]
 
-# Chosen by measurement (bench/train.py, 30 views at 256 px): the held-out PSNR is 31.4 dB after
+# Chosen by measurement (bench/train.py, 30 views at 256 px): the held-out PSNR is 31.5 dB after
 # 300 iterations and 38.7 dB after 2000, by when densification (first half of the run) has long
 # finished; 2000 iterations take 84 s on 2 idle cores with the default Gaussian budget (~42 ms
 # each at 26k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
