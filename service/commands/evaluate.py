@@ -103,8 +103,10 @@ def command(
             "preset": preset,
             "splat_iterations": splat_iterations,
             "splat_max_gaussians": splat_max_gaussians,
+            # Unset (None) options are dropped by PipelineConfig: the preset's values stay.
+            "top_k": top_k,
+            "min_inliers": min_inliers,
         }
-        options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
         bar = tqdm(total=len(scenes), desc=mode, unit="scene")
 
         def localize(scene, options=options):  # type: ignore[no-untyped-def]

@@ -87,8 +87,10 @@ def command(
         "fusion": fusion,
         "splat_iterations": splat_iterations,
         "splat_max_gaussians": splat_max_gaussians,
+        # Unset (None) options are dropped by PipelineConfig: the preset's values stay.
+        "top_k": top_k,
+        "min_inliers": min_inliers,
     }
-    options.update({k: v for k, v in (("top_k", top_k), ("min_inliers", min_inliers)) if v})
     tmp = None
     if work_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="geoloc-localize-")
