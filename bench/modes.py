@@ -29,26 +29,13 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 LAT_STEP = 0.05  # degrees between towns (~5.5 km)
 
 
-def build(out: Path, seeds: list[int], per_town: int, distractors: int, views: int) -> Path:
-    from worker.synth import SynthConfig, make_dataset
-
+def _merge(out: Path, towns: list[tuple[str, Path]]) -> Path:
+    """One University-1652 test split of several generated towns, placed LAT_STEP apart so one
+    gallery holds every town's tiles and metre errors stay honest."""
     merged = out / "merged" / "test"
-    if (merged / "ground_truth.json").is_file():
-        return merged
     rows, truth = [], {}
-    for i, seed in enumerate(seeds):
-        src = out / "towns" / str(seed)
-        for n in range(per_town, 0, -1):  # a small town may fit fewer separated targets
-            try:
-                cfg = SynthConfig(
-                    scenes=n, views=views, size=256, distractors=distractors, seed=seed
-                )
-                make_dataset(src, cfg)
-                break
-            except ValueError as exc:
-                print(f"town {seed}: {exc}; trying {n - 1} scenes", flush=True)
+    for i, (pre, src) in enumerate(towns):
         gt = json.loads((src / "test" / "ground_truth.json").read_text())
-        pre = f"s{seed}_"
         for tid, t in gt["tiles"].items():
             d = merged / "gallery_satellite" / (pre + tid)
             d.mkdir(parents=True, exist_ok=True)
@@ -73,9 +60,182 @@ def build(out: Path, seeds: list[int], per_town: int, distractors: int, views: i
     return merged
 
 
+def build(out: Path, seeds: list[int], per_town: int, distractors: int, views: int) -> Path:
+    from worker.synth import SynthConfig, make_dataset
+
+    merged = out / "merged" / "test"
+    if (merged / "ground_truth.json").is_file():
+        return merged
+    towns = []
+    for seed in seeds:
+        src = out / "towns" / str(seed)
+        for n in range(per_town, 0, -1):  # a small town may fit fewer separated targets
+            try:
+                cfg = SynthConfig(
+                    scenes=n, views=views, size=256, distractors=distractors, seed=seed
+                )
+                make_dataset(src, cfg)
+                break
+            except ValueError as exc:
+                print(f"town {seed}: {exc}; trying {n - 1} scenes", flush=True)
+        towns.append((f"s{seed}_", src))
+    return _merge(out, towns)
+
+
+def build_suite(out: Path, seed_set: str, settings: list[str]) -> Path:
+    """Every suite setting x every seed of ``seed_set``, merged into one gallery."""
+    from worker.synth import make_dataset
+    from worker.synth.suite import SEED_SETS, setting
+
+    merged = out / "merged" / "test"
+    if (merged / "ground_truth.json").is_file():
+        return merged
+    towns = []
+    for name in settings:
+        for seed in SEED_SETS[seed_set]:
+            src = out / "towns" / f"{name}-{seed}"
+            if not (src / "test" / "ground_truth.json").is_file():
+                t = time.perf_counter()
+                make_dataset(src, setting(name, seed))
+                print(f"town {name} seed {seed}: {time.perf_counter() - t:.0f} s", flush=True)
+            towns.append((f"{name}.{seed}_", src))
+    return _merge(out, towns)
+
+
+SUITE_RUNS = {
+    "mean": {"mode": "mean"},
+    "render": {"mode": "render"},
+    "full": {"mode": "full"},
+    "full_paper": {"mode": "full", "preset": "paper"},
+}
+
+
+def _suite_table(records: dict[str, list[dict]], settings: list[str]) -> str:
+    """R@1 / R@5 / AP / median fix error per setting and pooled, one block per run."""
+    import numpy as np
+
+    from worker.evaluate import aggregate
+
+    def row(label: str, recs: list[dict]) -> str:
+        m = aggregate(recs)
+        right = [r["fix_error_m"] for r in recs if r.get("rank") == 1 and r.get("fix_error_m")]
+        fix = m.get("fix_error_m", {}).get("median")
+        return (
+            f"| {label} | {m['queries']} | {m['R@1']:.1f} | {m['R@5']:.1f} | {m['AP']:.1f} | "
+            + (f"{fix:.1f}" if fix is not None else "–")
+            + " | "
+            + (f"{float(np.median(right)):.1f}" if right else "–")
+            + f" | {m['failed']} |"
+        )
+
+    lines = []
+    for run, recs in records.items():
+        lines += [
+            f"\n**{run}**\n",
+            "| setting | queries | R@1 | R@5 | AP | median fix err (m) | "
+            "median fix err, top-1 right (m) | failed |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- |",
+        ]
+        for name in settings:
+            sub = [r for r in recs if r["scene_id"].split(".")[0] == name]
+            if sub:
+                lines.append(row(name, sub))
+        lines.append(row("**pooled**", recs))
+    return "\n".join(lines) + "\n"
+
+
+def _setting_gallery(out: Path, merged: Path, name: str) -> Path:
+    """The gallery of one setting: its towns' tiles only (one satellite source per gallery,
+    as in a real deployment; mixing sources would make a source's style a retrieval cue)."""
+    root = out / "galleries" / name / "test"
+    if (root / "gallery_satellite.csv").is_file():
+        return root
+    with open(merged / "gallery_satellite.csv", newline="") as f:
+        rows = list(csv.reader(f))
+    keep = [r for r in rows[1:] if r[0].split(".")[0] == name]
+    for r in keep:
+        shutil.copytree(merged / "gallery_satellite" / r[0], root / "gallery_satellite" / r[0])
+    with open(root / "gallery_satellite.csv", "w", newline="") as f:
+        csv.writer(f).writerows([rows[0], *keep])
+    return root
+
+
+def run_suite(args: argparse.Namespace) -> None:
+    from worker.synth.suite import SETTINGS
+
+    settings = args.settings or list(SETTINGS)
+    out = args.out / args.seed_set
+    out.mkdir(parents=True, exist_ok=True)
+    from service.config import Settings
+    from service.db import upgrade_database
+    from worker.datasets import open_dataset
+    from worker.evaluate import run_scenes
+    from worker.gallery.indexing import index_gallery
+    from worker.gallery.store import Gallery
+    from worker.pipeline import localize_scene
+
+    merged = build_suite(out, args.seed_set, settings)
+    ds = open_dataset(merged.parent, "university1652")
+    runs = dict(SUITE_RUNS)
+    for spec in args.run or []:
+        name, _, js = spec.partition("=")
+        runs[name] = json.loads(js)
+    if args.only:
+        runs = {k: v for k, v in runs.items() if k in args.only}
+    records: dict[str, list[dict]] = {name: [] for name in runs}
+    for setting in settings:
+        cfg = Settings(data_dir=out / "data" / setting)
+        cfg.data_dir.mkdir(parents=True, exist_ok=True)
+        upgrade_database(cfg.resolved_database_url)
+        if not len(Gallery.open(cfg)):
+            index_gallery(_setting_gallery(out, merged, setting), "university1652", settings=cfg)
+        gallery = Gallery.open(cfg)
+        extractor = gallery.load_extractor()
+        scenes = [s for s in ds.scenes if s.scene_id.split(".")[0] == setting]
+        print(f"{setting}: {len(scenes)} scenes, {len(gallery)} tiles", flush=True)
+
+        def tile_geo(tid: str, gallery: Gallery = gallery) -> tuple[float, float] | None:
+            m = gallery.metadata(tid)
+            return None if m.get("lat") is None else (m["lat"], m["lon"])
+
+        for name, opts in runs.items():
+            t = time.perf_counter()
+
+            def localize(scene, opts=opts, gallery=gallery, extractor=extractor):  # type: ignore[no-untyped-def]
+                return localize_scene(
+                    scene.images[0].parent,
+                    out / "work" / scene.scene_id / _work_key(opts),
+                    opts,
+                    gallery=gallery,
+                    extractor=extractor,
+                )
+
+            recs = run_scenes(scenes, name, out / "eval" / setting, localize, tile_geo)
+            records[name] += recs
+            print(f"  {name}: {(time.perf_counter() - t) / len(scenes):.1f} s/scene", flush=True)
+    table = _suite_table(records, settings)
+    (out / "suite.md").write_text(table)
+    print(table)
+
+
+def _work_key(opts: dict) -> str:
+    """Runs that train the same splats share a work folder (the pipeline stamp reuses them)."""
+    from worker.pipeline import PipelineConfig
+
+    cfg = PipelineConfig.from_options({**opts, "mode": "full"})
+    return f"it{cfg.splat_iterations}_g{cfg.splat_max_gaussians}_v{cfg.views}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--suite", action="store_true",
+                    help="the harder benchmark family of worker/synth/suite.py")  # fmt: skip
+    ap.add_argument("--seed-set", default="report", choices=["dev", "report"])
+    ap.add_argument("--settings", nargs="*", help="suite settings (default: all)")
+    ap.add_argument("--run", action="append",
+                    help="extra suite run NAME={json options}")  # fmt: skip
+    ap.add_argument("--only", nargs="*", help="suite runs to do (default: all)")
     ap.add_argument(
         "--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105, 106, 107, 108]
     )
@@ -101,6 +261,9 @@ def main() -> None:
         help="N_m values for the full mode (the paper's is 50)",
     )
     args = ap.parse_args()
+    if args.suite:
+        run_suite(args)
+        return
 
     args.out.mkdir(parents=True, exist_ok=True)
     os.environ["GEOLOC_DATA_DIR"] = str(args.out / "data")

@@ -37,6 +37,8 @@ from worker.localize.refinement import (
     IterationState,
     RefinementConfig,
     Render,
+    Verification,
+    fuse_rankings,
     refine,
     rerank_by_inliers,
 )
@@ -95,6 +97,12 @@ class PipelineConfig:
     prior: dict[str, float] | None = None  # {"lat", "lon", "radius_m"}: only tiles within it
     reuse: bool = True  # keep a finished reconstruction + splats of the same input and settings
     rerank: Literal["none", "inliers"] = "none"  # final order: fused cosine, or verified first
+    # Ours, measured on bench/modes.py --suite (paper behaviour at these defaults):
+    initial: Literal["single", "mean"] = "single"  # f0 of Eq. 8: one drone image or their mean
+    extent_factors: tuple[float, ...] = (1.0,)  # T=0 verified at these multiples of Eq. 7's
+    margin: float = 0.0  # verified: >= N_m inliers and >= margin x the best other candidate's
+    drone_candidates: bool = False  # also verify the drone images' own top-K tiles
+    fallback: Literal["fused", "rrf"] = "fused"  # order of unverified tiles (rrf: + drone mean)
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
@@ -121,6 +129,12 @@ class PipelineConfig:
             raise ValueError("interpolation and lambda_s must be in [0, 1]")
         if cfg.splat_max_gaussians is not None and cfg.splat_max_gaussians < 1000:
             raise ValueError(f"splat_max_gaussians must be >= 1000, got {cfg.splat_max_gaussians}")
+        if cfg.initial not in ("single", "mean") or cfg.fallback not in ("fused", "rrf"):
+            raise ValueError("initial must be single|mean and fallback fused|rrf")
+        if not cfg.extent_factors or any(not 0.1 <= f <= 10 for f in cfg.extent_factors):
+            raise ValueError(f"extent_factors must be in [0.1, 10], got {cfg.extent_factors}")
+        if not 0.0 <= cfg.margin <= 10.0:
+            raise ValueError(f"margin must be in [0, 10], got {cfg.margin}")
         if cfg.rerank not in ("none", "inliers"):
             raise ValueError(f"rerank must be none|inliers, got {cfg.rerank!r}")
         if cfg.prior is not None and (
@@ -139,6 +153,8 @@ class PipelineConfig:
             matching=MatchingConfig(min_inliers=self.min_inliers),
             render_size=self.render_size,
             ranking_size=self.ranking_size,
+            extent_factors=tuple(self.extent_factors),
+            margin=self.margin,
         )
 
 
@@ -313,9 +329,14 @@ def localize_scene(
     rng = np.random.default_rng(cfg.seed)
     f0_index = int(rng.integers(len(images)))
     t0 = time.perf_counter()
-    if cfg.mode == "mean":
-        feats = extractor.extract([_read_rgb(p) for p in images])
-        query = _unit(feats.mean(axis=0))
+    drone_mean = None
+    if cfg.mode == "mean" or (
+        cfg.mode in ("render", "full") and (cfg.initial == "mean" or cfg.drone_candidates
+                                            or cfg.fallback == "rrf")
+    ):
+        drone_mean = _unit(extractor.extract([_read_rgb(p) for p in images]).mean(axis=0))
+    if drone_mean is not None and (cfg.mode == "mean" or cfg.initial == "mean"):
+        query = drone_mean
     else:
         query = extractor.extract([_read_rgb(images[f0_index])])[0]
     timings["drone_features_s"] = time.perf_counter() - t0
@@ -344,7 +365,19 @@ def localize_scene(
     fr = extractor.extract([render0.image])[0]
     e0 = initial_scene_feature(query, fr)
     ranking0 = tiles.search(e0[None], cfg.ranking_size)[0]
-    state0 = IterationState(0, record.camera, render0, e0, ranking0)
+    drone_ranking = (
+        tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
+    )
+    wider = [
+        replace(record.camera, extent_w=record.camera.extent_w * f,
+                extent_h=record.camera.extent_h * f)
+        for f in cfg.extent_factors if f != 1.0
+    ]  # fmt: skip
+    state0 = IterationState(
+        0, record.camera, render0, e0, ranking0,
+        views=[(c, renderer.render(c)) for c in wider],
+        extra=drone_ranking[: cfg.top_k] if cfg.drone_candidates else [],
+    )  # fmt: skip
     iterations.append(
         IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
     )
@@ -369,11 +402,19 @@ def localize_scene(
         states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
     timings["retrieve_s"] = time.perf_counter() - t0
     final = states[-1]
+    checks: list[Verification] = []
+    fallback = (
+        fuse_rankings([final.ranking, drone_ranking])
+        if cfg.fallback == "rrf" and drone_ranking
+        else None
+    )
     if cfg.mode == "full" and cfg.rerank == "inliers":
-        ranking, inl = rerank_by_inliers(final, tiles, cache, cfg.refinement())
+        ranking, inl, checks = rerank_by_inliers(final, tiles, cache, cfg.refinement(), fallback)
         final = replace(final, ranking=ranking, inliers=inl)
         notes.append("final ranking: tiles verified against the last render first (by inliers)")
-    location = _geofix(record, final, tiles, cfg)
+    elif fallback is not None:
+        final = replace(final, ranking=fallback[: cfg.ranking_size])
+    location = _geofix(record, final, tiles, cfg, checks)
     report("retrieving", 1.0, {"iteration": final.iteration})
     return LocalizationResult(
         mode_used, _scores(final.ranking), location, iterations, timings, notes
@@ -454,9 +495,18 @@ def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: d
 
 
 def _geofix(
-    record: Any, final: IterationState, tiles: GalleryTiles, cfg: PipelineConfig
+    record: Any,
+    final: IterationState,
+    tiles: GalleryTiles,
+    cfg: PipelineConfig,
+    checks: Sequence[Verification] = (),
 ) -> GeoFix | None:
-    """Scene centre (where the drone views converge) → final render → top tile → lat/lon."""
+    """Scene centre (where the drone views converge) → render pixel → top tile → lat/lon.
+
+    The render↔tile similarity of the top tile's verification (or a fresh match against the
+    final render) carries the centre into the tile; without a verified alignment only the tile
+    centre is known and the uncertainty says so.
+    """
     if not final.ranking:
         return None
     top = final.ranking[0].tile_id
@@ -464,7 +514,18 @@ def _geofix(
     if ref is None:
         return None
     size = cfg.render_size
-    cam = final.camera
+    mcfg = cfg.refinement().matching
+    cam, match = final.camera, None
+    check = next((v for v in checks if v.tile_id == top), None)
+    if check is not None and check.verified and check.view is not None:
+        cam, match = check.view, check.match
+    elif not checks:
+        match = match_features(
+            extract_local_features(final.render.image, final.render.mask, mcfg),
+            extract_local_features(tiles.tile_image(top, size), None, mcfg),
+            mcfg,
+        )
+        match = match if match.accepted(mcfg) else None
     centers = np.array([v.center for v in record.views])
     dirs = np.array([v.viewmat[2, :3] for v in record.views])
     try:
@@ -473,14 +534,10 @@ def _geofix(
         x, spread = record.xyz.mean(axis=0), 0.0
     xy = cam.world_to_plane(x[None])[0, :2]
     pixel = cam.plane_to_pixel(xy[None], size, size)[0]
-    mcfg = MatchingConfig(min_inliers=cfg.min_inliers)
-    match = match_features(
-        extract_local_features(final.render.image, final.render.mask, mcfg),
-        extract_local_features(tiles.tile_image(top, size), None, mcfg),
-        mcfg,
-    )
-    sim = match.similarity if match.accepted(mcfg) else None
+    if match is None:
+        return locate((float(pixel[0]), float(pixel[1])), None, ref, (size, size))
     spread_px = spread * size / cam.extent_w
     return locate(
-        (float(pixel[0]), float(pixel[1])), sim, ref, (size, size), match.rms_px, spread_px
+        (float(pixel[0]), float(pixel[1])), match.similarity, ref, (size, size), match.rms_px,
+        spread_px,
     )

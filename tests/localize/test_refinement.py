@@ -140,7 +140,7 @@ def test_rerank_puts_the_verified_tile_first(world) -> None:  # type: ignore[no-
     state.ranking = [h for h in state.ranking if h.tile_id != "true"] + [
         h for h in state.ranking if h.tile_id == "true"
     ]
-    ranking, inliers = rerank_by_inliers(
+    ranking, inliers, _ = rerank_by_inliers(
         state, gallery, TileFeatureCache(), RefinementConfig(render_size=SIZE)
     )
     assert ranking[0].tile_id == "true" and inliers["true"] >= 50

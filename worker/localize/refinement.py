@@ -77,6 +77,13 @@ class RefinementConfig:
     matching: MatchingConfig = field(default_factory=MatchingConfig)
     render_size: int = 384
     ranking_size: int = 100  # tiles kept in each reported ranking
+    # Our additions (the paper's behaviour at their defaults). SfM has no metric scale, so the
+    # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
+    # multiples of its extent, each tile keeping the one it matches best.
+    extent_factors: tuple[float, ...] = (1.0,)
+    # A tile verifies when it has >= N_m inliers and >= margin x the most inliers of any other
+    # candidate (0: the paper's fixed count alone).
+    margin: float = 0.0
 
 
 @dataclass
@@ -88,14 +95,31 @@ class IterationState:
     ranking: list[Hit]
     inliers: dict[str, int] = field(default_factory=dict)
     accepted: list[str] = field(default_factory=list)  # tiles whose candidates survived
+    # Extra renders to verify against besides (camera, render), e.g. T=0 at wider extents.
+    views: list[tuple[VirtualCamera, Render]] = field(default_factory=list)
+    # Extra candidate tiles verified besides ranking[:K] (e.g. the drone images' own top-K).
+    extra: list[Hit] = field(default_factory=list)
+
+    def all_views(self) -> list[tuple[VirtualCamera, Render]]:
+        return [(self.camera, self.render), *self.views]
+
+    def candidates(self, k: int) -> list[Hit]:
+        seen, out = set(), []
+        for h in [*self.ranking[:k], *self.extra]:
+            if h.tile_id not in seen:
+                seen.add(h.tile_id)
+                out.append(h)
+        return out
 
 
 @dataclass
 class Verification:
     tile_id: str
     match: MatchResult
-    camera: VirtualCamera | None = None
+    camera: VirtualCamera | None = None  # candidate camera, when both verifications passed
     reason: str = ""
+    view: VirtualCamera | None = None  # the camera of the render that matched best
+    verified: bool = False  # matching verification passed (count and margin)
 
 
 def verify_candidates(
@@ -104,36 +128,49 @@ def verify_candidates(
     cache: TileFeatureCache,
     config: RefinementConfig,
 ) -> list[Verification]:
-    """Matching verification then pose verification of the top-K tiles of ``state``."""
+    """Matching verification then pose verification of the candidate tiles of ``state``."""
     size = config.render_size
-    render_feats = extract_local_features(state.render.image, state.render.mask, config.matching)
+    views = [
+        (cam, extract_local_features(r.image, r.mask, config.matching))
+        for cam, r in state.all_views()
+    ]
     out: list[Verification] = []
-    for hit in state.ranking[: config.top_k]:
+    for hit in state.candidates(config.top_k):
         tile_feats = cache.get(
             f"{hit.tile_id}@{size}",
             lambda tid=hit.tile_id: gallery.tile_image(tid, size),
             config.matching,
         )
-        match = match_features(render_feats, tile_feats, config.matching)
-        v = Verification(hit.tile_id, match)
-        if not match.accepted(config.matching):
-            v.reason = f"{match.inliers} inliers < N_m={config.matching.min_inliers}"
+        best: tuple[MatchResult, VirtualCamera] | None = None
+        for cam, feats in views:
+            m = match_features(feats, tile_feats, config.matching)
+            if best is None or m.inliers > best[0].inliers:
+                best = (m, cam)
+        assert best is not None
+        out.append(Verification(hit.tile_id, best[0], view=best[1]))
+    counts = [v.match.inliers for v in out]
+    for i, v in enumerate(out):
+        others = max((c for j, c in enumerate(counts) if j != i), default=0)
+        if not v.match.accepted(config.matching):
+            v.reason = f"{v.match.inliers} inliers < N_m={config.matching.min_inliers}"
+            continue
+        if v.match.inliers < config.margin * others:
+            v.reason = f"{v.match.inliers} inliers < {config.margin:g} x {others} (best other)"
+            continue
+        v.verified = True
+        assert v.view is not None
+        cand = camera_from_alignment(v.view, v.match.similarity, size, size)
+        check = verify_pose(
+            v.view.to_viewmat(),
+            cand.to_viewmat(),
+            previous_extent=max(v.view.extent_w, v.view.extent_h),
+            max_offset=config.max_offset,
+            max_angle_deg=config.max_angle_deg,
+        )
+        if check.accepted:
+            v.camera = cand
         else:
-            cand = camera_from_alignment(state.camera, match.similarity, size, size)
-            check = verify_pose(
-                state.camera.to_viewmat(),
-                cand.to_viewmat(),
-                previous_extent=max(state.camera.extent_w, state.camera.extent_h),
-                max_offset=config.max_offset,
-                max_angle_deg=config.max_angle_deg,
-            )
-            if check.accepted:
-                v.camera = cand
-            else:
-                v.reason = (
-                    f"pose check failed: Δd={check.delta_d:.2f}, Δθ={check.delta_theta_deg:.1f}°"
-                )
-        out.append(v)
+            v.reason = f"pose check failed: Δd={check.delta_d:.2f}, Δθ={check.delta_theta_deg:.1f}°"
     return out
 
 
@@ -156,9 +193,15 @@ def refine(
         survivors = [v for v in checks if v.camera is not None]
         if not survivors:
             log.info("iteration %d: no candidate survived verification; keeping the camera", t)
-            state = IterationState(t, prev.camera, prev.render, prev.feature, prev.ranking, inliers)
+            state = IterationState(
+                t, prev.camera, prev.render, prev.feature, prev.ranking, inliers,
+                views=prev.views, extra=prev.extra,
+            )
         else:
-            cams = [prev.camera.interpolate(v.camera, config.interpolation) for v in survivors]
+            cams = [
+                (v.view or prev.camera).interpolate(v.camera, config.interpolation)
+                for v in survivors
+            ]
             renders = [renderer.render(c) for c in cams]
             feats = extractor.extract([r.image for r in renders])
             refs = gallery.vectors_of([v.tile_id for v in survivors])
@@ -172,6 +215,7 @@ def refine(
                 ranking,
                 inliers,
                 [v.tile_id for v in survivors],
+                extra=prev.extra,
             )
             log.info(
                 "iteration %d: %d/%d candidates survived, best %s (αβ=%.3f)",
@@ -193,21 +237,34 @@ def rerank_by_inliers(
     gallery: TileGallery,
     cache: TileFeatureCache,
     config: RefinementConfig,
-) -> tuple[list[Hit], dict[str, int]]:
-    """Final re-ranking (our option, not the paper's): the top-K tiles that pass matching
-    verification against the final render move to the front, most inliers first; the rest keep
-    their cosine order. Global descriptors without training often leave the true tile a few
-    ranks down while its verified inliers stand far above every wrong tile's.
+    fallback: list[Hit] | None = None,
+) -> tuple[list[Hit], dict[str, int], list[Verification]]:
+    """Final re-ranking (our option, not the paper's): the candidate tiles that pass matching
+    verification against the final render(s) move to the front, most inliers first; the rest
+    keep the order of ``fallback`` (default: the state's own fused-cosine ranking). Global
+    descriptors without training often leave the true tile a few ranks down while its verified
+    inliers stand far above every wrong tile's.
     """
     checks = verify_candidates(state, gallery, cache, config)
     inliers = {v.tile_id: v.match.inliers for v in checks}
-    verified = sorted(
-        (v for v in checks if v.match.accepted(config.matching)),
-        key=lambda v: -v.match.inliers,
-    )
+    verified = sorted((v for v in checks if v.verified), key=lambda v: -v.match.inliers)
     front = {v.tile_id for v in verified}
-    by_id = {h.tile_id: h for h in state.ranking}
+    order = fallback if fallback is not None else state.ranking
+    by_id = {h.tile_id: h for h in [*state.ranking, *state.extra, *order]}
     ranking = [by_id[v.tile_id] for v in verified] + [
-        h for h in state.ranking if h.tile_id not in front
+        h for h in order if h.tile_id not in front
     ]
-    return ranking, inliers
+    return ranking, inliers, checks
+
+
+def fuse_rankings(rankings: Sequence[Sequence[Hit]], k: float = 10.0) -> list[Hit]:
+    """Reciprocal-rank fusion: a tile ranked well by any of the rankings stays near the top, so
+    a render that looks nothing like the tiles cannot bury what the drone images retrieved."""
+    score: dict[str, float] = {}
+    hits: dict[str, Hit] = {}
+    for ranking in rankings:
+        for r, h in enumerate(ranking):
+            score[h.tile_id] = score.get(h.tile_id, 0.0) + 1.0 / (k + r + 1)
+            hits.setdefault(h.tile_id, h)
+    order = sorted(score, key=lambda t: -score[t])
+    return [hits[t] for t in order]  # each keeps its cosine score for display

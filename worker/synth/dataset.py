@@ -37,7 +37,7 @@ from worker.synth.render import (
     render_perspective,
     render_topdown,
 )
-from worker.synth.town import Town, TownConfig, make_town
+from worker.synth.town import Town, TownConfig, make_town, season_shift
 
 log = logging.getLogger(__name__)
 
@@ -61,6 +61,7 @@ class SynthConfig:
     drone_lighting: Lighting = DRONE_LIGHTING
     satellite_lighting: Lighting = SATELLITE_LIGHTING
     jpeg_quality: int = 92
+    satellite_season: float = 0.0  # vegetation shift of the satellite imagery, 0..1
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.views < 2 or self.size < 32 or self.distractors < 0:
@@ -129,6 +130,7 @@ def generate(cfg: SynthConfig) -> SynthData:
     K = pinhole_K(cfg.size, cfg.size, orbit.hfov_deg)
     sat_size = cfg.sat_size or cfg.size
     ext = cfg.tile_extent_m
+    sat_town = season_shift(town, cfg.satellite_season)
 
     scenes: list[SynthScene] = []
     tiles: list[SynthTile] = []
@@ -143,7 +145,7 @@ def generate(cfg: SynthConfig) -> SynthData:
         ]
         scenes.append(SynthScene(sid, target, vms, K, cfg.size, cfg.size, images))
         c = target[:2] + rng.uniform(-1, 1, 2) * cfg.tile_jitter * ext
-        img = render_topdown(town, (c[0], c[1]), ext, sat_size, 0.0, cfg.satellite_lighting, s)
+        img = render_topdown(sat_town, (c[0], c[1]), ext, sat_size, 0.0, cfg.satellite_lighting, s)
         tiles.append(SynthTile(sid, (float(c[0]), float(c[1])), ext, img, sid))
 
     # Distractors anywhere in the grid (clear of the edge); they may overlap true tiles and each
@@ -151,14 +153,20 @@ def generate(cfg: SynthConfig) -> SynthData:
     # target, so the true tile stays the unique best answer.
     xmin, xmax, ymin, ymax = town.extent
     lo, hi = np.array([xmin, ymin]) + ext / 2, np.array([xmax, ymax]) - ext / 2
-    d = 0
+    d, tries = 0, 0
     while d < cfg.distractors:
+        tries += 1
+        if tries > 1000 * (cfg.distractors + 1):
+            raise ValueError(
+                f"cannot place {cfg.distractors} distractor tiles of {ext} m clear of the targets "
+                f"in a {town.config.size_m} m town: use a larger town or smaller tiles"
+            )
         c = rng.uniform(lo, hi)
         if any(np.max(np.abs(c - t[:2])) < 0.5 * ext for t in targets):
             continue
         tid = ids[cfg.scenes + d]
         img = render_topdown(
-            town, (c[0], c[1]), ext, sat_size, 0.0, cfg.satellite_lighting, 100 + d
+            sat_town, (c[0], c[1]), ext, sat_size, 0.0, cfg.satellite_lighting, 100 + d
         )
         tiles.append(SynthTile(tid, (float(c[0]), float(c[1])), ext, img, None))
         d += 1

@@ -58,6 +58,11 @@ class TownConfig:
     building_height_m: tuple[float, float] = (5.0, 42.0)
     lot_m: float = 34.0  # blocks are split until lots are smaller than this
     tree_density: float = 0.35  # trees per 100 m^2 of park
+    # Texture statistics (the benchmark suite's knobs; defaults give the original towns).
+    ground_noise: float = 0.22  # amplitude of the 1-8 m tone noise on the ground albedo
+    grain: float = 0.0  # extra per-cell noise (fine noisy grass), amplitude
+    roof_colors: int = 7  # roof palette entries used; 1-2 = repeated roofs
+    landmarks: bool = True  # rooftop units, parapet rims, road and parking markings
 
 
 @dataclass
@@ -163,7 +168,7 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
     grass = _GRASS * (1 - dry[..., None]) + _DRY_GRASS * dry[..., None]
     soil_w = _smoothstep(0.4, 1.2, mix)[..., None]
     albedo = grass * (1 - soil_w) + _SOIL * soil_w
-    albedo *= (1.0 + 0.22 * tone)[..., None]
+    albedo *= (1.0 + cfg.ground_noise * tone)[..., None]
     height = np.zeros((n, n), np.float32)
     bid = np.full((n, n), -1, np.int32)
 
@@ -202,12 +207,12 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
             if vertical:
                 albedo[lo:hi, a:b] = _SIDEWALK * (1.0 + 0.1 * tone[lo:hi, a:b, None])
                 albedo[lo:hi, ra:rb] = asphalt[lo:hi, ra:rb]
-                dash = (np.floor(Y[lo:hi, 0] / 3.0) % 3 == 0)[:, None, None]
+                dash = (np.floor(Y[lo:hi, 0] / 3.0) % 3 == 0)[:, None, None] & cfg.landmarks
                 albedo[lo:hi, m0:m1] = np.where(dash, _MARKING, albedo[lo:hi, m0:m1])
             else:
                 albedo[a:b, lo:hi] = _SIDEWALK * (1.0 + 0.1 * tone[a:b, lo:hi, None])
                 albedo[ra:rb, lo:hi] = asphalt[ra:rb, lo:hi]
-                dash = (np.floor(X[0, lo:hi] / 3.0) % 3 == 0)[None, :, None]
+                dash = (np.floor(X[0, lo:hi] / 3.0) % 3 == 0)[None, :, None] & cfg.landmarks
                 albedo[m0:m1, lo:hi] = np.where(dash, _MARKING, albedo[m0:m1, lo:hi])
 
     facades: list[np.ndarray] = []
@@ -235,7 +240,7 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
                 lot = _ASPHALT * 1.35 * (1.0 + 0.2 * tone[r0:r1, c0:c1, None])
                 stall = (np.mod(X[r0:r1, c0:c1], 2.7) < 0.2) & (
                     np.mod(Y[r0:r1, c0:c1] - by0, 12.0) < 5.0
-                )
+                ) & cfg.landmarks
                 albedo[r0:r1, c0:c1] = np.where(stall[..., None], _MARKING, lot)
                 continue
             centrality = 1.0 - 0.6 * np.hypot((bx0 + bx1) / 2, (by0 + by1) / 2) / half
@@ -271,10 +276,11 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
                     d = np.abs(np.arange(m) - (m - 1) / 2) / max(1.0, m / 2)
                     ridge = rng.uniform(2.0, 4.0) * (1 - d)
                     roof = roof + (ridge[:, None] if along_x else ridge[None, :]).astype(np.float32)
-                rc = _ROOFS[rng.integers(len(_ROOFS))] * rng.uniform(0.85, 1.15, 3)
+                palette = _ROOFS[: max(1, min(cfg.roof_colors, len(_ROOFS)))]
+                rc = palette[rng.integers(len(palette))] * rng.uniform(0.85, 1.15, 3)
                 rtex = 1.0 + 0.18 * tone[r0:r1, c0:c1, None]
                 roof_alb = np.clip(rc * rtex, 0, 1).astype(np.float32)
-                if not gable:
+                if not gable and cfg.landmarks:
                     # Parapet rim and rooftop units: strong, unique corners for SIFT.
                     rim = np.zeros(foot.shape, bool)
                     k = max(1, int(0.6 / cell))
@@ -314,6 +320,9 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
         height[r0:r1, c0:c1] = np.where(grow, crown, height[r0:r1, c0:c1])
         albedo[r0:r1, c0:c1] = np.where(grow[..., None], tint, albedo[r0:r1, c0:c1])
 
+    if cfg.grain > 0:  # drawn last so towns without grain keep their exact draws
+        albedo *= (1.0 + cfg.grain * rng.standard_normal((n, n)).astype(np.float32))[..., None]
+
     # Top-surface normals from height gradients, except across building walls (vertical there).
     gy, gx = np.gradient(height, cell)
     steep = (np.abs(gx) > 3) | (np.abs(gy) > 3)
@@ -334,4 +343,30 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
         building_id=bid,
         facade=np.array(facades, np.float32).reshape(-1, 3),
         buildings=buildings,
+    )
+
+
+def season_shift(town: Town, amount: float) -> Town:
+    """The same town in another season: vegetation (greenish, not a building) fades towards dry
+    straw by ``amount`` in [0, 1]; geometry, roofs and roads stay. Satellite archives are often
+    years and seasons away from the drone flight."""
+    if amount <= 0:
+        return town
+    a = town.albedo
+    veg = (a[..., 1] > a[..., 0] * 1.05) & (a[..., 1] > a[..., 2] * 1.1) & (town.building_id < 0)
+    lum = a.mean(axis=-1, keepdims=True)
+    straw = np.clip(lum * np.array([1.55, 1.3, 0.75], np.float32) + 0.06, 0, 1)
+    shifted = np.where(veg[..., None], (1 - amount) * a + amount * straw, a)
+    return Town(
+        seed=town.seed,
+        config=town.config,
+        x0=town.x0,
+        y0=town.y0,
+        cell=town.cell,
+        height=town.height,
+        albedo=np.ascontiguousarray(shifted, np.float32),
+        normal=town.normal,
+        building_id=town.building_id,
+        facade=town.facade,
+        buildings=town.buildings,
     )
