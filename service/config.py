@@ -41,7 +41,10 @@ class Settings(BaseSettings):
     )
     weights: Path | None = Field(
         None,
-        description="Local DINOv2 checkpoint file or directory; never downloaded.",
+        description=(
+            "Local DINOv2 checkpoint file or directory; default: what `geoloc weights fetch` "
+            "stored in <data_dir>/weights, else the torch-hub or Hugging Face cache."
+        ),
     )
     admin_token: str | None = Field(
         None, description="Bearer token for admin API routes; unset disables them."
@@ -93,6 +96,11 @@ class Settings(BaseSettings):
     @property
     def gallery_dir(self) -> Path:
         return self.data_dir / "gallery"
+
+    @property
+    def weights_dir(self) -> Path:
+        """Where ``geoloc weights fetch`` stores checkpoints (with their SHA-256 records)."""
+        return self.data_dir / "weights"
 
     @property
     def jobs_dir(self) -> Path:

@@ -21,11 +21,18 @@ def available_extractors() -> list[str]:
 
 
 def get_extractor(
-    name: str, weights: Path | str | None = None, device: str = "cpu", **options: Any
+    name: str,
+    weights: Path | str | None = None,
+    device: str = "cpu",
+    weights_dir: Path | str | None = None,
+    **options: Any,
 ) -> FeatureExtractor:
-    """The extractor ``name`` (see :func:`available_extractors`) on ``device`` ("cpu"/"cuda").
+    """The extractor ``name`` (see :func:`available_extractors`) on ``device`` ("cpu"/"cuda"/
+    "auto").
 
-    ``weights`` is a local file or directory (DINOv2 only); nothing is downloaded.
+    ``weights`` is a local file or directory (DINOv2 only); when None, DINOv2 looks in
+    ``weights_dir`` (where ``geoloc weights fetch`` stores checkpoints), then in the torch-hub and
+    Hugging Face caches. Nothing is downloaded here.
     """
     if device == "auto":
         import torch
@@ -46,6 +53,7 @@ def get_extractor(
             bool(m.group(2)),
             Path(weights) if weights is not None else None,
             device=device,
+            weights_dir=Path(weights_dir) if weights_dir is not None else None,
             **options,
         )
     raise ExtractorError(

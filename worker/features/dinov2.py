@@ -26,6 +26,8 @@ class Dinov2Extractor(FeatureExtractor):
     Options: ``layer`` (block index, negative from the end; default last), ``facet``
     (token/key/query/value), ``gem_p`` (GeM exponent), ``image_size`` (resized square side, a
     multiple of 14), ``num_heads`` (only for non-standard checkpoints without a config).
+    ``weights=None`` finds a local checkpoint (``weights_dir``: ``geoloc weights fetch``'s
+    folder, then the torch-hub and Hugging Face caches); the model runs on ``device``.
     """
 
     def __init__(
@@ -39,6 +41,7 @@ class Dinov2Extractor(FeatureExtractor):
         gem_p: float = 3.0,
         image_size: int = 224,
         num_heads: int | None = None,
+        weights_dir: Path | None = None,
     ) -> None:
         super().__init__(device)
         if facet not in ("token", "key", "query", "value"):
@@ -47,7 +50,7 @@ class Dinov2Extractor(FeatureExtractor):
             raise ExtractorError("device 'cuda' requested but CUDA is not available")
         if gem_p <= 0:
             raise ExtractorError(f"gem_p must be positive, got {gem_p}")
-        loaded = load_weights(weights, arch, registers, num_heads)
+        loaded = load_weights(weights, arch, registers, num_heads, weights_dir)
         cfg = loaded.config
         if image_size % cfg.patch_size:
             raise ExtractorError(f"image_size {image_size} is not a multiple of {cfg.patch_size}")

@@ -1,21 +1,25 @@
-"""Load DINOv2 weights from local files only, in either of the two published layouts.
+"""Load DINOv2 weights from local files, in either of the two published layouts.
 
-* torch-hub release: one ``dinov2_<arch>[_reg4]_pretrain.pth`` state dict (our ``vit.py`` names).
+* torch-hub release: one ``dinov2_<arch>[_reg4]_pretrain.pth`` state dict (our ``vit.py`` names),
+  or the same tensors in a ``.safetensors`` file.
 * Hugging Face ``transformers`` ``Dinov2Model`` / ``Dinov2WithRegistersModel`` directory:
-  ``config.json`` plus ``model.safetensors`` (if the ``safetensors`` package is installed) or
-  ``pytorch_model.bin``; keys are mapped to the hub names.
+  ``config.json`` plus ``model.safetensors`` or ``pytorch_model.bin``; keys are mapped to the hub
+  names (a lone HF-named weights file is recognised by its keys and mapped too).
 
-Nothing is ever downloaded: a missing file is an :class:`ExtractorError` naming what to provide.
+With no explicit path, :func:`find_weights` looks, in order, in the fetched-weights folder
+(``geoloc weights fetch``; every use is verified against the recorded size and SHA-256), the
+torch-hub cache (``$TORCH_HOME/hub/checkpoints``) and the Hugging Face hub cache
+(``models--facebook--dinov2-*/snapshots/*``). Loading itself never downloads anything.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib.util
 import json
 import math
+import os
 import re
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -24,13 +28,20 @@ from torch import Tensor
 
 from worker.features.base import ExtractorError
 from worker.features.vit import VARIANTS, ViTConfig
+from worker.features.weights_store import (
+    RELEASE_URL,
+    hub_filename,
+    manual_steps,
+    sidecar_path,
+    verify,
+)
 
 HF_NAMES = {"vits14": "small", "vitb14": "base", "vitl14": "large", "vitg14": "giant"}
-RELEASE_URL = "https://dl.fbaipublicfiles.com/dinov2"
+__all__ = ["RELEASE_URL", "hub_filename", "find_weights", "load_weights", "hf_to_hub"]
 
 
-def hub_filename(arch: str, registers: bool) -> str:
-    return f"dinov2_{arch}{'_reg4' if registers else ''}_pretrain.pth"
+def hf_repo(arch: str, registers: bool) -> str:
+    return f"facebook/dinov2{'-with-registers' if registers else ''}-{HF_NAMES[arch]}"
 
 
 def _what_to_provide(arch: str | None, registers: bool) -> str:
@@ -40,12 +51,67 @@ def _what_to_provide(arch: str | None, registers: bool) -> str:
             "or a Hugging Face Dinov2Model directory (config.json + weights)"
         )
     fn = hub_filename(arch, registers)
-    repo = f"facebook/dinov2{'-with-registers' if registers else ''}-{HF_NAMES[arch]}"
     return (
         f"{fn} from the DINOv2 release ({RELEASE_URL}/dinov2_{arch}/{fn}) or a directory "
-        f"holding the Hugging Face {repo} files (config.json + model.safetensors or "
-        "pytorch_model.bin)"
+        f"holding the Hugging Face {hf_repo(arch, registers)} files (config.json + "
+        "model.safetensors or pytorch_model.bin)"
     )
+
+
+def torch_hub_checkpoints() -> Path:
+    """``$TORCH_HOME/hub/checkpoints`` (default ``~/.cache/torch``), where torch.hub saves."""
+    return Path(torch.hub.get_dir()) / "checkpoints"
+
+
+def hf_hub_cache() -> Path:
+    """The Hugging Face hub cache, resolved from the environment as ``huggingface_hub`` does."""
+    if os.environ.get("HF_HUB_CACHE"):
+        return Path(os.environ["HF_HUB_CACHE"]).expanduser()
+    if os.environ.get("HF_HOME"):
+        return Path(os.environ["HF_HOME"]).expanduser() / "hub"
+    xdg = os.environ.get("XDG_CACHE_HOME") or "~/.cache"
+    return Path(xdg).expanduser() / "huggingface" / "hub"
+
+
+def _hf_snapshot(arch: str, registers: bool) -> Path | None:
+    repo = hf_hub_cache() / ("models--" + hf_repo(arch, registers).replace("/", "--"))
+    snaps = repo / "snapshots"
+    if not snaps.is_dir():
+        return None
+
+    def usable(d: Path) -> bool:
+        return (d / "config.json").is_file() and any(
+            (d / f).is_file() for f in ("model.safetensors", "pytorch_model.bin")
+        )
+
+    ref = repo / "refs" / "main"
+    if ref.is_file() and usable(snaps / ref.read_text().strip()):
+        return snaps / ref.read_text().strip()
+    found = sorted((d for d in snaps.iterdir() if usable(d)), key=lambda d: d.stat().st_mtime)
+    return found[-1] if found else None
+
+
+def find_weights(arch: str, registers: bool, weights_dir: Path | None) -> tuple[Path | None, str]:
+    """The first local checkpoint for ``arch``: fetched, torch-hub cache, Hugging Face cache.
+
+    Returns (path or None, a sentence naming the places looked in).
+    """
+    fn = hub_filename(arch, registers)
+    places = []
+    if weights_dir is not None:
+        fetched = Path(weights_dir) / fn
+        if fetched.exists():
+            return fetched, ""
+        places.append(str(fetched))
+    hub = torch_hub_checkpoints() / fn
+    if hub.is_file():
+        return hub, ""
+    places.append(str(hub))
+    snap = _hf_snapshot(arch, registers)
+    if snap is not None:
+        return snap, ""
+    places.append(str(hf_hub_cache() / ("models--" + hf_repo(arch, registers).replace("/", "--"))))
+    return None, "looked in " + ", ".join(places)
 
 
 @dataclass(frozen=True)
@@ -54,10 +120,11 @@ class LoadedWeights:
     config: ViTConfig
     files: tuple[Path, ...]
     layout: str  # "hub" | "hf"
+    verified_sha256: str | None = None  # set when a fetched file was just verified
 
     @property
     def sha256(self) -> str:
-        return hash_files(self.files)
+        return self.verified_sha256 or hash_files(self.files)
 
 
 def hash_files(files: tuple[Path, ...]) -> str:
@@ -77,14 +144,36 @@ def _hash_files(stats: tuple[tuple[str, int, int], ...]) -> str:
 
 
 def load_weights(
-    path: Path | None, arch: str | None, registers: bool, num_heads: int | None = None
+    path: Path | None,
+    arch: str | None,
+    registers: bool,
+    num_heads: int | None = None,
+    weights_dir: Path | None = None,
 ) -> LoadedWeights:
-    """Find and read the checkpoint at ``path`` (file or directory) for ``arch`` (None: any)."""
+    """Read the checkpoint at ``path`` (file or directory) for ``arch`` (None: any).
+
+    ``path=None`` searches with :func:`find_weights` (``weights_dir``: fetched weights). A file
+    with a ``geoloc weights fetch`` record beside it is verified (size, SHA-256) before use.
+    """
     if path is None:
-        raise ExtractorError(
-            "DINOv2 needs local weights (they are never downloaded): set GEOLOC_WEIGHTS or pass "
-            f"--weights pointing to {_what_to_provide(arch, registers)}"
-        )
+        if arch is None:
+            raise ExtractorError(
+                "the generic 'dinov2' extractor takes its architecture from the file: set "
+                f"GEOLOC_WEIGHTS or pass --weights pointing to {_what_to_provide(None, False)}"
+            )
+        found, looked = find_weights(arch, registers, weights_dir)
+        if found is None:
+            name = f"dinov2_{arch}{'_reg' if registers else ''}"
+            raise ExtractorError(
+                f"DINOv2 {name} needs weights and none were found locally ({looked}). Run "
+                f"`geoloc weights fetch {name}` (downloads {_release_url(arch, registers)}); "
+                f"offline, {manual_steps(name, weights_dir)}. Or set GEOLOC_WEIGHTS / pass "
+                f"--weights pointing to {_what_to_provide(arch, registers)}"
+            )
+        path = found
+        fetched = weights_dir is not None and found.parent == Path(weights_dir)
+    else:
+        fetched = False
     path = Path(path).expanduser()
     if not path.exists():
         raise ExtractorError(
@@ -93,9 +182,19 @@ def load_weights(
     if path.is_dir() and (path / "config.json").is_file():
         loaded = _load_hf(path, num_heads)
     else:
-        loaded = _load_hub(_hub_file(path, arch, registers), num_heads)
+        file = _hub_file(path, arch, registers)
+        digest = None
+        if fetched or sidecar_path(file).exists():
+            digest = verify(file).sha256  # fetched: refuse a file changed (or unrecorded) since
+        loaded = _load_hub(file, num_heads)
+        if digest is not None:
+            loaded = replace(loaded, verified_sha256=digest)
     _check_arch(loaded, arch, registers)
     return loaded
+
+
+def _release_url(arch: str, registers: bool) -> str:
+    return f"{RELEASE_URL}/dinov2_{arch}/{hub_filename(arch, registers)}"
 
 
 def _hub_file(path: Path, arch: str | None, registers: bool) -> Path:
@@ -103,12 +202,25 @@ def _hub_file(path: Path, arch: str | None, registers: bool) -> Path:
         return path
     if arch is not None and (path / hub_filename(arch, registers)).is_file():
         return path / hub_filename(arch, registers)
-    candidates = sorted(path.glob("*.pth"))
+    candidates = sorted([*path.glob("*.pth"), *path.glob("*.safetensors")])
     if arch is None and len(candidates) == 1:
         return candidates[0]
     raise ExtractorError(
         f"no DINOv2 checkpoint found in {path}; provide {_what_to_provide(arch, registers)}"
     )
+
+
+def _read_state(file: Path) -> dict[str, Tensor]:
+    """A state dict from a ``.safetensors`` file or a torch pickle (``weights_only``)."""
+    if file.suffix == ".safetensors":
+        from safetensors import SafetensorError
+        from safetensors.torch import load_file
+
+        try:
+            return load_file(str(file))
+        except (SafetensorError, OSError, ValueError) as exc:
+            raise ExtractorError(f"cannot read safetensors file {file}: {exc}") from exc
+    return _torch_load(file)
 
 
 def _torch_load(file: Path) -> dict[str, Tensor]:
@@ -135,7 +247,9 @@ def _strip(sd: dict[str, Tensor], prefixes: tuple[str, ...]) -> dict[str, Tensor
 
 
 def _load_hub(file: Path, num_heads: int | None) -> LoadedWeights:
-    sd = _strip(_torch_load(file), ("module.", "backbone."))
+    sd = _strip(_read_state(file), ("module.", "backbone."))
+    if any(k.startswith(("embeddings.", "dinov2.embeddings.")) for k in sd):
+        sd = hf_to_hub(sd)  # a Hugging Face weights file on its own (no config.json)
     # Chunked-block checkpoints (blocks.<chunk>.<i>.*) are flattened to blocks.<i>.*
     sd = {re.sub(r"^blocks\.\d+\.(\d+)\.", r"blocks.\1.", k): v for k, v in sd.items()}
     sd = {k: v for k, v in sd.items() if not k.startswith(("dino_head", "ibot_head"))}
@@ -243,21 +357,15 @@ def _load_hf(directory: Path, num_heads: int | None) -> LoadedWeights:
     except (OSError, ValueError) as exc:
         raise ExtractorError(f"cannot read {directory / 'config.json'}: {exc}") from exc
     st, binf = directory / "model.safetensors", directory / "pytorch_model.bin"
-    if st.is_file() and importlib.util.find_spec("safetensors") is not None:
-        from safetensors.torch import load_file
-
-        file, raw = st, load_file(str(st))
+    if st.is_file():
+        file = st
     elif binf.is_file():
-        file, raw = binf, _torch_load(binf)
-    elif st.is_file():
-        raise ExtractorError(
-            f"{st} needs the 'safetensors' package, which is not installed; install it or "
-            f"provide pytorch_model.bin in {directory}"
-        )
+        file = binf
     else:
         raise ExtractorError(
             f"{directory} has config.json but no model.safetensors or pytorch_model.bin"
         )
+    raw = _read_state(file)
     sd = hf_to_hub(raw)
     for req in ("cls_token", "pos_embed", "patch_embed.proj.weight", "norm.weight"):
         if req not in sd:

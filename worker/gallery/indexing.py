@@ -111,7 +111,9 @@ def index_gallery(
             )
         ext = gallery.load_extractor(device=device, weights=weights, **(extractor_options or {}))
     else:
-        ext = get_extractor(name, weights=weights, device=device, **(extractor_options or {}))
+        ext = get_extractor(
+            name, weights, device, weights_dir=settings.weights_dir, **(extractor_options or {})
+        )
 
     issues = list(scan.issues)
     new = [t for t in scan.tiles if t.tile_id not in gallery]

@@ -85,6 +85,8 @@ class Gallery:
     def __init__(self, directory: Path, db_url: str) -> None:
         self.dir = Path(directory)
         self.db_url = db_url
+        # Fetched extractor weights (``geoloc weights fetch``); set by open().
+        self.weights_dir: Path | None = None
         self.manifest: dict[str, Any] = {}
         self.index: faiss.Index | None = None
         self._row_of: dict[str, int] = {}
@@ -96,11 +98,15 @@ class Gallery:
         """The gallery of ``settings`` (its ``gallery_dir`` and database), or of a data
         directory plus ``db_url``. The schema must exist (``service.db.upgrade_database``)."""
         if isinstance(settings, Settings):
-            return cls(settings.gallery_dir, db_url or settings.resolved_database_url)
+            gallery = cls(settings.gallery_dir, db_url or settings.resolved_database_url)
+            gallery.weights_dir = settings.weights_dir
+            return gallery
         data_dir = Path(settings)
         if db_url is None:
             db_url = f"sqlite:///{(data_dir / 'geoloc.sqlite3').resolve()}"
-        return cls(data_dir / "gallery", db_url)
+        gallery = cls(data_dir / "gallery", db_url)
+        gallery.weights_dir = data_dir / "weights"
+        return gallery
 
     # -- properties ---------------------------------------------------------------------------
     @property
@@ -251,7 +257,9 @@ class Gallery:
         if self.extractor_name is None:
             raise GalleryError("the gallery is empty: no extractor recorded yet")
         opts = {**self.manifest.get("extractor_options", {}), **options}
-        ext = get_extractor(self.extractor_name, weights=weights, device=device, **opts)
+        ext = get_extractor(
+            self.extractor_name, weights, device, weights_dir=self.weights_dir, **opts
+        )
         if self._state_path.is_file():
             with np.load(self._state_path) as z:
                 ext.load_state({k: z[k] for k in z.files})
