@@ -81,6 +81,11 @@ class TrainConfig:
     scene_extent: float | None = None  # None: 1.1 x radius of the camera centres (3DGS)
     seed: int = 0
     backend: Backend = "auto"
+    # Where the optimisation runs: "cpu" (the compiled kernels; the tested default), "cuda" /
+    # "cuda:N" (gsplat's CUDA rasterizer, torch ops elsewhere; an error without CUDA) or "auto"
+    # (CUDA when available). Views and the initial model may live anywhere; the trained model
+    # comes back on the CPU either way, so its .ply and renders are the same as a CPU run's.
+    device: str = "cpu"
     log_every: int = 1  # progress callback period (iterations)
     # torch intra-op threads while training (restored afterwards). The per-iteration torch ops
     # are small; on a busy 2-core machine 2 threads made an iteration 2-6x slower than 1.
@@ -164,6 +169,38 @@ class _Adam:
             self.m[k], self.v[k] = m.contiguous(), v.contiguous()
 
 
+def resolve_device(device: str) -> torch.device:
+    """``TrainConfig.device`` as a torch device; ``ValueError`` for CUDA without CUDA."""
+    if device == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, TypeError) as exc:
+        raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}") from exc
+    if dev.type == "cpu":
+        return dev
+    if dev.type != "cuda":
+        raise ValueError(f"device must be 'cpu', 'cuda', 'cuda:N' or 'auto', got {device!r}")
+    if not torch.cuda.is_available():
+        build = "without CUDA" if torch.version.cuda is None else f"with CUDA {torch.version.cuda}"
+        raise ValueError(
+            f"splat training on {device!r} requested, but CUDA is not available (torch "
+            f"{torch.__version__} built {build}, {torch.cuda.device_count()} GPU(s) visible); "
+            "use device='cpu' (GEOLOC_DEVICE=cpu) or install a CUDA build of torch"
+        )
+    if dev.index is not None and dev.index >= torch.cuda.device_count():
+        raise ValueError(f"{device!r}: only {torch.cuda.device_count()} CUDA device(s) visible")
+    return dev
+
+
+def _to(t: torch.Tensor, dev: torch.device) -> torch.Tensor:
+    """``t`` on ``dev``: unchanged on the CPU (its numerics stay those of the CPU path), float32
+    and contiguous on CUDA (what gsplat takes)."""
+    if dev.type == "cpu":
+        return t.to(dev)
+    return t.to(dev, torch.float32).contiguous()
+
+
 def resolve_max_gaussians(cfg: TrainConfig, views: list[TrainView]) -> int:
     """``cfg.max_gaussians``, or the per-pixel default budget for these views."""
     if cfg.max_gaussians is not None:
@@ -227,22 +264,26 @@ def _train(
         raise ValueError(
             f"model stores SH up to degree {init.max_sh_degree}, config asks for {cfg.sh_degree}"
         )
-    gen = torch.Generator().manual_seed(cfg.seed)
+    dev = resolve_device(cfg.device)
+    if dev.type != "cpu" and cfg.backend == "cpu":
+        raise ValueError(f"backend 'cpu' cannot train on {dev}; use backend 'auto' or 'gsplat'")
+    gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: same draws on every device
     extent = cfg.scene_extent or scene_extent(views)
     max_gaussians = resolve_max_gaussians(cfg, views)
-    ssim = SSIM()
-    targets = [_as_image(v.image, "view.image", v.height, v.width, 3) for v in views]
+    ssim = SSIM().to(dev)
+    targets = [_to(_as_image(v.image, "view.image", v.height, v.width, 3), dev) for v in views]
     masks = [
-        None if v.alpha is None else _as_image(v.alpha, "view.alpha", v.height, v.width, 1)
+        None if v.alpha is None else _to(_as_image(v.alpha, "view.alpha", v.height, v.width, 1), dev)
         for v in views
     ]
+    cams = [(_to(v.viewmat, dev), _to(v.K, dev)) for v in views]
     # Fixed targets: their SSIM window statistics are computed once.
     stats = [None if cfg.random_background and m is not None else ssim.target_stats(t)
              for t, m in zip(targets, masks, strict=False)]  # fmt: skip
-    fixed_bg = torch.tensor(cfg.background, dtype=torch.float32)
+    fixed_bg = torch.tensor(cfg.background, dtype=torch.float32, device=dev)
 
     k_max = num_sh_bases(cfg.sh_degree)
-    params = {k: p.detach().clone().float() for k, p in init.params().items()}
+    params = {k: _to(p.detach().clone().float(), dev) for k, p in init.params().items()}
     params["sh_rest"] = params["sh_rest"][:, : k_max - 1]
     lr_means0 = cfg.lr_means * extent
     lr_means1 = cfg.lr_means_final * extent
@@ -260,9 +301,9 @@ def _train(
     adam.edit(None, None)  # makes every tensor a fresh leaf that requires grad
     p = adam.params
     n0 = p["means"].shape[0]
-    grad_accum = torch.zeros(n0)
-    denom = torch.zeros(n0)
-    max_radii = torch.zeros(n0)
+    grad_accum = torch.zeros(n0, device=dev)
+    denom = torch.zeros(n0, device=dev)
+    max_radii = torch.zeros(n0, device=dev)
     degree = min(init.sh_degree, cfg.sh_degree)
     order = torch.randperm(len(views), generator=gen)
     pos = 0
@@ -278,12 +319,13 @@ def _train(
         vi = int(order[pos])
         pos += 1
         view = views[vi]
+        viewmat, K = cams[vi]
         gt = targets[vi]
-        bg = torch.rand(3, generator=gen) if cfg.random_background else fixed_bg
+        bg = torch.rand(3, generator=gen).to(dev) if cfg.random_background else fixed_bg
         if cfg.random_background and masks[vi] is not None:
             gt = gt * masks[vi] + (1.0 - masks[vi]) * bg
 
-        colors = sh_colors(p["sh_dc"], p["sh_rest"], p["means"], view.viewmat, degree,
+        colors = sh_colors(p["sh_dc"], p["sh_rest"], p["means"], viewmat, degree,
                            view.camera_model)  # fmt: skip
         image, _, info = rasterize(
             p["means"],
@@ -291,8 +333,8 @@ def _train(
             torch.exp(p["log_scales"]),
             torch.sigmoid(p["logit_opacities"]),
             colors,
-            view.viewmat,
-            view.K,
+            viewmat,
+            K,
             view.width,
             view.height,
             camera_model=view.camera_model,
@@ -312,7 +354,7 @@ def _train(
                 vis = radii > 0
                 # Pixel -> NDC gradient (x W/2, H/2), the units of the paper's threshold.
                 g2 = means2d.grad.reshape(-1, 2)
-                scale = torch.tensor([view.width * 0.5, view.height * 0.5])
+                scale = torch.tensor([view.width * 0.5, view.height * 0.5], device=dev)
                 gnorm = (g2 * scale).norm(dim=1)
                 grad_accum += torch.where(vis, gnorm, 0.0)
                 denom += vis.to(torch.float32)
@@ -324,25 +366,26 @@ def _train(
                     _densify_and_prune(adam, cfg, extent, grad_accum, denom, max_radii,
                                        prune_big, gen, max_gaussians)  # fmt: skip
                     n = adam.params["means"].shape[0]
-                    grad_accum = torch.zeros(n)
-                    denom = torch.zeros(n)
-                    max_radii = torch.zeros(n)
+                    grad_accum = torch.zeros(n, device=dev)
+                    denom = torch.zeros(n, device=dev)
+                    max_radii = torch.zeros(n, device=dev)
                 if it % sched["opacity_reset_interval"] == 0:
                     _reset_opacity(adam)
             p = adam.params
         if progress is not None and (it % cfg.log_every == 0 or it == cfg.iterations):
             progress(it, float(loss.detach()), int(p["means"].shape[0]))
 
-    sh_rest = p["sh_rest"].detach()
+    p = {k: t.detach().cpu() for k, t in p.items()}  # a no-op on the CPU
+    sh_rest = p["sh_rest"]
     if sh_rest.shape[1] < init.sh_rest.shape[1]:  # keep the caller's SH layout
         pad = torch.zeros(sh_rest.shape[0], init.sh_rest.shape[1] - sh_rest.shape[1], 3)
         sh_rest = torch.cat([sh_rest, pad], dim=1)
     return GaussianModel(
-        means=p["means"].detach(),
-        quats=p["quats"].detach(),
-        log_scales=p["log_scales"].detach(),
-        logit_opacities=p["logit_opacities"].detach(),
-        sh_dc=p["sh_dc"].detach(),
+        means=p["means"],
+        quats=p["quats"],
+        log_scales=p["log_scales"],
+        logit_opacities=p["logit_opacities"],
+        sh_dc=p["sh_dc"],
         sh_rest=sh_rest,
         sh_degree=degree,
     )
@@ -377,7 +420,7 @@ def _densify_and_prune(
     budget = max_gaussians - n
     if int(high.sum()) > max(budget, 0):  # over the cap: grow only the strongest candidates
         keep_k = max(budget, 0)
-        top = torch.zeros(n, dtype=torch.bool)
+        top = torch.zeros(n, dtype=torch.bool, device=grads.device)
         if keep_k:
             top[torch.topk(torch.where(high, grads, -1.0), keep_k).indices] = True
         high &= top
@@ -390,7 +433,7 @@ def _densify_and_prune(
         # Two samples drawn from the parent Gaussian, each 1/1.6 of its size (3DGS).
         ns = int(split.sum())
         std = scales[split].repeat(2, 1)
-        local = torch.randn(ns * 2, 3, generator=gen) * std
+        local = torch.randn(ns * 2, 3, generator=gen).to(std.device) * std
         rot = quat_to_rotmat(p["quats"][split]).repeat(2, 1, 1)
         children = {k: t[split].repeat(2, *([1] * (t.ndim - 1))) for k, t in p.items()}
         children["means"] = (rot @ local[..., None])[..., 0] + p["means"][split].repeat(2, 1)
