@@ -6,6 +6,9 @@ from typing import Any
 
 import torch
 
+# The version this backend is written against (pyproject.toml's [gpu] extra pins the same).
+GSPLAT_REQUIREMENT = "gsplat==1.5.3"
+
 
 def rasterize_gsplat(
     means: torch.Tensor,  # [N, 3]
@@ -24,8 +27,9 @@ def rasterize_gsplat(
         import gsplat
     except ImportError as exc:
         raise RuntimeError(
-            "backend 'gsplat' (chosen for CUDA tensors) needs the gsplat package: "
-            "pip install gsplat, or pass CPU tensors / backend='cpu'"
+            f"backend 'gsplat' (chosen for CUDA tensors) needs the gsplat package: "
+            f"pip install '{GSPLAT_REQUIREMENT}' (the project's [gpu] extra: pip install -e "
+            "'.[gpu]'), or pass CPU tensors / backend='cpu' (GEOLOC_DEVICE=cpu)"
         ) from exc
     colors_out, alphas, meta = gsplat.rasterization(
         means,
