@@ -267,6 +267,17 @@ def _train(
     dev = resolve_device(cfg.device)
     if dev.type != "cpu" and cfg.backend == "cpu":
         raise ValueError(f"backend 'cpu' cannot train on {dev}; use backend 'auto' or 'gsplat'")
+    if dev.type == "cuda" and cfg.backend in ("auto", "gsplat"):
+        import importlib.util
+
+        if importlib.util.find_spec("gsplat") is None:
+            from worker.splat._gsplat import GSPLAT_REQUIREMENT
+
+            raise ValueError(
+                f"splat training on {dev} uses gsplat, which is not installed: pip install "
+                f"'{GSPLAT_REQUIREMENT}' (pip install -e '.[gpu]'), or train on the CPU "
+                "(device='cpu', GEOLOC_DEVICE=cpu)"
+            )
     gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: same draws on every device
     extent = cfg.scene_extent or scene_extent(views)
     max_gaussians = resolve_max_gaussians(cfg, views)
