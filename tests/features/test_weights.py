@@ -314,3 +314,23 @@ def test_an_unrecorded_file_in_the_weights_folder_is_refused(
 def _save(model: DinoVisionTransformer, path: Path) -> Path:
     torch.save(model.state_dict(), path)
     return path
+
+
+def test_a_second_concurrent_fetch_into_the_same_folder_is_refused(
+    tmp_path: Path, tiny_ckpt: bytes
+) -> None:
+    import fcntl
+    import os
+
+    tmp_path.mkdir(exist_ok=True)
+    fd = os.open(tmp_path, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # what a running fetch holds
+        with serve(files={FN: tiny_ckpt}) as srv:
+            with pytest.raises(ExtractorError, match="another `geoloc weights fetch`"):
+                fetch("dinov2_vits14", tmp_path, url=srv.url(FN))
+            assert srv.requests == [] and not (tmp_path / (FN + ".part")).exists()
+    finally:
+        os.close(fd)
+    with serve(files={FN: tiny_ckpt}) as srv:
+        assert fetch("dinov2_vits14", tmp_path, url=srv.url(FN))[1]

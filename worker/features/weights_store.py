@@ -15,6 +15,7 @@ mirror, including ``file:///path`` for a checkpoint copied by hand.
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import os
@@ -187,6 +188,29 @@ def fetch(
     name = canonical_name(name)
     pin = _check_pin(sha256)
     weights_dir = Path(weights_dir)
+    weights_dir.mkdir(parents=True, exist_ok=True)
+    fd = os.open(weights_dir, os.O_RDONLY)
+    try:
+        try:  # one fetch at a time per folder: two writers would interleave one .part
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError as exc:
+            raise ExtractorError(
+                f"another `geoloc weights fetch` is writing to {weights_dir}; wait for it to end"
+            ) from exc
+        return _fetch_locked(name, weights_dir, url, pin, force, progress, timeout)
+    finally:
+        os.close(fd)  # releases the lock
+
+
+def _fetch_locked(
+    name: str,
+    weights_dir: Path,
+    url: str | None,
+    pin: str | None,
+    force: bool,
+    progress: ProgressFn | None,
+    timeout: float,
+) -> tuple[StoredWeights, bool]:
     dest = stored_path(weights_dir, name)
     part = part_path(dest)
     src = url or release_url(name)
@@ -203,7 +227,6 @@ def fetch(
                 f"{dest} has SHA-256 {have.sha256}, not the pinned {pin}: refused and removed"
             )
         return have, False
-    weights_dir.mkdir(parents=True, exist_ok=True)
 
     digest, size = _download(src, part, progress, timeout, name, weights_dir)
     if pin is not None and digest != pin:
