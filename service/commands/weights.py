@@ -82,7 +82,10 @@ def fetch_command(
 @command.command("list")
 @click.pass_obj
 def list_command(settings: Settings | None) -> None:
-    """Show which checkpoints are present and verified (hashes every present file)."""
+    """Show which checkpoints are present and verified (hashes every present file).
+
+    Exits 1 when a present file fails verification (changed, or without its record).
+    """
     from worker.features.weights_store import list_weights
 
     settings = _settings(settings)
