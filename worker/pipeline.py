@@ -254,6 +254,7 @@ def localize_scene(
     *,
     gallery: Any | None = None,
     extractor: Any | None = None,
+    device: str = "cpu",
 ) -> LocalizationResult:
     """Localize the drone images in ``images_dir`` (folder or zip) against the indexed gallery.
 
@@ -261,6 +262,7 @@ def localize_scene(
     splats) and ``renders/T<t>.png``; render paths in the result are relative to ``work_dir``.
     ``progress(stage, fraction, detail)`` reports "reconstructing", "training" and "retrieving".
     ``gallery``, ``extractor``: default to the settings' gallery and the extractor that built it.
+    ``device``: where the splats train (``cpu``, ``cuda``, ``auto``; CUDA trains through gsplat).
     """
     cfg = options if isinstance(options, PipelineConfig) else PipelineConfig.from_options(options)
     work_dir = Path(work_dir)
@@ -296,7 +298,7 @@ def localize_scene(
     t0 = time.perf_counter()
     report("reconstructing", 0.0, {})
     record = model = None
-    stamp = _stamp(images_dir, cfg)
+    stamp = _stamp(images_dir, cfg, device)
     if cfg.mode in ("render", "full") and cfg.reuse:
         record, model = _reuse(recon_dir, stamp)
         if record is not None:
@@ -354,7 +356,7 @@ def localize_scene(
         return LocalizationResult(mode_used, _scores(hits), location, iterations, timings, notes)
 
     if model is None:
-        model = _train_splats(record, cfg, report, timings)
+        model = _train_splats(record, cfg, report, timings, device)
         (recon_dir / STAMP_NAME).write_text(json.dumps(stamp))
     renderer = SplatRenderer(model, cfg.render_size)
 
@@ -424,7 +426,7 @@ def localize_scene(
 STAMP_NAME = "pipeline_stamp.json"
 
 
-def _stamp(images_dir: Path, cfg: PipelineConfig) -> dict[str, Any]:
+def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[str, Any]:
     """What the reconstruction and splats depend on: same stamp, same result."""
     src = Path(images_dir).resolve()
     files = sorted(p for p in src.rglob("*") if p.is_file()) if src.is_dir() else [src]
@@ -435,6 +437,7 @@ def _stamp(images_dir: Path, cfg: PipelineConfig) -> dict[str, Any]:
         "work_size": cfg.work_size,
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
+        **({} if device == "cpu" else {"device": device}),  # GPU splats differ numerically
     }
 
 
@@ -453,7 +456,9 @@ def _reuse(recon_dir: Path, stamp: dict[str, Any]) -> tuple[Any, Any]:
         return None, None
 
 
-def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: dict) -> Any:
+def _train_splats(
+    record: Any, cfg: PipelineConfig, report: Progress, timings: dict, device: str = "cpu"
+) -> Any:
     import torch
 
     from worker.scene import SPLATS_RELPATH
@@ -471,7 +476,7 @@ def _train_splats(record: Any, cfg: PipelineConfig, report: Progress, timings: d
         )
         for v in record.views
     ]
-    tcfg = TrainConfig(max_gaussians=cfg.splat_max_gaussians)
+    tcfg = TrainConfig(max_gaussians=cfg.splat_max_gaussians, device=device)
     if cfg.splat_iterations is not None:
         tcfg = replace(tcfg, iterations=cfg.splat_iterations)
     total = tcfg.iterations
