@@ -144,9 +144,16 @@ def _suite_table(records: dict[str, list[dict]], settings: list[str]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _setting_gallery(out: Path, merged: Path, name: str) -> Path:
+def _setting_gallery(out: Path, merged: Path, name: str, seed_set: str, extra: int) -> Path:
     """The gallery of one setting: its towns' tiles only (one satellite source per gallery,
-    as in a real deployment; mixing sources would make a source's style a retrieval cue)."""
+    as in a real deployment; mixing sources would make a source's style a retrieval cue), plus
+    ``extra`` distractors per town so the gallery outgrows the K verified candidates."""
+    import cv2
+
+    from worker.synth.dataset import extra_distractors
+    from worker.synth.geometry import xy_to_latlon
+    from worker.synth.suite import SEED_SETS, setting
+
     root = out / "galleries" / name / "test"
     if (root / "gallery_satellite.csv").is_file():
         return root
@@ -155,9 +162,28 @@ def _setting_gallery(out: Path, merged: Path, name: str) -> Path:
     keep = [r for r in rows[1:] if r[0].split(".")[0] == name]
     for r in keep:
         shutil.copytree(merged / "gallery_satellite" / r[0], root / "gallery_satellite" / r[0])
+    towns = [f"{n}.{s}" for n in [name] for s in SEED_SETS[seed_set]]
+    all_names = [f"{n}.{s}" for n in _suite_order() for s in SEED_SETS[seed_set]]
+    for town in towns:
+        i = all_names.index(town)  # the town's LAT_STEP slot in the merged split
+        cfg = setting(name, int(town.split(".")[1]))
+        for t in extra_distractors(cfg, extra):
+            tid = f"{town}_{t.tile_id}"
+            d = root / "gallery_satellite" / tid
+            d.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(d / f"{tid}.jpg"), t.image[..., ::-1],
+                        [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])  # fmt: skip
+            lat, lon = xy_to_latlon(*t.center_xy)
+            keep.append([tid, f"{lat + i * LAT_STEP:.8f}", f"{lon:.8f}", f"{t.extent_m:.3f}"])
     with open(root / "gallery_satellite.csv", "w", newline="") as f:
         csv.writer(f).writerows([rows[0], *keep])
     return root
+
+
+def _suite_order() -> list[str]:
+    from worker.synth.suite import SETTINGS
+
+    return list(SETTINGS)
 
 
 def run_suite(args: argparse.Namespace) -> None:
@@ -174,7 +200,7 @@ def run_suite(args: argparse.Namespace) -> None:
     from worker.gallery.store import Gallery
     from worker.pipeline import localize_scene
 
-    merged = build_suite(out, args.seed_set, settings)
+    merged = build_suite(out, args.seed_set, _suite_order())  # all: fixes each town's slot
     ds = open_dataset(merged.parent, "university1652")
     runs = dict(SUITE_RUNS)
     for spec in args.run or []:
@@ -188,7 +214,8 @@ def run_suite(args: argparse.Namespace) -> None:
         cfg.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade_database(cfg.resolved_database_url)
         if not len(Gallery.open(cfg)):
-            index_gallery(_setting_gallery(out, merged, setting), "university1652", settings=cfg)
+            folder = _setting_gallery(out, merged, setting, args.seed_set, args.extra_distractors)
+            index_gallery(folder, "university1652", settings=cfg)
         gallery = Gallery.open(cfg)
         extractor = gallery.load_extractor()
         scenes = [s for s in ds.scenes if s.scene_id.split(".")[0] == setting]
@@ -236,6 +263,8 @@ def main() -> None:
     ap.add_argument("--run", action="append",
                     help="extra suite run NAME={json options}")  # fmt: skip
     ap.add_argument("--only", nargs="*", help="suite runs to do (default: all)")
+    ap.add_argument("--extra-distractors", type=int, default=40,
+                    help="suite: more distractor tiles per town")  # fmt: skip
     ap.add_argument(
         "--seeds", type=int, nargs="+", default=[101, 102, 103, 104, 105, 106, 107, 108]
     )

@@ -101,6 +101,7 @@ class PipelineConfig:
     initial: Literal["single", "mean"] = "single"  # f0 of Eq. 8: one drone image or their mean
     extent_factors: tuple[float, ...] = (1.0,)  # T=0 verified at these multiples of Eq. 7's
     margin: float = 0.0  # verified: >= N_m inliers and >= margin x the best other candidate's
+    centre_window: float | None = None  # verified: scene centre within ± this of the tile middle
     drone_candidates: bool = False  # also verify the drone images' own top-K tiles
     fallback: Literal["fused", "rrf"] = "fused"  # order of unverified tiles (rrf: + drone mean)
 
@@ -133,6 +134,8 @@ class PipelineConfig:
             raise ValueError("initial must be single|mean and fallback fused|rrf")
         if not cfg.extent_factors or any(not 0.1 <= f <= 10 for f in cfg.extent_factors):
             raise ValueError(f"extent_factors must be in [0.1, 10], got {cfg.extent_factors}")
+        if cfg.centre_window is not None and not 0.05 <= cfg.centre_window <= 5.0:
+            raise ValueError(f"centre_window must be in [0.05, 5], got {cfg.centre_window}")
         if not 0.0 <= cfg.margin <= 10.0:
             raise ValueError(f"margin must be in [0, 10], got {cfg.margin}")
         if cfg.rerank not in ("none", "inliers"):
@@ -155,6 +158,7 @@ class PipelineConfig:
             ranking_size=self.ranking_size,
             extent_factors=tuple(self.extent_factors),
             margin=self.margin,
+            centre_window=self.centre_window,
         )
 
 
@@ -379,6 +383,7 @@ def localize_scene(
         0, record.camera, render0, e0, ranking0,
         views=[(c, renderer.render(c)) for c in wider],
         extra=drone_ranking[: cfg.top_k] if cfg.drone_candidates else [],
+        centre_xy=record.camera.world_to_plane(_scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
     iterations.append(
         IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
@@ -499,6 +504,16 @@ def _train_splats(
     return model
 
 
+def _scene_centre(record: Any) -> tuple[np.ndarray, float]:
+    """Where the drone views converge (world xyz) and the RMS miss of their axes."""
+    centers = np.array([v.center for v in record.views])
+    dirs = np.array([v.viewmat[2, :3] for v in record.views])
+    try:
+        return convergence_point(centers, dirs)
+    except ValueError:
+        return record.xyz.mean(axis=0), 0.0
+
+
 def _geofix(
     record: Any,
     final: IterationState,
@@ -531,12 +546,7 @@ def _geofix(
             mcfg,
         )
         match = match if match.accepted(mcfg) else None
-    centers = np.array([v.center for v in record.views])
-    dirs = np.array([v.viewmat[2, :3] for v in record.views])
-    try:
-        x, spread = convergence_point(centers, dirs)
-    except ValueError:
-        x, spread = record.xyz.mean(axis=0), 0.0
+    x, spread = _scene_centre(record)
     xy = cam.world_to_plane(x[None])[0, :2]
     pixel = cam.plane_to_pixel(xy[None], size, size)[0]
     if match is None:

@@ -145,3 +145,49 @@ def test_rerank_puts_the_verified_tile_first(world) -> None:  # type: ignore[no-
     )
     assert ranking[0].tile_id == "true" and inliers["true"] >= 50
     assert [h.tile_id for h in ranking[1:]] == [h.tile_id for h in state.ranking[:-1]]
+
+
+def test_wider_views_verify_a_tile_the_t0_footprint_only_fills_a_third_of(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 8, true_xy[1] - 5), 0.9, EXTENT / 3,
+                        EXTENT / 3, 100.0)  # fmt: skip
+    state = _start(town, extractor, gallery, cam)
+    state.views = [
+        (w, IdealRenderer(town).render(w))
+        for w in (
+            VirtualCamera(np.eye(4), cam.center_xy, cam.yaw, f * cam.extent_w, f * cam.extent_h,
+                          100.0)  # fmt: skip
+            for f in (2.0, 3.0)
+        )
+    ]
+    cfg = RefinementConfig(render_size=SIZE, extent_factors=(1.0, 2.0, 3.0))
+    checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
+    true = checks["true"]
+    assert true.verified and true.camera is not None, true.reason
+    # The tile is matched from the render whose footprint is closest to its own...
+    assert true.view is not None and true.view.extent_w == pytest.approx(EXTENT, rel=0.01)
+    # ...and the candidate camera takes the tile's footprint and centre.
+    assert true.camera.extent_w == pytest.approx(EXTENT, rel=0.05)
+    assert math.dist(true.camera.center_xy, true_xy) < 3.0
+    assert not any(v.verified for t, v in checks.items() if t != "true")
+
+
+def test_margin_and_centre_window_reject_with_a_reason(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 10, true_xy[1]), 0.5, EXTENT, EXTENT, 100.0)
+    state = _start(town, extractor, gallery, cam)
+    cfg = RefinementConfig(render_size=SIZE, margin=2.0, centre_window=0.3)
+    state.centre_xy = np.array(true_xy)  # the tile is cut around it: inside the window
+    checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
+    assert checks["true"].verified, checks["true"].reason
+    # A scene centre 100 m east of the tile's middle (0.42 of 240 m) is outside ±0.3.
+    state.centre_xy = np.array([true_xy[0] + 100.0, true_xy[1]])
+    v = next(c for c in verify_candidates(state, gallery, TileFeatureCache(), cfg)
+             if c.tile_id == "true")  # fmt: skip
+    assert not v.verified and v.camera is None and "scene centre" in v.reason
+    # A margin no tile can reach leaves every candidate unverified and says why.
+    state.centre_xy = None
+    strict = RefinementConfig(render_size=SIZE, margin=1000.0)
+    checks = verify_candidates(state, gallery, TileFeatureCache(), strict)
+    assert not any(c.verified for c in checks)
+    assert "1000 x" in next(c for c in checks if c.tile_id == "true").reason

@@ -84,6 +84,10 @@ class RefinementConfig:
     # A tile verifies when it has >= N_m inliers and >= margin x the most inliers of any other
     # candidate (0: the paper's fixed count alone).
     margin: float = 0.0
+    # Gallery tiles are cut around their target (University-1652, SUES-200): a verified tile
+    # must show the scene centre within this half-width of its middle (fraction of the tile; 0.5
+    # = anywhere inside it). None: not checked (the paper).
+    centre_window: float | None = None
 
 
 @dataclass
@@ -99,6 +103,10 @@ class IterationState:
     views: list[tuple[VirtualCamera, Render]] = field(default_factory=list)
     # Extra candidate tiles verified besides ranking[:K] (e.g. the drone images' own top-K).
     extra: list[Hit] = field(default_factory=list)
+    centre_xy: np.ndarray | None = None  # scene centre on the ground plane (scene frame)
+    # Verification of this very state (same renders, candidates): set when a state is carried
+    # over unchanged, so the next iteration and the final re-rank need not match it again.
+    checks: list[Verification] | None = None
 
     def all_views(self) -> list[tuple[VirtualCamera, Render]]:
         return [(self.camera, self.render), *self.views]
@@ -157,8 +165,17 @@ def verify_candidates(
         if v.match.inliers < config.margin * others:
             v.reason = f"{v.match.inliers} inliers < {config.margin:g} x {others} (best other)"
             continue
+        assert v.view is not None and v.match.similarity is not None
+        if config.centre_window is not None and state.centre_xy is not None:
+            px = v.view.plane_to_pixel(np.asarray(state.centre_xy)[None], size, size)[0]
+            uv = (v.match.similarity[:, :2] @ px + v.match.similarity[:, 2]) / size
+            if np.max(np.abs(uv - 0.5)) > config.centre_window:
+                v.reason = (
+                    f"scene centre maps to ({uv[0]:.2f}, {uv[1]:.2f}) of the tile, outside its "
+                    f"central ±{config.centre_window:g}"
+                )
+                continue
         v.verified = True
-        assert v.view is not None
         cand = camera_from_alignment(v.view, v.match.similarity, size, size)
         check = verify_pose(
             v.view.to_viewmat(),
@@ -188,14 +205,14 @@ def refine(
     states = [initial]
     prev = initial
     for t in range(1, config.iterations + 1):
-        checks = verify_candidates(prev, gallery, cache, config)
+        checks = prev.checks or verify_candidates(prev, gallery, cache, config)
         inliers = {v.tile_id: v.match.inliers for v in checks}
         survivors = [v for v in checks if v.camera is not None]
         if not survivors:
             log.info("iteration %d: no candidate survived verification; keeping the camera", t)
             state = IterationState(
                 t, prev.camera, prev.render, prev.feature, prev.ranking, inliers,
-                views=prev.views, extra=prev.extra,
+                views=prev.views, extra=prev.extra, centre_xy=prev.centre_xy, checks=checks,
             )
         else:
             cams = [
@@ -216,6 +233,7 @@ def refine(
                 inliers,
                 [v.tile_id for v in survivors],
                 extra=prev.extra,
+                centre_xy=prev.centre_xy,
             )
             log.info(
                 "iteration %d: %d/%d candidates survived, best %s (αβ=%.3f)",
@@ -245,7 +263,7 @@ def rerank_by_inliers(
     descriptors without training often leave the true tile a few ranks down while its verified
     inliers stand far above every wrong tile's.
     """
-    checks = verify_candidates(state, gallery, cache, config)
+    checks = state.checks or verify_candidates(state, gallery, cache, config)
     inliers = {v.tile_id: v.match.inliers for v in checks}
     verified = sorted((v for v in checks if v.verified), key=lambda v: -v.match.inliers)
     front = {v.tile_id for v in verified}

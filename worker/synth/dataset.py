@@ -173,6 +173,31 @@ def generate(cfg: SynthConfig) -> SynthData:
     return SynthData(cfg, town, scenes, tiles)
 
 
+def extra_distractors(cfg: SynthConfig, n: int) -> list[SynthTile]:
+    """``n`` more distractor tiles of the town of ``cfg`` (ids ``x0001``...), clear of its
+    targets like the others; the scenes and tiles of :func:`generate` are untouched, so a gallery
+    can grow without re-rendering (or renaming) any drone scene."""
+    town = make_town(cfg.seed, cfg.town)
+    targets = _pick_targets(town, cfg, np.random.default_rng([cfg.seed, 1652]))
+    rng = np.random.default_rng([cfg.seed, 1652, 2])
+    sat_town = season_shift(town, cfg.satellite_season)
+    ext, size = cfg.tile_extent_m, cfg.sat_size or cfg.size
+    xmin, xmax, ymin, ymax = town.extent
+    lo, hi = np.array([xmin, ymin]) + ext / 2, np.array([xmax, ymax]) - ext / 2
+    out: list[SynthTile] = []
+    for _ in range(1000 * (n + 1)):
+        if len(out) == n:
+            return out
+        c = rng.uniform(lo, hi)
+        if any(np.max(np.abs(c - t[:2])) < 0.5 * ext for t in targets):
+            continue
+        img = render_topdown(
+            sat_town, (c[0], c[1]), ext, size, 0.0, cfg.satellite_lighting, 5000 + len(out)
+        )
+        out.append(SynthTile(f"x{len(out) + 1:04d}", (float(c[0]), float(c[1])), ext, img, None))
+    raise ValueError(f"cannot place {n} extra distractors clear of the targets")
+
+
 def ground_truth(data: SynthData) -> dict:
     cfg = data.config
     scenes = {}
