@@ -45,8 +45,12 @@ def tile_pixel_to_latlon(
 ) -> tuple[float, float]:
     """A pixel of a geo-referenced tile (centre lat/lon, side ``extent_m``) to lat/lon.
 
-    ``rotation_deg`` is the tile's rotation from north-up, counter-clockwise (0 for the usual
-    north-up satellite tile): image right is east, image up is north.
+    ``rotation_deg`` (the gallery CSV's ``rotation`` column) is the one definition of the tile
+    rotation sign in this code base: degrees counter-clockwise from north-up, seen from above.
+    At 0 (the usual north-up satellite tile) image right is east and image up is north; at +90
+    image up points west and image right points north. The synthetic tiles of
+    :func:`worker.synth.render.topdown_grid` use the same sign for ``yaw_deg``
+    (``tests/test_geojson.py`` pins both).
     """
     x = (u - width / 2.0) * extent_m / width
     y = -(v - height / 2.0) * extent_m / height

@@ -94,7 +94,7 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
     try:
         with _heartbeat(beat, lost):
             if claim.kind == KIND_LOCALIZE:
-                result, renders = _localize(job_dir, claim.options, progress)
+                result, renders = _localize(job_dir, claim.options, progress, settings)
             elif claim.kind == KIND_INDEX_GALLERY:
                 result, renders = _index_gallery(claim.options, settings, progress), {}
             elif claim.kind == KIND_REMOVE_TILES:
@@ -127,7 +127,7 @@ class _Unavailable(RuntimeError):
 
 
 def _localize(
-    job_dir: Path, options: dict[str, Any], progress: Callable[..., None]
+    job_dir: Path, options: dict[str, Any], progress: Callable[..., None], settings: Settings
 ) -> tuple[JobResult, dict[int, bytes]]:
     try:
         from worker.pipeline import localize_scene
@@ -135,6 +135,7 @@ def _localize(
         raise _Unavailable(f"pipeline not available: {exc}") from exc
     # The job directory is the pipeline's work dir: render paths are relative to it.
     result = localize_scene(job_dir / "images", job_dir, options, progress)
+    result = _annotate(result, job_dir, options, settings)
     renders = {
         it.iteration: (job_dir / it.render_path).read_bytes()
         for it in result.iterations if it.render_path
@@ -147,6 +148,74 @@ def _localize(
         lon=loc.lon if loc else None, uncertainty_m=loc.uncertainty_m if loc else None,
         payload=result.to_json(), artefacts=_artefacts(job_dir),
     ), renders
+
+
+MATCH_PICTURES_PER_ITERATION = 3  # top candidates of each iteration's render
+
+
+def _annotate(result: Any, job_dir: Path, options: dict[str, Any], settings: Settings) -> Any:
+    """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table, and a
+    match picture of each iteration's render against its top candidates, under ``matches/``."""
+    from service.models.gallery import GalleryTile
+    from worker.localize.geofix import TileGeoRef
+    from worker.result import with_tile_geo
+
+    ids = {t.tile_id for t in result.ranking}
+    ids |= {t.tile_id for it in result.iterations for t in it.ranking}
+    with session_scope(settings.resolved_database_url) as s:
+        rows = s.query(GalleryTile).filter(GalleryTile.tile_id.in_(sorted(ids))).all()
+        meta = {r.tile_id: (r.lat, r.lon, r.extent_m, r.rotation, r.source_path) for r in rows}
+
+    def georef(tile_id: str) -> TileGeoRef | None:
+        lat, lon, extent, rotation, _ = meta.get(tile_id, (None,) * 5)
+        if lat is None or lon is None or not extent:
+            return None
+        return TileGeoRef(lat, lon, extent, rotation or 0.0)
+
+    result = with_tile_geo(result, georef)
+    try:
+        return _with_match_pictures(result, job_dir, options,
+                                    {t: m[4] for t, m in meta.items()})
+    except Exception as exc:  # an illustration: the localization itself stands without it
+        log.warning("match pictures failed", exc_info=True)
+        result.notes.append(f"match pictures not made: {type(exc).__name__}: {exc}")
+        return result
+
+
+def _with_match_pictures(
+    result: Any, job_dir: Path, options: dict[str, Any], tile_paths: dict[str, str]
+) -> Any:
+    from dataclasses import replace
+
+    import cv2
+
+    from worker.localize.match_picture import match_picture
+    from worker.localize.matching_verification import MatchingConfig
+    from worker.pipeline import PipelineConfig
+
+    config = MatchingConfig(min_inliers=PipelineConfig.from_options(options).min_inliers)
+    out_dir = job_dir / "matches"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    iterations = []
+    for it in result.iterations:
+        bgr = cv2.imread(str(job_dir / it.render_path)) if it.render_path else None
+        pictures: dict[str, str] = {}
+        for rank, tile in enumerate(it.ranking[:MATCH_PICTURES_PER_ITERATION], start=1):
+            if bgr is None or tile.tile_id not in tile_paths:
+                continue
+            tile_bgr = cv2.imread(tile_paths[tile.tile_id])
+            if tile_bgr is None:
+                continue
+            render = bgr[..., ::-1]
+            # The stored PNG has no alpha: what the splats did not cover is black.
+            picture, _ = match_picture(render, tile_bgr[..., ::-1], render.max(axis=2) > 0,
+                                       config, f"T{it.iteration} #{rank} {tile.tile_id}")
+            rel = f"matches/match-T{it.iteration}-{rank}.png"
+            if not cv2.imwrite(str(job_dir / rel), picture[..., ::-1]):
+                raise OSError(f"cannot write {job_dir / rel}")
+            pictures[tile.tile_id] = rel
+        iterations.append(replace(it, match_pictures=pictures))
+    return replace(result, iterations=iterations)
 
 
 def _artefacts(job_dir: Path) -> dict[str, str]:

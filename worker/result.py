@@ -5,14 +5,21 @@ Plain dataclasses with a JSON form, so the pipeline, the Celery task and the API
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field
-from typing import Any
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Protocol
 
 
 @dataclass(frozen=True)
 class TileScore:
     tile_id: str
     score: float
+    # The tile's geo-reference (None when the gallery has none): centre, side in metres, and its
+    # rotation from north-up in degrees, counter-clockwise (see worker.geo.tile_pixel_to_latlon).
+    lat: float | None = None
+    lon: float | None = None
+    extent_m: float | None = None
+    rotation_deg: float | None = None
 
 
 @dataclass(frozen=True)
@@ -28,9 +35,16 @@ class GeoFix:
 class IterationRecord:
     iteration: int  # 0 is the initial render (T=0)
     ranking: list[TileScore]
-    inliers: dict[str, int] = field(default_factory=dict)  # tile_id -> verified inliers
+    # tile_id -> verified inliers. Iteration t > 0 verifies the top-K tiles of iteration t-1's
+    # ranking against iteration t-1's render (paper §III-B.1).
+    inliers: dict[str, int] = field(default_factory=dict)
     camera: dict[str, Any] = field(default_factory=dict)  # virtual camera as JSON
     render_path: str | None = None  # 384x384 PNG of the selected render, relative to the job dir
+    # tiles whose candidate camera survived matching and pose verification at this iteration
+    accepted: list[str] = field(default_factory=list)
+    # tile_id -> PNG of this iteration's render beside the tile with the inlier lines (relative to
+    # the job dir), for the top candidates; made after the run by worker.localize.match_picture
+    match_pictures: dict[str, str] = field(default_factory=dict)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -52,18 +66,61 @@ class LocalizationResult:
     def from_json(cls, data: dict[str, Any]) -> LocalizationResult:
         return cls(
             mode=data["mode"],
-            ranking=[TileScore(**t) for t in data["ranking"]],
+            ranking=[_tile_score(t) for t in data["ranking"]],
             location=GeoFix(**data["location"]) if data.get("location") else None,
             iterations=[
                 IterationRecord(
                     iteration=it["iteration"],
-                    ranking=[TileScore(**t) for t in it["ranking"]],
+                    ranking=[_tile_score(t) for t in it["ranking"]],
                     inliers=dict(it.get("inliers", {})),
                     camera=dict(it.get("camera", {})),
                     render_path=it.get("render_path"),
+                    accepted=list(it.get("accepted", [])),
+                    match_pictures=dict(it.get("match_pictures", {})),
                 )
                 for it in data["iterations"]
             ],
             timings=dict(data.get("timings", {})),
             notes=list(data.get("notes", [])),
         )
+
+
+_TILE_FIELDS = ("tile_id", "score", "lat", "lon", "extent_m", "rotation_deg")
+
+
+def _tile_score(data: dict[str, Any]) -> TileScore:
+    return TileScore(**{k: data[k] for k in _TILE_FIELDS if k in data})
+
+
+class TileGeo(Protocol):
+    """What a gallery knows of a tile's place (worker.localize.geofix.TileGeoRef has it)."""
+
+    lat: float
+    lon: float
+    extent_m: float
+    rotation_deg: float
+
+
+def with_tile_geo(
+    result: LocalizationResult, georef: Callable[[str], TileGeo | None]
+) -> LocalizationResult:
+    """A copy of ``result`` whose ranked tiles (final and per iteration) carry their lat, lon,
+    extent and rotation, looked up once per tile with ``georef`` (None: the tile has none)."""
+    cache: dict[str, TileGeo | None] = {}
+
+    def fill(scores: list[TileScore]) -> list[TileScore]:
+        out = []
+        for s in scores:
+            if s.tile_id not in cache:
+                cache[s.tile_id] = georef(s.tile_id)
+            g = cache[s.tile_id]
+            out.append(s if g is None else replace(
+                s, lat=float(g.lat), lon=float(g.lon), extent_m=float(g.extent_m),
+                rotation_deg=float(g.rotation_deg or 0.0)))
+        return out
+
+    return replace(
+        result,
+        ranking=fill(result.ranking),
+        iterations=[replace(it, ranking=fill(it.ranking)) for it in result.iterations],
+    )

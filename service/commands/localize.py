@@ -54,6 +54,10 @@ def _progress(stage: str, fraction: float, detail: dict) -> None:
     help="Keep artefacts here (default: a temporary folder).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
+@click.option(
+    "--geojson", "geojson_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
+    help="Also write the fix and ranked tiles as an RFC 7946 GeoJSON file.",
+)
 @click.pass_obj
 def command(
     settings: Settings,
@@ -69,6 +73,7 @@ def command(
     splat_max_gaussians: int | None,
     work_dir: Path | None,
     as_json: bool,
+    geojson_path: Path | None,
 ) -> None:
     """Localize the drone images of SCENE (a folder or a zip) in GEOLOC_DATA_DIR's gallery."""
     from worker.gallery.store import Gallery
@@ -106,6 +111,7 @@ def command(
         if tmp is not None:
             tmp.cleanup()
         raise
+    result = _with_geo(result, gallery, geojson_path)
     out = result.to_json()
     out["work_dir"] = str(work_dir)
     if as_json:
@@ -124,3 +130,19 @@ def command(
             click.echo(f"renders: {work_dir / 'renders'}")
     if tmp is not None:
         tmp.cleanup()
+
+
+def _with_geo(result, gallery, geojson_path: Path | None):  # type: ignore[no-untyped-def]
+    """Ranked tiles with their coordinates; the GeoJSON file written when asked for."""
+    from worker.geojson import feature_collection
+    from worker.pipeline import GalleryTiles
+    from worker.result import with_tile_geo
+
+    result = with_tile_geo(result, GalleryTiles(gallery).georef)
+    if geojson_path is not None:
+        try:
+            geojson_path.write_text(json.dumps(feature_collection(result), indent=1) + "\n")
+        except OSError as exc:
+            raise click.ClickException(f"cannot write {geojson_path}: {exc}") from exc
+        click.echo(f"geojson: {geojson_path}", err=True)
+    return result

@@ -41,7 +41,7 @@ class TileRecord:
     lat: float | None = None
     lon: float | None = None
     extent_m: float | None = None
-    rotation: float | None = None  # degrees clockwise from north-up
+    rotation: float | None = None  # degrees, see worker.geo.tile_pixel_to_latlon for the sign
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,132 @@
+"""Match pictures: a render beside a satellite tile with the verified inlier matches drawn.
+
+What a person looks at to see why a candidate was accepted or rejected. The keypoints and
+descriptors are those of matching verification
+(:func:`~worker.localize.matching_verification.extract_local_features`); the ratio test and the
+RANSAC similarity are re-run here with the same settings to get the inlier pairs themselves
+(``match_features`` returns only their count), so the inlier count drawn can differ by a few from
+the one the pipeline recorded: RANSAC is randomised. Pure: arrays in, arrays out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+from worker.localize.matching_verification import (
+    LocalFeatures,
+    MatchingConfig,
+    extract_local_features,
+)
+
+GAP_PX = 8
+HEADER_PX = 28
+_INLIER = (40, 230, 80)  # RGB
+_OUTLIER = (230, 60, 40)
+
+
+@dataclass(frozen=True)
+class InlierPairs:
+    render_pts: np.ndarray  # [N, 2] float32 render pixels of the inliers
+    tile_pts: np.ndarray  # [N, 2] float32 tile pixels, same order
+    matches: int  # ratio-test matches before RANSAC
+    similarity: np.ndarray | None  # [2, 3] render -> tile pixels
+
+    @property
+    def inliers(self) -> int:
+        return len(self.render_pts)
+
+
+def inlier_pairs(a: LocalFeatures, b: LocalFeatures, config: MatchingConfig) -> InlierPairs:
+    """Ratio-test matches of ``a`` onto ``b`` and the inliers of their RANSAC similarity, with
+    matching verification's thresholds."""
+    empty = np.zeros((0, 2), np.float32)
+    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
+        return InlierPairs(empty, empty, 0, None)
+    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    if len(good) < 3:
+        return InlierPairs(empty, empty, len(good), None)
+    src = a.keypoints[[m.queryIdx for m in good]]
+    dst = b.keypoints[[m.trainIdx for m in good]]
+    sim, inl = cv2.estimateAffinePartial2D(
+        src, dst, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
+        maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
+    )
+    if sim is None or inl is None:
+        return InlierPairs(empty, empty, len(good), None)
+    keep = inl.reshape(-1).astype(bool)
+    return InlierPairs(src[keep], dst[keep], len(good), sim.astype(np.float64))
+
+
+def _as_rgb_u8(image: np.ndarray) -> np.ndarray:
+    img = np.asarray(image)
+    if img.dtype != np.uint8:
+        img = np.clip(img * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    if img.ndim == 2:
+        img = np.repeat(img[..., None], 3, axis=2)
+    if img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"expected an RGB or gray image, got shape {img.shape}")
+    return np.ascontiguousarray(img)
+
+
+def draw_match_picture(
+    render: np.ndarray,
+    tile: np.ndarray,
+    pairs: InlierPairs,
+    title: str = "",
+    accepted: bool | None = None,
+    max_lines: int = 300,
+) -> np.ndarray:
+    """``render | tile`` side by side (tile scaled to the render's height) under a title bar,
+    one line per inlier pair (at most ``max_lines``, evenly chosen). RGB uint8."""
+    r, t = _as_rgb_u8(render), _as_rgb_u8(tile)
+    h = r.shape[0]
+    s = h / t.shape[0]
+    t = cv2.resize(t, (max(1, round(t.shape[1] * s)), h), interpolation=cv2.INTER_AREA)
+    width = r.shape[1] + GAP_PX + t.shape[1]
+    canvas = np.full((HEADER_PX + h, width, 3), 255, np.uint8)
+    canvas[HEADER_PX:, : r.shape[1]] = r
+    x0 = r.shape[1] + GAP_PX
+    canvas[HEADER_PX:, x0:] = t
+    colour = _INLIER if accepted is not False else _OUTLIER
+    n = pairs.inliers
+    pick = np.unique(np.linspace(0, n - 1, min(n, max_lines)).round().astype(int)) if n else []
+    for i in pick:
+        (u0, v0), (u1, v1) = pairs.render_pts[i], pairs.tile_pts[i] * s
+        p0 = (round(float(u0)), round(float(v0)) + HEADER_PX)
+        p1 = (round(float(u1)) + x0, round(float(v1)) + HEADER_PX)
+        cv2.line(canvas, p0, p1, colour, 1, cv2.LINE_AA)
+        cv2.circle(canvas, p0, 2, colour, -1, cv2.LINE_AA)
+        cv2.circle(canvas, p1, 2, colour, -1, cv2.LINE_AA)
+    text = title or f"{n} inliers of {pairs.matches} matches"
+    cv2.putText(canvas, text[:90], (6, HEADER_PX - 9), cv2.FONT_HERSHEY_SIMPLEX, 0.5,
+                (20, 20, 20), 1, cv2.LINE_AA)
+    return canvas
+
+
+def match_picture(
+    render: np.ndarray,
+    tile: np.ndarray,
+    mask: np.ndarray | None = None,
+    config: MatchingConfig | None = None,
+    label: str = "",
+) -> tuple[np.ndarray, InlierPairs]:
+    """Stage function: match ``render`` (optionally masked to its covered pixels) against
+    ``tile`` (resized to the render's size, as verification does) and draw the picture.
+
+    Returns the RGB picture and the inlier pairs it shows."""
+    config = config or MatchingConfig()
+    r = _as_rgb_u8(render)
+    t = _as_rgb_u8(tile)
+    if t.shape[:2] != r.shape[:2]:
+        t = cv2.resize(t, (r.shape[1], r.shape[0]), interpolation=cv2.INTER_AREA)
+    pairs = inlier_pairs(
+        extract_local_features(r, mask, config), extract_local_features(t, None, config), config
+    )
+    accepted = pairs.inliers >= config.min_inliers and pairs.similarity is not None
+    verdict = "verified" if accepted else f"< N_m={config.min_inliers}"
+    title = f"{label}  {pairs.inliers} inliers / {pairs.matches} matches ({verdict})".strip()
+    return draw_match_picture(r, t, pairs, title, accepted), pairs
