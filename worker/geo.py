@@ -50,7 +50,7 @@ def tile_pixel_to_latlon(
     At 0 (the usual north-up satellite tile) image right is east and image up is north; at +90
     image up points west and image right points north. The synthetic tiles of
     :func:`worker.synth.render.topdown_grid` use the same sign for ``yaw_deg``
-    (``tests/test_geojson.py`` pins both).
+    (``tests/ui/test_geojson.py`` pins both).
     """
     x = (u - width / 2.0) * extent_m / width
     y = -(v - height / 2.0) * extent_m / height

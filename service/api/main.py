@@ -5,11 +5,11 @@ from __future__ import annotations
 from fastapi import APIRouter, FastAPI
 
 from service.api.deps import TaskQueue
-from service.api.routes import admin, artefacts, evaluations, gallery, health, jobs
+from service.api.routes import admin, artefacts, evaluations, gallery, health, jobs, ui
 from service.config import Settings, get_settings
 
 api_router = APIRouter()
-for _module in (jobs, artefacts, gallery, evaluations, admin, health):
+for _module in (jobs, artefacts, gallery, evaluations, admin, health, ui):
     api_router.include_router(_module.router)
 
 # Multipart framing and the options field ride on top of the zip itself.

@@ -4,50 +4,14 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any
 
 import numpy as np
 import pytest
+from rfc7946 import validate_rfc7946
 
 from worker.geo import distance_m, latlon_to_offset, tile_pixel_to_latlon
 from worker.geojson import feature_collection, ring_area, tile_footprint
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore, with_tile_geo
-
-
-def _check_position(p: Any) -> None:
-    assert isinstance(p, list) and len(p) in (2, 3), p
-    assert all(isinstance(c, float | int) and math.isfinite(c) for c in p), p
-    lon, lat = p[0], p[1]
-    assert -180.0 <= lon <= 180.0 and -90.0 <= lat <= 90.0, p
-
-
-def validate_rfc7946(doc: dict[str, Any]) -> None:
-    """The rules of RFC 7946 the output relies on (§3: objects, §3.1: geometries)."""
-    json.dumps(doc, allow_nan=False)  # §1.3 / RFC 8259: no NaN or Infinity
-    assert doc["type"] == "FeatureCollection"
-    assert "crs" not in doc  # §4: WGS84 only, no crs member
-    assert isinstance(doc["features"], list)
-    for f in doc["features"]:
-        assert f["type"] == "Feature"
-        assert "properties" in f and (f["properties"] is None or isinstance(f["properties"], dict))
-        assert isinstance(f.get("id", ""), str | int)
-        g = f["geometry"]
-        if g["type"] == "Point":
-            _check_position(g["coordinates"])
-        elif g["type"] == "Polygon":
-            rings = g["coordinates"]
-            assert rings, "a polygon needs an exterior ring"
-            for k, ring in enumerate(rings):
-                assert len(ring) >= 4, "§3.1.6: a linear ring has four or more positions"
-                for p in ring:
-                    _check_position(p)
-                assert ring[0] == ring[-1], "§3.1.6: a linear ring is closed"
-                area = ring_area(ring)
-                # §3.1.6 right-hand rule: exterior counter-clockwise, holes clockwise
-                assert (area > 0) if k == 0 else (area < 0), (k, area)
-        else:
-            raise AssertionError(f"unexpected geometry {g['type']}")
-
 
 ZURICH = (47.3769, 8.5417)  # lat, lon: far enough apart to catch a swapped order
 

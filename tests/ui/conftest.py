@@ -1,0 +1,36 @@
+"""Fixtures of the result-page tests: a real SQLite-backed API, stored jobs, real processes."""
+
+from __future__ import annotations
+
+import sys
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from fastapi.testclient import TestClient
+
+from service.api.deps import TaskQueue
+from service.api.main import create_app
+from service.config import Settings
+from service.db import upgrade_database
+
+# Under --import-mode=importlib test modules cannot import each other: put this folder on the
+# path for the shared helpers (rfc7946.py).
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+
+@pytest.fixture
+def ui_settings(tmp_path: Path) -> Settings:
+    s = Settings(data_dir=tmp_path / "data")  # SQLite DB + the embedded SQLite broker
+    upgrade_database(s.resolved_database_url)
+    s.jobs_dir.mkdir(parents=True, exist_ok=True)
+    return s
+
+
+@pytest.fixture
+def ui_client(ui_settings: Settings) -> Iterator[TestClient]:
+    from worker.celery_app import make_celery
+
+    app = create_app(ui_settings, TaskQueue(make_celery(ui_settings, queue="geoloc-ui-test")))
+    with TestClient(app) as c:
+        yield c
