@@ -1,0 +1,200 @@
+"""The result page in a real browser: Debian's chromium driven by Playwright's Python API.
+
+A generated scene zip goes through the upload form of /ui/ to a real API process and a real
+worker process (embedded SQLite database and broker); the test waits on the job page until the
+job has finished, then checks that every image on it loaded, that the map shows the fix, and
+that the console stayed clean, and saves a screenshot of the page.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import urllib.request
+import zipfile
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.slow
+
+CHROMIUM = Path(os.environ.get("GEOLOC_TEST_CHROMIUM", "/usr/bin/chromium"))
+IN_CI = os.environ.get("CI", "").lower() == "true"
+SCREENSHOT_COPY = Path("/work/notes/ui-screenshot.png")  # for people looking on, when present
+JOB_TIMEOUT_S = 900
+
+
+def _require_browser() -> None:
+    missing = []
+    if not CHROMIUM.is_file():
+        missing.append(f"{CHROMIUM} (apt-get install chromium)")
+    try:
+        import playwright.sync_api  # noqa: F401
+    except ImportError:
+        missing.append("the playwright package (pip install -e '.[dev]')")
+    if missing:
+        if IN_CI:
+            pytest.fail(f"CI must run the browser test but lacks {', '.join(missing)}")
+        pytest.skip(f"no browser to drive: missing {', '.join(missing)}")
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Proc:
+    """A `geoloc` subcommand in its own process group, logging to a file; always stopped."""
+
+    def __init__(self, args: list[str], env: dict[str, str], log: Path) -> None:
+        self.log = log
+        self._fh = open(log, "ab")  # noqa: SIM115 - closed in stop()
+        self.proc = subprocess.Popen([sys.executable, "-m", "service.cli", *args], env=env,
+                                     stdout=self._fh, stderr=subprocess.STDOUT,
+                                     start_new_session=True)
+
+    def wait_for(self, ready, timeout: float, what: str) -> None:  # type: ignore[no-untyped-def]
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if ready():
+                return
+            if self.proc.poll() is not None:
+                break
+            time.sleep(0.3)
+        raise AssertionError(f"{what} did not start:\n{self.log.read_text()[-3000:]}")
+
+    def stop(self) -> None:
+        for sig in (signal.SIGTERM, signal.SIGKILL):
+            with contextlib.suppress(ProcessLookupError):
+                os.killpg(self.proc.pid, sig)
+            with contextlib.suppress(subprocess.TimeoutExpired):
+                self.proc.wait(timeout=15)
+        self._fh.close()
+
+
+@pytest.fixture
+def live_service(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+    """A synthetic town's gallery indexed into a fresh data dir, an API and a worker on it;
+    yields the base URL and the scene zip to upload."""
+    _require_browser()
+    from service.config import Settings
+    from service.db import upgrade_database
+    from worker.gallery.indexing import index_gallery
+    from worker.synth import SynthConfig, make_dataset
+
+    town = tmp_path / "town"
+    make_dataset(town, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
+    settings = Settings(data_dir=tmp_path / "data")
+    upgrade_database(settings.resolved_database_url)
+    index_gallery(town / "test", "university1652", settings=settings)
+    scene = next((town / "test" / "query_drone").iterdir())
+    zip_path = tmp_path / f"{scene.name}.zip"
+    with zipfile.ZipFile(zip_path, "w") as zf:
+        for p in sorted(scene.iterdir()):
+            zf.write(p, p.name)
+
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
+    env["GEOLOC_DATA_DIR"] = str(settings.data_dir)
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    procs: list[Proc] = []
+    try:
+        worker = Proc(["worker"], env, tmp_path / "worker.log")
+        procs.append(worker)
+        api = Proc(["serve", "--port", str(port)], env, tmp_path / "api.log")
+        procs.append(api)
+
+        def api_up() -> bool:
+            try:
+                with urllib.request.urlopen(f"{base}/ui/", timeout=2) as r:
+                    return r.status == 200
+            except OSError:
+                return False
+
+        api.wait_for(api_up, 60, "the API")
+        worker.wait_for(lambda: b" ready." in worker.log.read_bytes(), 60, "the worker")
+        yield base, zip_path
+    finally:
+        for p in procs:
+            p.stop()
+        for p in procs:  # the logs tell what went wrong, when something did
+            print(f"--- {p.log.name} (tail)\n{p.log.read_text()[-2000:]}")
+
+
+def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
+                                          tmp_path: Path) -> None:
+    from playwright.sync_api import sync_playwright
+
+    base, zip_path = live_service
+    problems: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                     args=["--no-sandbox", "--disable-gpu"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
+            # Anything not served by our API would be a page loading from elsewhere.
+            page.on("request", lambda r: None if r.url.startswith(base)
+                    else problems.append(f"outside request: {r.url}"))
+
+            page.goto(f"{base}/ui/")
+            page.set_input_files("#file", str(zip_path))
+            page.fill("input[name=views]", "20")
+            page.fill("input[name=iterations]", "1")
+            page.fill("input[name=splat_iterations]", "60")
+            page.select_option("select[name=preset]", "cpu")
+            page.click("#submit")
+            page.wait_for_url(f"{base}/ui/jobs/*", timeout=60_000)
+            job_id = page.url.rsplit("/", 1)[1]
+            print(f"job {job_id}: {page.url}")
+            # The page polls the job and reloads itself once it has finished.
+            page.wait_for_selector("#status[data-terminal=yes]", timeout=JOB_TIMEOUT_S * 1000)
+            page.wait_for_load_state("networkidle")
+            state = page.inner_text("#state")
+            reason = page.inner_text("#reason") if page.locator("#reason").count() else ""
+            assert state == "succeeded", f"job {job_id} {state}: {reason}"
+
+            images = page.evaluate("""() => Array.from(document.images).map(i => ({
+                src: i.currentSrc || i.src, ok: i.complete && i.naturalWidth > 0,
+                w: i.naturalWidth}))""")
+            broken = [i["src"] for i in images if not i["ok"]]
+            assert not broken, f"images not loaded: {broken}"
+            kinds = {k: sum(k in i["src"] for i in images)
+                     for k in ("/views/", "/renders/", "/gallery/tiles/", "/artefacts/match-")}
+            print(f"{len(images)} images loaded: {kinds}")
+            assert kinds["/views/"] == 20 and kinds["/renders/"] >= 2
+            assert kinds["/gallery/tiles/"] >= 3 and kinds["/artefacts/match-"] >= 3
+
+            fix = page.locator("#map #fix")
+            assert fix.count() == 1 and fix.is_visible()
+            fb, mb = fix.bounding_box(), page.locator("#map").bounding_box()
+            assert fb and mb
+            assert mb["x"] <= fb["x"] and fb["x"] + fb["width"] <= mb["x"] + mb["width"]
+            assert mb["y"] <= fb["y"] and fb["y"] + fb["height"] <= mb["y"] + mb["height"]
+            assert page.locator("#map polygon.tile").count() >= 1
+            assert page.locator("#downloads a[href$='result.geojson']").count() == 1
+
+            shot = tmp_path / "ui-job.png"
+            page.screenshot(path=str(shot), full_page=True)
+            print(f"screenshot: {shot}")
+            if SCREENSHOT_COPY.parent.is_dir() and os.access(SCREENSHOT_COPY.parent, os.W_OK):
+                shutil.copyfile(shot, SCREENSHOT_COPY)
+                print(f"screenshot copied to {SCREENSHOT_COPY}")
+            # The GeoJSON link the page offers answers with the fix.
+            geo = page.request.get(f"{base}/jobs/{job_id}/result.geojson").json()
+            assert geo["features"][0]["properties"]["kind"] == "fix"
+        finally:
+            browser.close()
+    assert not problems, "\n".join(problems)
+
