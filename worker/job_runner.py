@@ -154,17 +154,24 @@ MATCH_PICTURES_PER_ITERATION = 3  # top candidates of each iteration's render
 
 
 def _annotate(result: Any, job_dir: Path, options: dict[str, Any], settings: Settings) -> Any:
-    """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table, and a
-    match picture of each iteration's render against its top candidates, under ``matches/``."""
+    """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table, what
+    produced the result (options, extractor, versions), and a match picture of each iteration's
+    render against its top candidates, under ``matches/``."""
+    from dataclasses import asdict
+
     from service.models.gallery import GalleryTile
     from worker.localize.geofix import TileGeoRef
-    from worker.result import with_tile_geo
+    from worker.localize.match_picture import add_match_pictures
+    from worker.localize.matching_verification import MatchingConfig
+    from worker.pipeline import PipelineConfig
+    from worker.result import with_provenance, with_tile_geo
 
     ids = {t.tile_id for t in result.ranking}
     ids |= {t.tile_id for it in result.iterations for t in it.ranking}
     with session_scope(settings.resolved_database_url) as s:
         rows = s.query(GalleryTile).filter(GalleryTile.tile_id.in_(sorted(ids))).all()
         meta = {r.tile_id: (r.lat, r.lon, r.extent_m, r.rotation, r.source_path) for r in rows}
+        extractor = next((r.extractor_id for r in rows), None)
 
     def georef(tile_id: str) -> TileGeoRef | None:
         lat, lon, extent, rotation, _ = meta.get(tile_id, (None,) * 5)
@@ -172,50 +179,16 @@ def _annotate(result: Any, job_dir: Path, options: dict[str, Any], settings: Set
             return None
         return TileGeoRef(lat, lon, extent, rotation or 0.0)
 
-    result = with_tile_geo(result, georef)
+    cfg = PipelineConfig.from_options(options)
+    result = with_provenance(with_tile_geo(result, georef), asdict(cfg), extractor)
     try:
-        return _with_match_pictures(result, job_dir, options,
-                                    {t: m[4] for t, m in meta.items()})
+        return add_match_pictures(result, job_dir, {t: Path(m[4]) for t, m in meta.items()},
+                                  MatchingConfig(min_inliers=cfg.min_inliers),
+                                  MATCH_PICTURES_PER_ITERATION)
     except Exception as exc:  # an illustration: the localization itself stands without it
         log.warning("match pictures failed", exc_info=True)
         result.notes.append(f"match pictures not made: {type(exc).__name__}: {exc}")
         return result
-
-
-def _with_match_pictures(
-    result: Any, job_dir: Path, options: dict[str, Any], tile_paths: dict[str, str]
-) -> Any:
-    from dataclasses import replace
-
-    import cv2
-
-    from worker.localize.match_picture import match_picture
-    from worker.localize.matching_verification import MatchingConfig
-    from worker.pipeline import PipelineConfig
-
-    config = MatchingConfig(min_inliers=PipelineConfig.from_options(options).min_inliers)
-    out_dir = job_dir / "matches"
-    out_dir.mkdir(parents=True, exist_ok=True)
-    iterations = []
-    for it in result.iterations:
-        bgr = cv2.imread(str(job_dir / it.render_path)) if it.render_path else None
-        pictures: dict[str, str] = {}
-        for rank, tile in enumerate(it.ranking[:MATCH_PICTURES_PER_ITERATION], start=1):
-            if bgr is None or tile.tile_id not in tile_paths:
-                continue
-            tile_bgr = cv2.imread(tile_paths[tile.tile_id])
-            if tile_bgr is None:
-                continue
-            render = bgr[..., ::-1]
-            # The stored PNG has no alpha: what the splats did not cover is black.
-            picture, _ = match_picture(render, tile_bgr[..., ::-1], render.max(axis=2) > 0,
-                                       config, f"T{it.iteration} #{rank} {tile.tile_id}")
-            rel = f"matches/match-T{it.iteration}-{rank}.png"
-            if not cv2.imwrite(str(job_dir / rel), picture[..., ::-1]):
-                raise OSError(f"cannot write {job_dir / rel}")
-            pictures[tile.tile_id] = rel
-        iterations.append(replace(it, match_pictures=pictures))
-    return replace(result, iterations=iterations)
 
 
 def _artefacts(job_dir: Path) -> dict[str, str]:

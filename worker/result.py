@@ -50,6 +50,11 @@ class IterationRecord:
         return asdict(self)
 
 
+# Version of the JSON form: 2 added the tiles' coordinates, accepted tiles, match pictures and
+# the provenance fields below (1: results stored before, which load with those empty).
+SCHEMA_VERSION = 2
+
+
 @dataclass
 class LocalizationResult:
     mode: str
@@ -58,6 +63,11 @@ class LocalizationResult:
     iterations: list[IterationRecord]
     timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
     notes: list[str] = field(default_factory=list)  # e.g. "SfM failed: single-image fallback"
+    # Provenance, filled by with_provenance: what produced this result.
+    schema_version: int = SCHEMA_VERSION
+    package_version: str | None = None
+    options: dict[str, Any] = field(default_factory=dict)  # effective PipelineConfig
+    extractor_id: str | None = None  # the gallery's global feature extractor
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -82,6 +92,10 @@ class LocalizationResult:
             ],
             timings=dict(data.get("timings", {})),
             notes=list(data.get("notes", [])),
+            schema_version=int(data.get("schema_version", 1)),
+            package_version=data.get("package_version"),
+            options=dict(data.get("options") or {}),
+            extractor_id=data.get("extractor_id"),
         )
 
 
@@ -124,3 +138,21 @@ def with_tile_geo(
         ranking=fill(result.ranking),
         iterations=[replace(it, ranking=fill(it.ranking)) for it in result.iterations],
     )
+
+
+def package_version() -> str | None:
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("geoloc")
+    except PackageNotFoundError:  # running from a source tree that was never installed
+        return None
+
+
+def with_provenance(
+    result: LocalizationResult, options: dict[str, Any], extractor_id: str | None
+) -> LocalizationResult:
+    """A copy of ``result`` that says what produced it: this schema and package version, the
+    effective options (every PipelineConfig field) and the extractor id."""
+    return replace(result, schema_version=SCHEMA_VERSION, package_version=package_version(),
+                   options=dict(options), extractor_id=extractor_id)

@@ -152,7 +152,7 @@ def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
             page.set_input_files("#file", str(zip_path))
             page.fill("input[name=views]", "20")
             page.fill("input[name=iterations]", "1")
-            page.fill("input[name=splat_iterations]", "60")
+            page.fill("input[name=splat_iterations]", "300")
             page.select_option("select[name=preset]", "cpu")
             page.click("#submit")
             page.wait_for_url(f"{base}/ui/jobs/*", timeout=60_000)

@@ -119,8 +119,7 @@ def test_runner_annotation_stores_coordinates_and_match_pictures(
     assert top["lon"] == pytest.approx(LON0) and top["extent_m"] == 240.0
     by_id = {t["tile_id"]: t for t in job["result"]["ranking"]}
     assert by_id["t1"]["rotation_deg"] == 15.0 and by_id["gone"]["lat"] is None
-    stored = LocalizationResult.from_json(
-        ui_client.app.state.settings and _payload(ui_settings, stored_job))
+    stored = LocalizationResult.from_json(_payload(ui_settings, stored_job))
     pics = stored.iterations[1].match_pictures
     assert sorted(pics) == ["t0", "t1", "t2"]  # the top 3 of that iteration's ranking
     img = cv2.imread(str(ui_settings.jobs_dir / stored_job / pics["t0"]))
@@ -249,3 +248,13 @@ def test_evaluation_page(ui_client: TestClient, ui_settings: Settings) -> None:
     assert r.status_code == 200
     assert 'id="metrics"' in r.text and 'id="cdf"' in r.text and 'id="recall"' in r.text
     assert "R@1 33.3%" in r.text and "R@5 66.7%" in r.text
+
+
+def test_result_says_what_produced_it(stored_job: str, ui_settings: Settings) -> None:
+    stored = LocalizationResult.from_json(_payload(ui_settings, stored_job))
+    assert stored.schema_version == 2 and stored.extractor_id == "offline-test"
+    assert stored.options["min_inliers"] == 15 and stored.options["views"] == 3
+    assert stored.options["top_k"] == 10  # the effective value, not only what was asked
+    from worker.result import package_version
+
+    assert stored.package_version == package_version() == "0.1.0"

@@ -5,12 +5,15 @@ descriptors are those of matching verification
 (:func:`~worker.localize.matching_verification.extract_local_features`); the ratio test and the
 RANSAC similarity are re-run here with the same settings to get the inlier pairs themselves
 (``match_features`` returns only their count), so the inlier count drawn can differ by a few from
-the one the pipeline recorded: RANSAC is randomised. Pure: arrays in, arrays out.
+the one the pipeline recorded: RANSAC is randomised. :func:`match_picture` is pure (arrays in,
+arrays out); :func:`add_match_pictures` writes them for a finished result into its work dir.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from collections.abc import Mapping
+from dataclasses import dataclass, replace
+from pathlib import Path
 
 import cv2
 import numpy as np
@@ -20,6 +23,7 @@ from worker.localize.matching_verification import (
     MatchingConfig,
     extract_local_features,
 )
+from worker.result import LocalizationResult
 
 GAP_PX = 8
 HEADER_PX = 28
@@ -130,3 +134,37 @@ def match_picture(
     verdict = "verified" if accepted else f"< N_m={config.min_inliers}"
     title = f"{label}  {pairs.inliers} inliers / {pairs.matches} matches ({verdict})".strip()
     return draw_match_picture(r, t, pairs, title, accepted), pairs
+
+
+def add_match_pictures(
+    result: LocalizationResult,
+    work_dir: Path,
+    tile_images: Mapping[str, Path],
+    config: MatchingConfig,
+    per_iteration: int = 3,
+) -> LocalizationResult:
+    """Write ``matches/match-T<t>-<rank>.png`` under ``work_dir`` for the top ``per_iteration``
+    tiles of every iteration that has a render, and return the result with each iteration's
+    ``match_pictures`` (tile id -> path relative to ``work_dir``). Tiles without an image in
+    ``tile_images`` are left out."""
+    work_dir = Path(work_dir)
+    (work_dir / "matches").mkdir(parents=True, exist_ok=True)
+    iterations = []
+    for it in result.iterations:
+        bgr = cv2.imread(str(work_dir / it.render_path)) if it.render_path else None
+        pictures: dict[str, str] = {}
+        for rank, tile in enumerate(it.ranking[:per_iteration], start=1):
+            path = tile_images.get(tile.tile_id)
+            tile_bgr = cv2.imread(str(path)) if bgr is not None and path is not None else None
+            if bgr is None or tile_bgr is None:
+                continue
+            render = bgr[..., ::-1]
+            # The stored PNG has no alpha: what the splats did not cover is black.
+            picture, _ = match_picture(render, tile_bgr[..., ::-1], render.max(axis=2) > 0,
+                                       config, f"T{it.iteration} #{rank} {tile.tile_id}")
+            rel = f"matches/match-T{it.iteration}-{rank}.png"
+            if not cv2.imwrite(str(work_dir / rel), picture[..., ::-1]):
+                raise OSError(f"cannot write {work_dir / rel}")
+            pictures[tile.tile_id] = rel
+        iterations.append(replace(it, match_pictures=pictures))
+    return replace(result, iterations=iterations)
