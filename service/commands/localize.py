@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import json
+import re
 import sys
-import tempfile
 from pathlib import Path
 
 import click
@@ -51,7 +51,7 @@ def _progress(stage: str, fraction: float, detail: dict) -> None:
     "--work-dir",
     type=click.Path(path_type=Path),
     default=None,
-    help="Keep artefacts here (default: a temporary folder).",
+    help="Run folder for the artefacts (default: ./geoloc-runs/<scene>/).",
 )
 @click.option("--json", "as_json", is_flag=True, help="Print one JSON object.")
 @click.option(
@@ -96,10 +96,8 @@ def command(
         "top_k": top_k,
         "min_inliers": min_inliers,
     }
-    tmp = None
-    if work_dir is None:
-        tmp = tempfile.TemporaryDirectory(prefix="geoloc-localize-")
-        work_dir = Path(tmp.name)
+    # A run folder that outlives the command: every path printed below exists afterwards.
+    work_dir = (work_dir or Path("geoloc-runs") / _run_name(scene)).resolve()
     try:
         extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
         result = localize_scene(
@@ -107,11 +105,8 @@ def command(
         )
     except (PipelineError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
-    except BaseException:
-        if tmp is not None:
-            tmp.cleanup()
-        raise
-    result = _with_geo(result, gallery, geojson_path)
+    result = _annotate(result, gallery, options, work_dir, geojson_path)
+    (work_dir / "result.json").write_text(json.dumps(result.to_json(), indent=1) + "\n")
     out = result.to_json()
     out["work_dir"] = str(work_dir)
     if as_json:
@@ -126,19 +121,33 @@ def command(
             click.echo(f"location: {loc.lat:.6f}, {loc.lon:.6f} ± {loc.uncertainty_m:.1f} m")
         for note in result.notes:
             click.echo(f"note: {note}")
-        if tmp is None:
-            click.echo(f"renders: {work_dir / 'renders'}")
-    if tmp is not None:
-        tmp.cleanup()
+        click.echo(f"run folder: {work_dir} (result.json, renders/, matches/, recon/)")
 
 
-def _with_geo(result, gallery, geojson_path: Path | None):  # type: ignore[no-untyped-def]
-    """Ranked tiles with their coordinates; the GeoJSON file written when asked for."""
+def _run_name(scene: Path) -> str:
+    name = scene.resolve().stem if scene.is_file() else scene.resolve().name
+    return re.sub(r"[^A-Za-z0-9_.-]", "_", name).lstrip(".") or "scene"
+
+
+def _annotate(result, gallery, options, work_dir: Path, geojson_path: Path | None):  # type: ignore[no-untyped-def]
+    """Ranked tiles with their coordinates, what produced the result, match pictures in the run
+    folder; the GeoJSON file written when asked for."""
+    from dataclasses import asdict
+
     from worker.geojson import feature_collection
-    from worker.pipeline import GalleryTiles
-    from worker.result import with_tile_geo
+    from worker.localize.match_picture import add_match_pictures
+    from worker.localize.matching_verification import MatchingConfig
+    from worker.pipeline import GalleryTiles, PipelineConfig
+    from worker.result import with_provenance, with_tile_geo
 
+    cfg = PipelineConfig.from_options(options)
     result = with_tile_geo(result, GalleryTiles(gallery).georef)
+    result = with_provenance(result, asdict(cfg), gallery.extractor_id)
+    wanted = {t.tile_id for it in result.iterations for t in it.ranking[:3]}
+    result = add_match_pictures(
+        result, work_dir, {t: gallery.image_path(t) for t in wanted if t in gallery},
+        MatchingConfig(min_inliers=cfg.min_inliers),
+    )
     if geojson_path is not None:
         try:
             geojson_path.write_text(json.dumps(feature_collection(result), indent=1) + "\n")
