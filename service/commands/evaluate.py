@@ -93,6 +93,13 @@ def command(
         m = gallery.metadata(tile_id)
         return None if m.get("lat") is None else (m["lat"], m["lon"])
 
+    _refuse_other_options(out_dir, {
+        "dataset_root": str(dataset_root.resolve()), "layout": layout, "height": height,
+        "extractor_id": gallery.extractor_id, "options": _effective({
+            "views": views, "iterations": iterations, "fusion": fusion, "preset": preset,
+            "splat_iterations": splat_iterations, "splat_max_gaussians": splat_max_gaussians,
+            "top_k": top_k, "min_inliers": min_inliers}),
+    })
     records = {}
     for mode in modes:
         options = {
@@ -128,3 +135,48 @@ def command(
     failed = sum(m["failed"] for m in metrics.values())
     if failed:
         click.echo(f"{failed} scene(s) failed; see {out_dir / 'scenes'}", err=True)
+
+
+RUN_FILE = "run.json"
+
+
+def _effective(options: dict) -> dict:
+    """Every pipeline setting the records depend on (the preset's values filled in)."""
+    from dataclasses import asdict
+
+    from worker.pipeline import PipelineConfig
+
+    try:
+        cfg = asdict(PipelineConfig.from_options(options))
+    except ValueError as exc:
+        raise click.ClickException(str(exc)) from exc
+    cfg.pop("mode")  # one folder holds several modes: each has its own records
+    return cfg
+
+
+def _refuse_other_options(out_dir: Path, run: dict) -> None:
+    """Resuming into ``out_dir`` reuses its per-scene records: only with the same dataset,
+    gallery extractor and options. The first run writes them to ``run.json``."""
+    import json
+
+    path = out_dir / RUN_FILE
+    if path.is_file():
+        try:
+            before = json.loads(path.read_text())
+        except ValueError as exc:
+            raise click.ClickException(f"{path} is unreadable ({exc}): use another --out") from exc
+        a, b = _flat(before), _flat(run)
+        diff = [f"{k}: {a.get(k)!r} then, {b.get(k)!r} now" for k in sorted(set(a) | set(b))
+                if a.get(k) != b.get(k)]
+        if diff:
+            raise click.ClickException(
+                f"--out {out_dir} holds records written with other settings ({'; '.join(diff)}); "
+                "resume with the same settings or choose another --out"
+            )
+        return
+    out_dir.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(run, indent=1) + "\n")
+
+
+def _flat(run: dict) -> dict:
+    return {**{k: v for k, v in run.items() if k != "options"}, **(run.get("options") or {})}
