@@ -27,7 +27,8 @@ pytestmark = pytest.mark.slow
 
 CHROMIUM = Path(os.environ.get("GEOLOC_TEST_CHROMIUM", "/usr/bin/chromium"))
 IN_CI = os.environ.get("CI", "").lower() == "true"
-SCREENSHOT_COPY = Path("/work/notes/ui-screenshot.png")  # for people looking on, when present
+# A copy for the people working on this machine (never from CI, which runs in a clean clone).
+SCREENSHOT_COPY = Path(os.environ.get("UI_SCREENSHOT_COPY", "/work/notes/ui-screenshot.png"))
 JOB_TIMEOUT_S = 900
 
 
@@ -188,7 +189,8 @@ def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
             shot = tmp_path / "ui-job.png"
             page.screenshot(path=str(shot), full_page=True)
             print(f"screenshot: {shot}")
-            if SCREENSHOT_COPY.parent.is_dir() and os.access(SCREENSHOT_COPY.parent, os.W_OK):
+            if not IN_CI and SCREENSHOT_COPY.parent.is_dir() \
+                    and os.access(SCREENSHOT_COPY.parent, os.W_OK):
                 shutil.copyfile(shot, SCREENSHOT_COPY)
                 print(f"screenshot copied to {SCREENSHOT_COPY}")
             # The GeoJSON link the page offers answers with the fix.

@@ -82,7 +82,7 @@ def draw_match_picture(
     pairs: InlierPairs,
     title: str = "",
     accepted: bool | None = None,
-    max_lines: int = 300,
+    max_lines: int = 120,
 ) -> np.ndarray:
     """``render | tile`` side by side (tile scaled to the render's height) under a title bar,
     one line per inlier pair (at most ``max_lines``, evenly chosen). RGB uint8."""
