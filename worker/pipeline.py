@@ -402,6 +402,7 @@ def localize_scene(
                     state.inliers,
                     state.camera.to_json(),
                     path,
+                    accepted=list(state.accepted),
                 )
             )
             report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
