@@ -7,12 +7,13 @@ environment themselves.
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -54,9 +55,22 @@ class Settings(BaseSettings):
         4 << 30, gt=0, description="Largest total uncompressed size of an uploaded zip (bytes)."
     )
     upload_max_members: int = Field(1000, gt=0, description="Most members in an uploaded zip.")
+    upload_max_image_pixels: int = Field(
+        50_000_000, gt=0,
+        description="Most pixels of one uploaded image, read from its header before decoding.",
+    )
     public_base_url: str | None = Field(
         None,
-        description="Base of the URLs the API returns (behind a proxy); default: the request's.",
+        description=(
+            "Base of the absolute URLs the API returns (e.g. https://geoloc.example.org). "
+            "Unset: the request's own base when its Host is in GEOLOC_ALLOWED_HOSTS, else "
+            "URLs relative to the API root (never a host the client made up)."
+        ),
+    )
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        ["localhost", "127.0.0.1", "::1"],
+        description="Host names whose requests get absolute URLs built from their Host header "
+                    "(JSON list or comma-separated), when GEOLOC_PUBLIC_BASE_URL is unset.",
     )
 
     @field_validator("database_url", "broker_url", mode="before")
@@ -64,10 +78,23 @@ class Settings(BaseSettings):
     def _empty_is_unset(cls, v: object) -> object:
         return None if isinstance(v, str) and not v.strip() else v
 
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _comma_separated(cls, v: object) -> object:
+        if isinstance(v, str):
+            if v.strip().startswith("["):
+                return json.loads(v)
+            return [h.strip() for h in v.split(",") if h.strip()]
+        return v
+
     @model_validator(mode="after")
     def _no_placeholder_secrets_in_production(self) -> Settings:
-        if self.environment == "production" and self.admin_token in (None, "", "changethis"):
-            raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production")
+        if self.environment == "production" and (
+            (self.admin_token or "").strip() in ("", "changethis")
+            or self.admin_token != (self.admin_token or "").strip()
+        ):
+            raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production "
+                             "(not blank, no surrounding whitespace)")
         return self
 
     @property

@@ -52,3 +52,19 @@ def test_production_refuses_placeholder_token(monkeypatch: pytest.MonkeyPatch) -
         Settings()
     monkeypatch.setenv("GEOLOC_ADMIN_TOKEN", "s3cret-long-token")
     assert Settings().admin_token == "s3cret-long-token"
+
+
+@pytest.mark.parametrize("token", ["", " ", "\t\n", " s3cret-but-padded "])
+def test_production_refuses_blank_or_padded_token(monkeypatch: pytest.MonkeyPatch,
+                                                  token: str) -> None:
+    monkeypatch.setenv("GEOLOC_ENVIRONMENT", "production")
+    monkeypatch.setenv("GEOLOC_ADMIN_TOKEN", token)
+    with pytest.raises(ValidationError, match="ADMIN_TOKEN"):
+        Settings()
+
+
+def test_allowed_hosts_from_env(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setenv("GEOLOC_ALLOWED_HOSTS", "geo.example, api.example")
+    assert Settings().allowed_hosts == ["geo.example", "api.example"]
+    monkeypatch.setenv("GEOLOC_ALLOWED_HOSTS", '["a.example"]')
+    assert Settings().allowed_hosts == ["a.example"]

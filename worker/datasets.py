@@ -50,7 +50,10 @@ def _load_truth(folder: Path) -> dict[str, dict]:
     gt = folder / "ground_truth.json"
     if not gt.is_file():
         return {}
-    data = json.loads(gt.read_text())
+    try:
+        data = json.loads(gt.read_text())
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{gt.name} is not valid JSON: {exc}") from exc
     scenes = data.get("scenes", data) if isinstance(data, dict) else {}
     return {str(k): v for k, v in scenes.items()} if isinstance(scenes, dict) else {}
 

@@ -12,7 +12,6 @@ from __future__ import annotations
 import logging
 import re
 import shutil
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import TypeVar
@@ -75,28 +74,22 @@ def even_subsample(items: list[T], n: int | None) -> list[T]:
     return [items[i] for i in idx]
 
 
-def _safe_extract(zip_path: Path, dest: Path, skipped: list[tuple[str, str]]) -> None:
-    """Extract image members only, refusing anything that would land outside ``dest``."""
-    dest = dest.resolve()
+def _safe_extract(zip_path: Path, dest: Path, skipped: list[tuple[str, str]]) -> dict[str, str]:
+    """Extract image members into ``dest`` (must not exist) with the API's own validator and
+    caps (:mod:`worker.archive`); returns extracted file name -> member name."""
+    from worker.archive import DEFAULT_LIMITS, ArchiveError, extract_images
+
     try:
-        zf = zipfile.ZipFile(zip_path)
-    except zipfile.BadZipFile as exc:
-        raise IngestError(f"{zip_path.name} is not a valid zip archive") from exc
-    with zf:
-        for info in zf.infolist():
-            name = info.filename
-            if info.is_dir() or _ignorable(PurePosixPath(name)):
-                continue
-            target = (dest / name).resolve()
-            if not target.is_relative_to(dest) or PurePosixPath(name).is_absolute():
-                skipped.append((name, "unsafe path outside the archive root"))
-                continue
-            if (info.external_attr >> 16) & 0o170000 == 0o120000:
-                skipped.append((name, "symbolic link"))
-                continue
-            target.parent.mkdir(parents=True, exist_ok=True)
-            with zf.open(info) as src, open(target, "wb") as dst:
-                shutil.copyfileobj(src, dst)
+        report = extract_images(zip_path, dest, DEFAULT_LIMITS, min_images=0)
+    except ArchiveError as exc:
+        if exc.status == 415:
+            raise IngestError(f"{zip_path.name} is not a valid zip archive") from exc
+        raise IngestError(f"{zip_path.name}: {exc.message}") from exc
+    for entry in report.ignored:
+        member, _, why = entry.partition(": ")
+        if not _ignorable(PurePosixPath(member)):
+            skipped.append((member, why))
+    return dict(zip(report.images, report.members, strict=True))
 
 
 def _ignorable(rel: PurePosixPath) -> bool:
@@ -119,10 +112,10 @@ def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) 
         root = out_dir / "upload"
         if root.exists():
             shutil.rmtree(root)
-        root.mkdir(parents=True)
-        _safe_extract(source, root, skipped)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        members = _safe_extract(source, root, skipped)
     else:
-        root = source
+        root, members = source, {}
 
     candidates: list[tuple[str, Path]] = []
     for p in root.rglob("*"):
@@ -132,7 +125,7 @@ def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) 
         if p.suffix.lower() not in IMAGE_SUFFIXES:
             skipped.append((rel.as_posix(), "not a JPEG/PNG file"))
             continue
-        candidates.append((rel.as_posix(), p))
+        candidates.append((members.get(rel.as_posix(), rel.as_posix()), p))
     candidates.sort(key=lambda c: natural_key(c[0]))
 
     decoded: list[tuple[str, np.ndarray]] = []

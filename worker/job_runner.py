@@ -106,6 +106,8 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
         return "succeeded"
     except crud.ClaimLost as exc:
         log.info("job %s: stopped, %s", job_id, exc)
+        if exc.state in ("cancelled", None):  # cancelled or deleted: its files go with it
+            remove_job_files(job_id, settings)
         return exc.state or "gone"
     except Exception as exc:
         log.exception("job %s failed", job_id)
@@ -224,9 +226,10 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
                                                dict(sc.truth)))
         if not rows:
             raise DatasetError(f"{root}: no scenes found ({layout} layout)")
-    except (DatasetError, OSError) as exc:
+    except Exception as exc:  # whatever the dataset holds, the evaluation ends with a reason
+        error = str(exc) if isinstance(exc, DatasetError | OSError) else _reason(exc)
         with session_scope(url) as s:
-            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=str(exc))
+            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=error)
         return []
     with session_scope(url) as s:
         eval_crud.add_scenes(session=s, evaluation_id=evaluation_id, scenes=rows)

@@ -83,4 +83,12 @@ AdminDep = Depends(require_admin)
 
 
 def base_url(request: Request, settings: Settings) -> str:
-    return (settings.public_base_url or str(request.base_url)).rstrip("/")
+    """Where response URLs start: GEOLOC_PUBLIC_BASE_URL; else the request's base when its Host
+    is an allowed one; else the API root path alone (relative URLs), so that a forged Host
+    header never ends up in a link."""
+    if settings.public_base_url:
+        return settings.public_base_url.rstrip("/")
+    host = (request.url.hostname or "").lower().strip("[]")
+    if host and host in {h.lower().strip("[]") for h in settings.allowed_hosts}:
+        return str(request.base_url).rstrip("/")
+    return str(request.scope.get("root_path", "")).rstrip("/")

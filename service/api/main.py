@@ -2,11 +2,15 @@
 
 from __future__ import annotations
 
+import json
+
 from fastapi import APIRouter, FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.deps import TaskQueue
 from service.api.routes import admin, evaluations, gallery, health, jobs
 from service.config import Settings, get_settings
+from service.uploads import too_large
 
 api_router = APIRouter()
 for _module in (jobs, gallery, evaluations, admin, health):
@@ -14,6 +18,67 @@ for _module in (jobs, gallery, evaluations, admin, health):
 
 # Multipart framing and the options field ride on top of the zip itself.
 FORM_OVERHEAD_BYTES = 1 << 20
+# Every other body is a small JSON document.
+JSON_BODY_MAX_BYTES = 1 << 20
+
+
+class _BodyTooLarge(Exception):
+    pass
+
+
+class BodyLimit:
+    """Caps every request body: the upload route at the upload cap plus form overhead, all
+    others at JSON_BODY_MAX_BYTES. A too large Content-Length is refused before a byte is read,
+    a body that grows past the cap as soon as it does; the answer is the API's one 413 shape,
+    ``{"detail": reason}``, as for the caps checked inside the routes."""
+
+    def __init__(self, app: ASGIApp, upload_max_bytes: int) -> None:
+        self.app = app
+        self.upload_limit = upload_max_bytes + FORM_OVERHEAD_BYTES
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            await self.app(scope, receive, send)
+            return
+        upload = scope["method"] == "POST" and scope["path"].rstrip("/") == "/jobs"
+        limit = self.upload_limit if upload else JSON_BODY_MAX_BYTES
+        what = "upload" if upload else "request body"
+        length = dict(scope["headers"]).get(b"content-length")
+        if length is not None and length.isdigit() and int(length) > limit:
+            await _send_413(send, too_large(limit, what).message)
+            return
+        seen = 0
+        started = False
+
+        async def limited_receive() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > limit:
+                    raise _BodyTooLarge
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            started = started or message["type"] == "http.response.start"
+            await send(message)
+
+        try:
+            await self.app(scope, limited_receive, tracking_send)
+        except _BodyTooLarge:
+            if started:
+                raise
+            await _send_413(send, too_large(limit, what).message)
+
+
+async def _send_413(send: Send, detail: str) -> None:
+    body = json.dumps({"detail": detail}).encode()
+    await send({"type": "http.response.start", "status": 413,
+                "headers": [(b"content-type", b"application/json"),
+                            (b"content-length", str(len(body)).encode()),
+                            (b"connection", b"close")]})
+    await send({"type": "http.response.body", "body": body})
 
 
 def create_app(settings: Settings | None = None, queue: TaskQueue | None = None) -> FastAPI:
@@ -25,10 +90,8 @@ def create_app(settings: Settings | None = None, queue: TaskQueue | None = None)
         title="geoloc",
         summary="Training-free geo-localization of drone imagery by iterative rendering.",
         version="0.1.0",
-        # Starlette streams the body and answers 413 as soon as it passes the cap (and at once
-        # for a too large Content-Length), before the upload reaches our code.
-        max_body_size=settings.upload_max_bytes + FORM_OVERHEAD_BYTES,
     )
+    app.add_middleware(BodyLimit, upload_max_bytes=settings.upload_max_bytes)
     app.state.settings = settings
     app.state.queue = queue or TaskQueue(make_celery(settings))
     app.include_router(api_router)

@@ -60,13 +60,17 @@ def test_zip_never_extracts_outside(tmp_path: Path) -> None:
     with zipfile.ZipFile(z, "w") as zf:
         zf.write(good, "scene/b.jpg")
         zf.write(good, "scene/a.jpg")
-        zf.writestr(zipfile.ZipInfo("../../evil.jpg"), good.read_bytes())  # write() sanitises
-        zf.writestr(zipfile.ZipInfo("/abs/evil2.jpg"), good.read_bytes())
         zf.write(good, "__MACOSX/scene/._a.jpg")
     res = ingest_images(z, tmp_path / "job")
     assert res.source_names == ["scene/a.jpg", "scene/b.jpg"]
-    assert ("../../evil.jpg", "unsafe path outside the archive root") in res.skipped
-    assert ("/abs/evil2.jpg", "unsafe path outside the archive root") in res.skipped
+    # Hostile names: the API's validator (worker.archive) refuses the whole archive.
+    for evil in ("../../evil.jpg", "/abs/evil2.jpg"):
+        bad = tmp_path / "bad.zip"
+        with zipfile.ZipFile(bad, "w") as zf:
+            zf.write(good, "scene/a.jpg")
+            zf.writestr(zipfile.ZipInfo(evil), good.read_bytes())  # write() sanitises
+        with pytest.raises(IngestError, match="unsafe member path"):
+            ingest_images(bad, tmp_path / "job2")
     assert not (tmp_path / "evil.jpg").exists() and not (tmp_path.parent / "evil.jpg").exists()
 
 

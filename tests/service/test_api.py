@@ -217,7 +217,8 @@ def test_openapi_documents_the_routes(client: TestClient) -> None:
 
 
 def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Checked in a fresh interpreter: other tests in this process import the pipeline."""
+    """Checked in a fresh interpreter: other tests in this process import the pipeline. The
+    zip validator (worker.archive, no pipeline imports) is shared with the CLI ingest."""
     import subprocess
     import sys
 
@@ -226,7 +227,7 @@ def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-un
         "from service.api.main import create_app\n"
         "create_app()\n"
         "bad = sorted(m for m in sys.modules if m.startswith('worker.')"
-        " and m not in ('worker.celery_app',))\n"
+        " and m not in ('worker.celery_app', 'worker.archive'))\n"
         "print(bad)\n"
         "sys.exit(1 if bad else 0)\n"
     )

@@ -74,7 +74,7 @@ def test_zip_bomb_ratio_is_refused(tmp_path: Path) -> None:
                     zipfile.ZIP_DEFLATED)
     with pytest.raises(UploadError, match="zip bomb") as err:
         _receive(tmp_path, bomb)
-    assert err.value.status == 422
+    assert err.value.status == 413
     assert not (tmp_path / "jobs/j1").exists()
 
 

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Request
 
 from service.api import schemas
 from service.api.deps import AdminDep, QueueDep, SessionDep, SettingsDep, base_url
@@ -30,7 +32,8 @@ def reindex_gallery(body: schemas.ReindexCreate, request: Request, session: Sess
 
 @router.delete("/gallery/tiles/{tile_id}", status_code=202,
                response_model=schemas.AdminJobCreated, responses={404: {}})
-def delete_tile(tile_id: str, request: Request, session: SessionDep, settings: SettingsDep,
+def delete_tile(tile_id: Annotated[str, Path(max_length=200)], request: Request,
+                session: SessionDep, settings: SettingsDep,
                 queue: QueueDep) -> schemas.AdminJobCreated:
     """Queue removal of one tile from index and database (workers own the index files)."""
     if not tile_exists(session=session, tile_id=tile_id):

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
-from fastapi import APIRouter, HTTPException, Request, Response
+from typing import Annotated
+
+from fastapi import APIRouter, HTTPException, Path, Request, Response
 
 from service.api import schemas
 from service.api.deps import QueueDep, SessionDep
@@ -34,7 +36,8 @@ def create_evaluation(body: schemas.EvaluationCreate, request: Request, session:
 
 
 @router.get("/{evaluation_id}", response_model=schemas.EvaluationPublic, responses={404: {}})
-def read_evaluation(evaluation_id: str, session: SessionDep) -> schemas.EvaluationPublic:
+def read_evaluation(evaluation_id: Annotated[str, Path(max_length=64)],
+                    session: SessionDep) -> schemas.EvaluationPublic:
     """Progress (scenes per state) and aggregated metrics of the finished scenes."""
     return _public(session, evaluation_id)
 

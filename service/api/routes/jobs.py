@@ -2,57 +2,84 @@
 
 from __future__ import annotations
 
-import json
 from typing import Annotated
 
-from fastapi import APIRouter, File, Form, HTTPException, Query, Request, Response, UploadFile
+from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
 
 from service.api import schemas
 from service.api.deps import QueueDep, SessionDep, SettingsDep, base_url
-from service.api.submit import discard_job, submit_job
+from service.api.submit import (
+    discard_job,
+    parse_options_json,
+    read_job_form,
+    remove_job_files,
+    submit_job,
+)
 from service.crud import jobs as crud
 from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job
-from service.uploads import UploadError, UploadLimits, receive_upload
+from service.uploads import UploadError, UploadLimits, UploadReport, ZipSink
 
 router = APIRouter(prefix="/jobs", tags=["jobs"])
 
+# Bounds of every integer and id in paths and queries: a value past them is a 422, never an
+# integer overflow in the database.
+MAX_OFFSET = 1_000_000_000
+MAX_RENDER_ITERATION = 10_000
+JobId = Annotated[str, Path(min_length=1, max_length=64, description="Job id.")]
+
 _ERRORS = {
-    413: {"description": "Upload, or the zip inflated, exceeds the configured caps."},
+    413: {"description": "Upload, options, or the zip's inflated images exceed the caps. "
+                         "Body: {\"detail\": reason}, like every 413 of the API."},
     415: {"description": "The upload is not a zip archive."},
     422: {"description": "Bad options, hostile or corrupt zip, or fewer than 3 usable images."},
     503: {"description": "The task queue is unreachable; nothing was kept."},
 }
+# The body is parsed by hand (streamed into the job folder), so the form is declared here.
+_FORM = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
+    "type": "object", "required": ["file"], "properties": {
+        "file": {"type": "string", "format": "binary",
+                 "description": "Zip of >= 3 JPEG/PNG drone images."},
+        "options": {"type": "string", "description": "JSON object, see JobOptions."},
+    }}}}}}
 
 
 def _parse_options(raw: str | None) -> schemas.JobOptions:
     try:
-        return schemas.JobOptions.model_validate(json.loads(raw) if raw else {})
-    except (ValueError, ValidationError) as exc:
+        return schemas.JobOptions.model_validate(parse_options_json(raw))
+    except (ValueError, ValidationError, RecursionError) as exc:
         raise HTTPException(422, f"invalid options: {exc}") from exc
 
 
-@router.post("", status_code=202, response_model=schemas.JobCreated, responses=_ERRORS)
-def create_job(
-    request: Request,
-    session: SessionDep,
-    settings: SettingsDep,
-    queue: QueueDep,
-    file: Annotated[UploadFile, File(description="Zip of >= 3 JPEG/PNG drone images.")],
-    options: Annotated[str | None, Form(description="JSON object, see JobOptions.")] = None,
-) -> schemas.JobCreated:
-    """Accept a zip of oblique drone photos of one place and queue its localization."""
-    opts = _parse_options(options)
-    job_id = crud.new_id()
-    limits = UploadLimits(settings.upload_max_bytes, settings.upload_max_unzipped_bytes,
-                          settings.upload_max_members)
+def _extract(sink: ZipSink, limits: UploadLimits) -> UploadReport:
     try:
-        report = receive_upload(file.file, settings.jobs_dir / job_id, limits)
+        return sink.extract(limits)
     except UploadError as exc:
         raise HTTPException(exc.status, exc.message) from exc
-    submit_job(session=session, queue=queue, settings=settings, job_id=job_id,
-               kind=KIND_LOCALIZE, options=opts.model_dump(exclude_none=True),
-               images=report.images, ignored=report.ignored)
+
+
+@router.post("", status_code=202, response_model=schemas.JobCreated, responses=_ERRORS,
+             openapi_extra=_FORM)
+async def create_job(
+    request: Request, session: SessionDep, settings: SettingsDep, queue: QueueDep,
+) -> schemas.JobCreated:
+    """Accept a zip of oblique drone photos of one place and queue its localization."""
+    job_id = crud.new_id()
+    form = await read_job_form(request, settings.jobs_dir / job_id, settings.upload_max_bytes)
+    assert form.sink is not None
+    try:
+        opts = _parse_options(form.options)
+    except HTTPException:
+        form.sink.discard()
+        raise
+    limits = UploadLimits(settings.upload_max_bytes, settings.upload_max_unzipped_bytes,
+                          settings.upload_max_members, settings.upload_max_image_pixels)
+    report = await run_in_threadpool(_extract, form.sink, limits)
+    await run_in_threadpool(
+        lambda: submit_job(session=session, queue=queue, settings=settings, job_id=job_id,
+                           kind=KIND_LOCALIZE, options=opts.model_dump(exclude_none=True),
+                           images=report.images, ignored=report.ignored))
     return schemas.JobCreated(id=job_id, state="queued",
                               status_url=f"{base_url(request, settings)}/jobs/{job_id}",
                               images=len(report.images), ignored=report.ignored)
@@ -62,7 +89,7 @@ def create_job(
 def list_jobs(
     session: SessionDep,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
-    offset: Annotated[int, Query(ge=0)] = 0,
+    offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> schemas.JobsPublic:
     """Jobs, newest first."""
     rows, total = crud.list_jobs(session=session, limit=limit, offset=offset)
@@ -79,7 +106,7 @@ def _job_or_404(session: SessionDep, job_id: str, with_details: bool = False) ->
 
 @router.get("/{job_id}", response_model=schemas.JobPublic, responses={404: {}})
 def read_job(
-    job_id: str, request: Request, session: SessionDep, settings: SettingsDep
+    job_id: JobId, request: Request, session: SessionDep, settings: SettingsDep
 ) -> schemas.JobPublic:
     """State, progress, stage timings, error reason, and the result once it succeeded."""
     job = _job_or_404(session, job_id, with_details=True)
@@ -128,7 +155,11 @@ def _result_public(job: Job, render_root: str, rendered: set[int]) -> schemas.Jo
     responses={200: {"content": {"image/png": {}}, "description": "384x384 PNG render."},
                404: {}},
 )
-def read_render(job_id: str, iteration: int, session: SessionDep) -> Response:
+def read_render(
+    job_id: JobId,
+    iteration: Annotated[int, Path(ge=0, le=MAX_RENDER_ITERATION)],
+    session: SessionDep,
+) -> Response:
     """The orthographic render the job selected at ``iteration`` (0 = initial)."""
     png = crud.get_render(session=session, job_id=job_id, iteration=iteration)
     if png is None:
@@ -138,7 +169,7 @@ def read_render(job_id: str, iteration: int, session: SessionDep) -> Response:
 
 
 @router.delete("/{job_id}", status_code=204, responses={404: {}})
-def delete_job(job_id: str, session: SessionDep, settings: SettingsDep, queue: QueueDep) -> None:
+def delete_job(job_id: JobId, session: SessionDep, settings: SettingsDep, queue: QueueDep) -> None:
     """Cancel a queued or running job (a running worker stops at its next stage boundary), or
     remove a finished one with its files."""
     job = _job_or_404(session, job_id)
@@ -146,5 +177,7 @@ def delete_job(job_id: str, session: SessionDep, settings: SettingsDep, queue: Q
         session.commit()
         if job.task_id:
             queue.revoke(job.task_id)
+        # Its files go now; a worker still running it removes what it writes when it stops.
+        remove_job_files(settings, job_id)
         return
     discard_job(session=session, settings=settings, job_id=job_id)
