@@ -48,6 +48,16 @@ class Settings(BaseSettings):
         None, description="Bearer token for admin API routes; unset disables them."
     )
     environment: Literal["development", "production"] = "development"
+    require_api_keys: bool | None = Field(
+        None,
+        description="Whether /jobs needs 'Authorization: Bearer <API key>' (keys from "
+                    "`geoloc api-key create`); default: yes in production, no in development.",
+    )
+    datasets_dir: Path | None = Field(
+        None,
+        description="The only folder POST /evaluations may read datasets from (as the workers "
+                    "see it); unset disables evaluations through the API.",
+    )
     # Upload caps of POST /jobs: the body is streamed to disk and the zip checked member by member
     # against these before anything is extracted (zip bombs, oversize archives).
     upload_max_bytes: int = Field(1 << 30, gt=0, description="Largest accepted upload (bytes).")
@@ -96,6 +106,12 @@ class Settings(BaseSettings):
             raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production "
                              "(not blank, no surrounding whitespace)")
         return self
+
+    @property
+    def api_keys_required(self) -> bool:
+        if self.require_api_keys is not None:
+            return self.require_api_keys
+        return self.environment == "production"
 
     @property
     def resolved_database_url(self) -> str:

@@ -5,13 +5,16 @@ from __future__ import annotations
 import hmac
 import logging
 from collections.abc import Iterator
+from dataclasses import dataclass
 from typing import Annotated, Any
 
 from celery import Celery
-from fastapi import Depends, Header, HTTPException, Request
+from fastapi import Depends, HTTPException, Request, Security
+from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
 
 from service.config import Settings
+from service.crud.clients import client_for_key
 from service.db import session_scope
 
 log = logging.getLogger(__name__)
@@ -65,21 +68,65 @@ def get_queue(request: Request) -> TaskQueue:
 QueueDep = Annotated[TaskQueue, Depends(get_queue)]
 
 
-def require_admin(
-    settings: SettingsDep,
-    authorization: Annotated[str | None, Header(description="Bearer <GEOLOC_ADMIN_TOKEN>")] = None,
-) -> None:
+# One bearer scheme for both kinds of token, so OpenAPI shows it (and /docs can send it).
+bearer = HTTPBearer(
+    auto_error=False, scheme_name="bearer",
+    description="An API key from `geoloc api-key create`, or GEOLOC_ADMIN_TOKEN.",
+)
+BearerDep = Annotated[HTTPAuthorizationCredentials | None, Security(bearer)]
+
+
+def _is_admin_token(settings: Settings, token: str) -> bool:
+    return bool(settings.admin_token) and hmac.compare_digest(
+        token.encode(), (settings.admin_token or "").encode())
+
+
+def require_admin(settings: SettingsDep, credentials: BearerDep) -> None:
     if not settings.admin_token:
         raise HTTPException(403, "admin routes are disabled: GEOLOC_ADMIN_TOKEN is not set")
-    scheme, _, token = (authorization or "").partition(" ")
-    if scheme.lower() != "bearer" or not token:
+    if credentials is None or not credentials.credentials:
         raise HTTPException(401, "admin route: send 'Authorization: Bearer <token>'",
                             headers={"WWW-Authenticate": "Bearer"})
-    if not hmac.compare_digest(token.encode(), settings.admin_token.encode()):
+    if not _is_admin_token(settings, credentials.credentials):
         raise HTTPException(403, "admin route: wrong token")
 
 
 AdminDep = Depends(require_admin)
+
+
+@dataclass(frozen=True)
+class Caller:
+    """Who sends a /jobs request: an API client (sees its own jobs), the admin (sees all), or
+    nobody in the open development mode (sees all, as there is no identity to filter by)."""
+
+    client_id: int | None = None
+    admin: bool = False
+
+    @property
+    def sees_all(self) -> bool:
+        return self.client_id is None
+
+    def owns(self, job_client_id: int | None) -> bool:
+        return self.sees_all or job_client_id == self.client_id
+
+
+def get_caller(settings: SettingsDep, session: SessionDep, credentials: BearerDep) -> Caller:
+    token = credentials.credentials if credentials is not None else ""
+    if token:
+        if _is_admin_token(settings, token):
+            return Caller(admin=True)
+        client = client_for_key(session=session, key=token)
+        if client is None:
+            raise HTTPException(401, "unknown or revoked API key",
+                                headers={"WWW-Authenticate": "Bearer"})
+        return Caller(client_id=client.id)
+    if settings.api_keys_required:
+        raise HTTPException(401, "send 'Authorization: Bearer <API key>' (see `geoloc api-key "
+                                 "create`)", headers={"WWW-Authenticate": "Bearer"})
+    return Caller()
+
+
+CallerDep = Annotated[Caller, Depends(get_caller)]
 
 
 def base_url(request: Request, settings: Settings) -> str:

@@ -3,6 +3,9 @@
 from __future__ import annotations
 
 import json
+import logging
+from collections.abc import AsyncIterator
+from contextlib import asynccontextmanager
 
 from fastapi import APIRouter, FastAPI
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
@@ -81,6 +84,22 @@ async def _send_413(send: Send, detail: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+def access_mode(settings: Settings) -> str:
+    """One line on who may use /jobs, logged when the API starts."""
+    if settings.api_keys_required:
+        return "API keys required: /jobs needs 'Authorization: Bearer <key>' (geoloc api-key)"
+    return ("OPEN: API keys are not required (GEOLOC_REQUIRE_API_KEYS is off, the development "
+            "default): anyone who reaches this port may submit, read and delete every job")
+
+
+@asynccontextmanager
+async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
+    settings: Settings = app.state.settings
+    log = logging.getLogger("uvicorn.error")
+    (log.info if settings.api_keys_required else log.warning)(access_mode(settings))
+    yield
+
+
 def create_app(settings: Settings | None = None, queue: TaskQueue | None = None) -> FastAPI:
     """Build the app. ``geoloc serve`` runs the migrations before serving it."""
     from worker.celery_app import make_celery
@@ -90,6 +109,7 @@ def create_app(settings: Settings | None = None, queue: TaskQueue | None = None)
         title="geoloc",
         summary="Training-free geo-localization of drone imagery by iterative rendering.",
         version="0.1.0",
+        lifespan=_lifespan,
     )
     app.add_middleware(BodyLimit, upload_max_bytes=settings.upload_max_bytes)
     app.state.settings = settings

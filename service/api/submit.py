@@ -161,10 +161,11 @@ def parse_options_json(raw: str | None) -> Any:
 def submit_job(
     *, session: Session, queue: TaskQueue, settings: Settings, job_id: str, kind: str,
     options: dict[str, Any], images: list[str] | None = None, ignored: list[str] | None = None,
+    client_id: int | None = None,
 ) -> None:
     try:
         crud.create_job(session=session, job_id=job_id, kind=kind, options=options,
-                        images=images, ignored=ignored)
+                        images=images, ignored=ignored, client_id=client_id)
         session.commit()  # the row must exist before a worker can receive the task
         task_id = queue.send(TASK_FOR_KIND[kind], job_id)
     except Exception as exc:

@@ -41,9 +41,10 @@ def new_id() -> str:
 def create_job(
     *, session: Session, job_id: str, kind: str, options: dict[str, Any],
     images: list[str] | None = None, ignored: list[str] | None = None,
+    client_id: int | None = None,
 ) -> Job:
     job = Job(id=job_id, kind=kind, state=QUEUED, progress=0.0, options=options,
-              images=images or [], ignored=ignored or [], attempts=0)
+              images=images or [], ignored=ignored or [], attempts=0, client_id=client_id)
     session.add(job)
     session.flush()
     return job
@@ -56,10 +57,14 @@ def get_job(*, session: Session, job_id: str, with_details: bool = False) -> Job
     return session.scalars(stmt).one_or_none()
 
 
-def list_jobs(*, session: Session, limit: int, offset: int) -> tuple[list[Job], int]:
-    total = session.scalar(select(func.count()).select_from(Job)) or 0
+def list_jobs(*, session: Session, limit: int, offset: int,
+              client_id: int | None = None) -> tuple[list[Job], int]:
+    """Jobs newest first; only ``client_id``'s when given."""
+    where = [Job.client_id == client_id] if client_id is not None else []
+    total = session.scalar(select(func.count()).select_from(Job).where(*where)) or 0
     rows = session.scalars(
-        select(Job).order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
+        select(Job).where(*where).order_by(Job.created_at.desc(), Job.id)
+        .limit(limit).offset(offset)
     ).all()
     return list(rows), total
 

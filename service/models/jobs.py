@@ -53,6 +53,9 @@ class Job(TimestampMixin, Base):
     ignored: Mapped[list[str]] = mapped_column(JSON, default=list)  # non-image members, skipped
     error: Mapped[str | None] = mapped_column(Text)
     task_id: Mapped[str | None] = mapped_column(String(64))  # Celery id, for revoke
+    # The API client that submitted it (None: admin, CLI or the open development mode).
+    client_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_clients.id", ondelete="SET NULL"), index=True)
     # Claim: the attempt that owns the job writes under its token; a re-run after a dead worker
     # takes a new token, so a late write from the old attempt matches nothing.
     attempts: Mapped[int] = mapped_column(Integer, default=0)

@@ -197,16 +197,28 @@ def test_admin_routes_disabled_without_token(tmp_path, db_url: str) -> None:  # 
         assert r.status_code == 403 and "disabled" in r.json()["detail"]
 
 
-def test_evaluation_post_is_idempotent_and_reads_back(client: TestClient, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    body = {"dataset_path": str(tmp_path / "ds"), "layout": "sues200", "heights": [150, 300]}
-    first = client.post("/evaluations", json=body)
-    assert first.status_code == 202, first.text
-    again = client.post("/evaluations", json=body)
-    assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
-    ev = client.get(f"/evaluations/{first.json()['id']}").json()
-    assert ev["state"] == "planning" and ev["scenes"] == 0 and ev["options"]["heights"] == [150,
-                                                                                           300]
-    assert client.get("/evaluations/nope").status_code == 404
+def test_evaluation_post_is_idempotent_and_reads_back(tmp_path, db_url: str,  # type: ignore[no-untyped-def]
+                                                      queue_name: str) -> None:
+    from service.api.deps import TaskQueue
+    from service.api.main import create_app
+    from service.db import upgrade_database
+    from worker.celery_app import make_celery
+
+    s = Settings(data_dir=tmp_path / "data", database_url=db_url, admin_token="s3cret",
+                 datasets_dir=tmp_path / "datasets")
+    upgrade_database(s.resolved_database_url)
+    admin = {"Authorization": "Bearer s3cret"}
+    body = {"dataset_path": "ds", "layout": "sues200", "heights": [150, 300]}
+    with TestClient(create_app(s, TaskQueue(make_celery(s, queue=queue_name)))) as client:
+        first = client.post("/evaluations", json=body, headers=admin)
+        assert first.status_code == 202, first.text
+        assert first.json()["dataset_path"] == str((tmp_path / "datasets" / "ds").resolve())
+        again = client.post("/evaluations", json=body, headers=admin)
+        assert again.status_code == 200 and again.json()["id"] == first.json()["id"]
+        ev = client.get(f"/evaluations/{first.json()['id']}", headers=admin).json()
+        assert ev["state"] == "planning" and ev["scenes"] == 0
+        assert ev["options"]["heights"] == [150, 300]
+        assert client.get("/evaluations/nope", headers=admin).status_code == 404
 
 
 def test_openapi_documents_the_routes(client: TestClient) -> None:

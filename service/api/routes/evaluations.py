@@ -2,28 +2,54 @@
 
 from __future__ import annotations
 
+from pathlib import Path as FsPath
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Request, Response
 
 from service.api import schemas
-from service.api.deps import QueueDep, SessionDep
+from service.api.deps import AdminDep, QueueDep, SessionDep, SettingsDep
+from service.config import Settings
 from service.crud import evaluations as crud
 
-router = APIRouter(prefix="/evaluations", tags=["evaluations"])
+_AUTH = {401: {"description": "No bearer token."},
+         403: {"description": "Wrong token, admin routes disabled, or no GEOLOC_DATASETS_DIR."}}
+# Admin only: an evaluation reads a server folder and queues a run per scene.
+router = APIRouter(prefix="/evaluations", tags=["evaluations"], dependencies=[AdminDep],
+                   responses=_AUTH)
+
+
+def dataset_under_root(settings: Settings, dataset_path: str) -> str:
+    """The dataset folder, resolved, if it lies under GEOLOC_DATASETS_DIR (relative paths are
+    taken from there). The answer never says whether a folder exists: the worker that plans
+    the evaluation reports that, in the evaluation's stored error."""
+    if settings.datasets_dir is None:
+        raise HTTPException(403, "evaluations are disabled: GEOLOC_DATASETS_DIR is not set")
+    if "\x00" in dataset_path:
+        raise HTTPException(422, "dataset_path must not contain NUL")
+    root = settings.datasets_dir.resolve()
+    path = FsPath(dataset_path)
+    resolved = (path if path.is_absolute() else root / path).resolve()
+    if not resolved.is_relative_to(root) or resolved == root:
+        raise HTTPException(422, "dataset_path must name a folder inside the datasets folder "
+                                 "(GEOLOC_DATASETS_DIR), e.g. 'university1652'")
+    return str(resolved)
 
 
 @router.post("", status_code=202, response_model=schemas.EvaluationPublic,
              responses={200: {"description": "Same run posted again: resumed, finished scenes "
                                              "are skipped."}, 503: {}})
 def create_evaluation(body: schemas.EvaluationCreate, request: Request, session: SessionDep,
-                      queue: QueueDep, response: Response) -> schemas.EvaluationPublic:
+                      settings: SettingsDep, queue: QueueDep,
+                      response: Response) -> schemas.EvaluationPublic:
     """Evaluate every scene of a University-1652 or SUES-200 folder (a path the workers can
-    read). A worker enumerates the scenes and fans them out, one task per scene."""
+    read, under GEOLOC_DATASETS_DIR). A worker enumerates the scenes and fans them out, one
+    task per scene."""
+    dataset_path = dataset_under_root(settings, body.dataset_path)
     options = body.options.model_dump(exclude_none=True)
     if body.heights:
         options["heights"] = sorted(set(body.heights))
-    ev, created = crud.get_or_create_evaluation(session=session, dataset_path=body.dataset_path,
+    ev, created = crud.get_or_create_evaluation(session=session, dataset_path=dataset_path,
                                                 layout=body.layout, options=options)
     session.commit()
     try:

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.api import schemas
-from service.api.deps import QueueDep, SessionDep, SettingsDep, base_url
+from service.api.deps import CallerDep, QueueDep, SessionDep, SettingsDep, base_url
 from service.api.submit import (
     discard_job,
     parse_options_json,
@@ -21,7 +21,9 @@ from service.crud import jobs as crud
 from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job
 from service.uploads import UploadError, UploadLimits, UploadReport, ZipSink
 
-router = APIRouter(prefix="/jobs", tags=["jobs"])
+router = APIRouter(prefix="/jobs", tags=["jobs"], responses={
+    401: {"description": "API keys are required (GEOLOC_REQUIRE_API_KEYS) and none, or an "
+                         "unknown or revoked one, was sent."}})
 
 # Bounds of every integer and id in paths and queries: a value past them is a 422, never an
 # integer overflow in the database.
@@ -63,6 +65,7 @@ def _extract(sink: ZipSink, limits: UploadLimits) -> UploadReport:
              openapi_extra=_FORM)
 async def create_job(
     request: Request, session: SessionDep, settings: SettingsDep, queue: QueueDep,
+    caller: CallerDep,
 ) -> schemas.JobCreated:
     """Accept a zip of oblique drone photos of one place and queue its localization."""
     job_id = crud.new_id()
@@ -79,7 +82,8 @@ async def create_job(
     await run_in_threadpool(
         lambda: submit_job(session=session, queue=queue, settings=settings, job_id=job_id,
                            kind=KIND_LOCALIZE, options=opts.model_dump(exclude_none=True),
-                           images=report.images, ignored=report.ignored))
+                           images=report.images, ignored=report.ignored,
+                           client_id=caller.client_id))
     return schemas.JobCreated(id=job_id, state="queued",
                               status_url=f"{base_url(request, settings)}/jobs/{job_id}",
                               images=len(report.images), ignored=report.ignored)
@@ -88,28 +92,33 @@ async def create_job(
 @router.get("", response_model=schemas.JobsPublic)
 def list_jobs(
     session: SessionDep,
+    caller: CallerDep,
     limit: Annotated[int, Query(ge=1, le=200)] = 50,
     offset: Annotated[int, Query(ge=0, le=MAX_OFFSET)] = 0,
 ) -> schemas.JobsPublic:
-    """Jobs, newest first."""
-    rows, total = crud.list_jobs(session=session, limit=limit, offset=offset)
+    """Jobs, newest first: the caller's own (all of them for the admin token)."""
+    rows, total = crud.list_jobs(session=session, limit=limit, offset=offset,
+                                 client_id=caller.client_id)
     return schemas.JobsPublic(data=[schemas.JobSummary.model_validate(j) for j in rows],
                               total=total, limit=limit, offset=offset)
 
 
-def _job_or_404(session: SessionDep, job_id: str, with_details: bool = False) -> Job:
+def _job_or_404(session: SessionDep, caller: CallerDep, job_id: str,
+                with_details: bool = False) -> Job:
     job = crud.get_job(session=session, job_id=job_id, with_details=with_details)
-    if job is None:
+    # Another client's job is "not found" too: its existence is none of the caller's business.
+    if job is None or not caller.owns(job.client_id):
         raise HTTPException(404, f"no job {job_id}")
     return job
 
 
 @router.get("/{job_id}", response_model=schemas.JobPublic, responses={404: {}})
 def read_job(
-    job_id: JobId, request: Request, session: SessionDep, settings: SettingsDep
+    job_id: JobId, request: Request, session: SessionDep, settings: SettingsDep,
+    caller: CallerDep,
 ) -> schemas.JobPublic:
     """State, progress, stage timings, error reason, and the result once it succeeded."""
-    job = _job_or_404(session, job_id, with_details=True)
+    job = _job_or_404(session, caller, job_id, with_details=True)
     result = None
     if job.result is not None:
         root = f"{base_url(request, settings)}/jobs/{job_id}/renders"
@@ -159,8 +168,10 @@ def read_render(
     job_id: JobId,
     iteration: Annotated[int, Path(ge=0, le=MAX_RENDER_ITERATION)],
     session: SessionDep,
+    caller: CallerDep,
 ) -> Response:
     """The orthographic render the job selected at ``iteration`` (0 = initial)."""
+    _job_or_404(session, caller, job_id)
     png = crud.get_render(session=session, job_id=job_id, iteration=iteration)
     if png is None:
         raise HTTPException(404, f"no render {iteration} for job {job_id}")
@@ -169,10 +180,11 @@ def read_render(
 
 
 @router.delete("/{job_id}", status_code=204, responses={404: {}})
-def delete_job(job_id: JobId, session: SessionDep, settings: SettingsDep, queue: QueueDep) -> None:
+def delete_job(job_id: JobId, session: SessionDep, settings: SettingsDep, queue: QueueDep,
+               caller: CallerDep) -> None:
     """Cancel a queued or running job (a running worker stops at its next stage boundary), or
     remove a finished one with its files."""
-    job = _job_or_404(session, job_id)
+    job = _job_or_404(session, caller, job_id)
     if job.state not in TERMINAL_STATES and crud.cancel_job(session=session, job_id=job_id):
         session.commit()
         if job.task_id:
