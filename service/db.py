@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import importlib.util
 from collections.abc import Iterator
 from contextlib import contextmanager
 from functools import lru_cache
@@ -12,7 +13,16 @@ from alembic.config import Config
 from sqlalchemy import Engine, create_engine, event
 from sqlalchemy.orm import Session, sessionmaker
 
-MIGRATIONS_DIR = Path(__file__).resolve().parent.parent / "migrations"
+
+def migrations_dir() -> Path:
+    """The Alembic scripts: the package ``service.migrations`` (the repo's ``migrations/``
+    folder, mapped by setup.py), found by import so that installed wheels have them too."""
+    spec = importlib.util.find_spec("service.migrations")
+    locations = list(spec.submodule_search_locations or []) if spec is not None else []
+    if not locations or not (Path(locations[0]) / "env.py").is_file():
+        raise RuntimeError("the Alembic migrations (package service.migrations) are not "
+                           "installed: reinstall geoloc")
+    return Path(locations[0])
 
 
 def make_engine(url: str) -> Engine:
@@ -41,7 +51,7 @@ def get_engine(url: str) -> Engine:
 
 def alembic_config(url: str) -> Config:
     cfg = Config()
-    cfg.set_main_option("script_location", str(MIGRATIONS_DIR))
+    cfg.set_main_option("script_location", str(migrations_dir()))
     cfg.set_main_option("sqlalchemy.url", url.replace("%", "%%"))
     return cfg
 
