@@ -69,6 +69,15 @@ class Settings(BaseSettings):
         50_000_000, gt=0,
         description="Most pixels of one uploaded image, read from its header before decoding.",
     )
+    task_soft_time_limit_s: int = Field(
+        4 * 3600, gt=0,
+        description="Seconds a job may run before it is failed with SoftTimeLimitExceeded.",
+    )
+    task_time_limit_s: int = Field(
+        4 * 3600 + 600, gt=0,
+        description="Seconds after which a job's worker process is killed (past the soft "
+                    "limit; must stay below the broker's 6 h visibility timeout).",
+    )
     public_base_url: str | None = Field(
         None,
         description=(
@@ -96,6 +105,12 @@ class Settings(BaseSettings):
                 return json.loads(v)
             return [h.strip() for h in v.split(",") if h.strip()]
         return v
+
+    @model_validator(mode="after")
+    def _time_limits_in_order(self) -> Settings:
+        if self.task_time_limit_s <= self.task_soft_time_limit_s:
+            raise ValueError("GEOLOC_TASK_TIME_LIMIT_S must exceed GEOLOC_TASK_SOFT_TIME_LIMIT_S")
+        return self
 
     @model_validator(mode="after")
     def _no_placeholder_secrets_in_production(self) -> Settings:

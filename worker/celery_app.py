@@ -6,10 +6,14 @@ The API builds the same app only to *send* tasks by name; it never imports :mod:
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import threading
+from collections.abc import Iterator
+from typing import Any
 
 from celery import Celery
+from celery.signals import task_postrun, task_prerun
 
 from service.config import Settings, get_settings
 
@@ -49,9 +53,78 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
         result_backend=None,
         task_ignore_result=True,
         worker_hijack_root_logger=False,
+        # A job past the soft limit gets SoftTimeLimitExceeded (the runner fails it with that
+        # reason); past the hard limit its process is killed and the job re-run or failed.
+        task_soft_time_limit=settings.task_soft_time_limit_s,
+        task_time_limit=settings.task_time_limit_s,
+        # Events for Flower (`celery flower`, a compose service) and `celery events`.
+        worker_send_task_events=True,
+        task_send_sent_event=True,
     )
+    if settings.task_time_limit_s >= VISIBILITY_TIMEOUT_S:
+        raise ValueError(f"task_time_limit_s must stay below the broker's visibility timeout "
+                         f"({VISIBILITY_TIMEOUT_S} s)")
+    install_job_log_context()
     app.autodiscover_tasks(["worker"], related_name="tasks", force=False)
     return app
+
+
+# --- logs: every line logged while a task runs names its job --------------------------------
+
+# What each task's first argument is. One task at a time per worker process (concurrency 1,
+# prefork), so a process-wide value covers the job's own threads (heartbeat) too.
+_TASK_SUBJECT = {"geoloc.localize": "job", "geoloc.index_gallery": "job",
+                 "geoloc.remove_tiles": "job", "geoloc.plan_evaluation": "evaluation",
+                 "geoloc.evaluate_scene": "scene"}
+_current: str | None = None
+
+
+@contextlib.contextmanager
+def job_logging(subject: str, ident: object) -> Iterator[None]:
+    """Prefix every log line of this process with ``[<subject> <ident>]`` while it runs."""
+    global _current
+    previous, _current = _current, f"[{subject} {ident}]"
+    try:
+        yield
+    finally:
+        _current = previous
+
+
+def install_job_log_context() -> None:
+    """A log-record factory that adds ``job`` to every record and prefixes its message."""
+    old = logging.getLogRecordFactory()
+    if getattr(old, "_geoloc_job", False):
+        return
+
+    def factory(*args: Any, **kwargs: Any) -> logging.LogRecord:
+        record = old(*args, **kwargs)
+        record.job = _current or "-"
+        if _current and isinstance(record.msg, str) and not record.msg.startswith(_current):
+            record.msg = f"{_current} {record.msg}"
+        return record
+
+    factory._geoloc_job = True  # type: ignore[attr-defined]
+    logging.setLogRecordFactory(factory)
+
+
+_open_contexts: dict[str, contextlib.ExitStack] = {}
+
+
+@task_prerun.connect
+def _task_started(task_id: str | None = None, task: Any = None, args: Any = None,
+                  **_: Any) -> None:
+    subject = _TASK_SUBJECT.get(getattr(task, "name", ""))
+    if subject and args and task_id:
+        stack = contextlib.ExitStack()
+        stack.enter_context(job_logging(subject, args[0]))
+        _open_contexts[task_id] = stack
+
+
+@task_postrun.connect
+def _task_finished(task_id: str | None = None, **_: Any) -> None:
+    stack = _open_contexts.pop(task_id or "", None)
+    if stack is not None:
+        stack.close()
 
 
 def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event:

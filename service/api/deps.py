@@ -61,6 +61,15 @@ class TaskQueue:
                 queue=self.app.conf.task_default_queue, durable=True, auto_delete=False)
 
 
+    def queue_depth(self) -> int:
+        """Messages waiting in the default queue (a passive declare asks the broker)."""
+        with self.app.connection_for_write() as conn:
+            conn.ensure_connection(max_retries=1, timeout=3)
+            _, count, _ = conn.default_channel.queue_declare(
+                queue=self.app.conf.task_default_queue, passive=True)
+            return int(count or 0)
+
+
 def get_queue(request: Request) -> TaskQueue:
     return request.app.state.queue
 
