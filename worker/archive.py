@@ -315,9 +315,10 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
 
 def _inflate_message(size: int, budget: int, limits: ArchiveLimits) -> str:
     if budget < limits.max_unzipped_bytes:
-        return (f"zip images inflate to more than {budget} bytes ({size} so far), "
-                f"{MAX_ARCHIVE_RATIO}x the archive's size: refusing a likely zip bomb")
-    return (f"zip images inflate to more than the limit of {budget} bytes ({size} so far)")
+        return (f"zip images inflate to more than {budget} bytes ({size} declared or "
+                f"inflated), {MAX_ARCHIVE_RATIO}x the archive's size: refusing a likely zip bomb")
+    return (f"zip images inflate to more than the limit of {budget} bytes ({size} declared or "
+            "inflated)")
 
 
 def _image_problem(path: Path, written: int, limits: ArchiveLimits) -> str | None:

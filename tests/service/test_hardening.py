@@ -245,7 +245,7 @@ def test_integer_path_and_query_bounds_are_422(client: TestClient) -> None:
     for url in (f"/jobs/{job_id}/renders/{10**20}", f"/jobs/{job_id}/renders/-1",
                 f"/jobs?offset={10**20}", "/jobs?limit=100000000000000000000",
                 f"/jobs/{'x' * 5000}", f"/evaluations/{'x' * 5000}"):
-        r = client.get(url)
+        r = client.get(url, headers={"Authorization": "Bearer s3cret"})
         assert r.status_code == 422, (url, r.text)
     assert client.get(f"/jobs?offset={10**9}").json()["data"] == []
 
