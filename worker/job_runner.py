@@ -28,6 +28,7 @@ from service.crud import evaluations as eval_crud
 from service.crud import jobs as crud
 from service.db import session_scope
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
+from worker import job_io
 
 log = logging.getLogger(__name__)
 
@@ -93,12 +94,18 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
     job_dir = settings.jobs_dir / job_id
     try:
         with _heartbeat(beat, lost):
+            # No shared disk needed: the gallery and the job's images come from SQL when this
+            # worker's data folder lacks them (worker.job_io).
+            job_io.sync_gallery(settings)
             if claim.kind == KIND_LOCALIZE:
+                job_io.ensure_inputs(settings, job_id)
                 result, renders = _localize(job_dir, claim.options, progress)
             elif claim.kind == KIND_INDEX_GALLERY:
                 result, renders = _index_gallery(claim.options, settings, progress), {}
+                job_io.publish_gallery(settings)
             elif claim.kind == KIND_REMOVE_TILES:
                 result, renders = _remove_tiles(claim.options, settings, progress), {}
+                job_io.publish_gallery(settings)
             else:
                 raise ValueError(f"unknown job kind {claim.kind!r}")
             with session_scope(url) as s:

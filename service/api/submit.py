@@ -22,6 +22,7 @@ from starlette.concurrency import run_in_threadpool
 from service.api.deps import TaskQueue
 from service.config import Settings
 from service.crud import jobs as crud
+from service.crud.transfer import store_inputs
 from service.models.jobs import TASK_FOR_KIND
 from service.uploads import UploadError, ZipSink, too_large
 
@@ -163,9 +164,14 @@ def submit_job(
     options: dict[str, Any], images: list[str] | None = None, ignored: list[str] | None = None,
     client_id: int | None = None,
 ) -> None:
+    """Create the job (with its images, read from ``jobs_dir/<id>/images``, stored in SQL for
+    workers on other hosts) and queue it."""
     try:
         crud.create_job(session=session, job_id=job_id, kind=kind, options=options,
                         images=images, ignored=ignored, client_id=client_id)
+        if images:
+            store_inputs(session=session, job_id=job_id,
+                         images_dir=settings.jobs_dir / job_id / "images", names=images)
         session.commit()  # the row must exist before a worker can receive the task
         task_id = queue.send(TASK_FOR_KIND[kind], job_id)
     except Exception as exc:

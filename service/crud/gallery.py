@@ -20,9 +20,12 @@ def gallery_summary(*, session: Session, gallery_dir: Path) -> dict[str, Any]:
     count = session.scalar(select(func.count()).select_from(GalleryTile)) or 0
     with_geo = session.scalar(select(func.count()).select_from(GalleryTile)
                               .where(GalleryTile.lat.is_not(None))) or 0
-    manifest: dict[str, Any] = {}
+    from service.crud.transfer import latest_manifest
+
+    # The published snapshot's manifest (API hosts hold no gallery files), else the local one.
+    manifest: dict[str, Any] = latest_manifest(session=session) or {}
     path = gallery_dir / "manifest.json"
-    if path.is_file():
+    if not manifest and path.is_file():
         try:
             manifest = json.loads(path.read_text())
         except ValueError:

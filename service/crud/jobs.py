@@ -24,6 +24,7 @@ from service.models.jobs import (
     TERMINAL_STATES,
     Job,
     JobEvent,
+    JobInput,
     JobRender,
     JobResult,
 )
@@ -85,7 +86,7 @@ def cancel_job(*, session: Session, job_id: str) -> bool:
 
 def delete_job(*, session: Session, job_id: str) -> None:
     # Explicit child deletes: SQLite enforces ON DELETE CASCADE only with the pragma on.
-    for model in (JobRender, JobResult, JobEvent):
+    for model in (JobRender, JobResult, JobEvent, JobInput):
         session.execute(delete(model).where(model.job_id == job_id))
     session.execute(delete(Job).where(Job.id == job_id))
 

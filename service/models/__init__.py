@@ -7,17 +7,19 @@ Each resource lives in its own module; importing this package registers all of t
 from service.models.base import Base
 from service.models.clients import ApiClient
 from service.models.evaluations import Evaluation, EvaluationScene
-from service.models.gallery import GalleryTile
-from service.models.jobs import Job, JobEvent, JobRender, JobResult
+from service.models.gallery import GallerySnapshot, GalleryTile
+from service.models.jobs import Job, JobEvent, JobInput, JobRender, JobResult
 
 __all__ = [
     "ApiClient",
     "Base",
     "Evaluation",
     "EvaluationScene",
+    "GallerySnapshot",
     "GalleryTile",
     "Job",
     "JobEvent",
+    "JobInput",
     "JobRender",
     "JobResult",
 ]

@@ -7,8 +7,9 @@
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
-from sqlalchemy import DateTime, Float, Integer, String, Text
+from sqlalchemy import JSON, DateTime, Float, Integer, LargeBinary, String, Text
 from sqlalchemy.orm import Mapped, mapped_column
 
 from service.models.base import Base, utcnow
@@ -39,3 +40,18 @@ class GalleryTile(Base):
             "rotation": self.rotation,
             "extractor_id": self.extractor_id,
         }
+
+
+class GallerySnapshot(Base):
+    """A published version of the gallery's files (vectors, FAISS index, manifest, extractor
+    state, tile images) as one tar: a worker whose local copy is older fetches it, checks its
+    SHA-256 and swaps it in before its next job."""
+
+    __tablename__ = "gallery_snapshots"
+
+    version: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    sha256: Mapped[str] = mapped_column(String(64))
+    size: Mapped[int] = mapped_column(Integer)
+    manifest: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
+    archive: Mapped[bytes] = mapped_column(LargeBinary)
+    created_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)

@@ -412,8 +412,11 @@ class Gallery:
         return self._metadata_by_row({int(self._rows([tile_id])[0])})[self._row_of[tile_id]]
 
     def image_path(self, tile_id: str) -> Path:
-        """The tile's image file (for local-feature verification of candidates)."""
-        return Path(self.metadata(tile_id)["source_path"])
+        """The tile's image file (for local-feature verification of candidates): where it was
+        indexed from, or the copy a fetched gallery snapshot holds (``tiles/<row><suffix>``)."""
+        source = Path(self.metadata(tile_id)["source_path"])
+        copy = self.dir / "tiles" / f"{self._row_of[tile_id]}{source.suffix}"
+        return source if source.is_file() or not copy.is_file() else copy
 
 
 class _Rows:
