@@ -18,12 +18,9 @@ x-geoloc-image: &geoloc-image
     args:
       TORCH_VARIANT: ${TORCH_VARIANT:-cpu}
 
-x-geoloc-volumes: &geoloc-volumes
-  # Job folders (uploads, splats) are shared by api and workers; datasets and weights are
-  # read-only inputs from the host.
-  - geoloc-data:/data
-  - ${GEOLOC_DATASETS_HOST_DIR:-./datasets}:/datasets:ro
-  - ${GEOLOC_WEIGHTS_HOST_DIR:-./weights}:/weights:ro
+# API and workers share no disk: job images and the gallery travel through PostgreSQL (see
+# docs/deployment.md), so each has a data volume of its own and workers may run on other
+# hosts. Datasets and weights are read-only inputs from the host.
 
 services:
   migrate:
@@ -41,7 +38,7 @@ services:
     environment: *geoloc-env
     ports: ["8000:8000"]
     restart: unless-stopped
-    volumes: *geoloc-volumes
+    volumes: [api-data:/data]
     depends_on:
       migrate: {condition: service_completed_successfully}
       redis: {condition: service_healthy}
@@ -51,7 +48,10 @@ services:
     <<: *geoloc-image
     command: ["geoloc", "worker"]
     environment: *geoloc-env
-    volumes: *geoloc-volumes
+    # Replicas on this host share the volume (gallery sync takes a file lock); a worker on
+    # another host starts with an empty one and fetches what it needs from the database.
+    volumes: [worker-data:/data, "${GEOLOC_DATASETS_HOST_DIR:-./datasets}:/datasets:ro",
+              "${GEOLOC_WEIGHTS_HOST_DIR:-./weights}:/weights:ro"]
     restart: unless-stopped
     # Warm shutdown waits for the running job; past the grace period Docker SIGKILLs the worker
     # and the SQL reaper of another worker re-sends the job once its heartbeat is 20 s stale.
@@ -102,6 +102,7 @@ services:
       retries: 10
 
 volumes:
-  geoloc-data:
+  api-data:
+  worker-data:
   pg-data:
   redis-data:

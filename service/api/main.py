@@ -30,10 +30,11 @@ class _BodyTooLarge(Exception):
 
 
 class BodyLimit:
-    """Caps every request body: the upload route at the upload cap plus form overhead, all
-    others at JSON_BODY_MAX_BYTES. A too large Content-Length is refused before a byte is read,
-    a body that grows past the cap as soon as it does; the answer is the API's one 413 shape,
-    ``{"detail": reason}``, as for the caps checked inside the routes."""
+    """Caps every request body: multipart uploads (POST /jobs, and any other form route) at
+    the upload cap plus form overhead, all other bodies at JSON_BODY_MAX_BYTES. A too large
+    Content-Length is refused before a byte is read, a body that grows past the cap as soon as
+    it does; the answer is the API's one 413 shape, ``{"detail": reason}``, as for the caps
+    checked inside the routes."""
 
     def __init__(self, app: ASGIApp, upload_max_bytes: int) -> None:
         self.app = app
@@ -43,10 +44,11 @@ class BodyLimit:
         if scope["type"] != "http":
             await self.app(scope, receive, send)
             return
-        upload = scope["method"] == "POST" and scope["path"].rstrip("/") == "/jobs"
+        headers = dict(scope["headers"])
+        upload = headers.get(b"content-type", b"").lower().startswith(b"multipart/form-data")
         limit = self.upload_limit if upload else JSON_BODY_MAX_BYTES
         what = "upload" if upload else "request body"
-        length = dict(scope["headers"]).get(b"content-length")
+        length = headers.get(b"content-length")
         if length is not None and length.isdigit() and int(length) > limit:
             await _send_413(send, too_large(limit, what).message)
             return
