@@ -81,7 +81,14 @@ def cancel_job(*, session: Session, job_id: str) -> bool:
         .values(state=CANCELLED, finished_at=utcnow(), error="cancelled by request")
     )
     _close_open_events(session, job_id)
+    if res.rowcount == 1:
+        _drop_inputs(session, job_id)
     return res.rowcount == 1
+
+
+def _drop_inputs(session: Session, job_id: str) -> None:
+    """A finished job's input images leave the database (``job.images`` keeps their names)."""
+    session.execute(delete(JobInput).where(JobInput.job_id == job_id))
 
 
 def delete_job(*, session: Session, job_id: str) -> None:
@@ -159,6 +166,7 @@ def claim_job(
         session.execute(update(Job).where(Job.id == job_id).values(
             state=FAILED, finished_at=now,
             error=f"gave up after {job.attempts} attempts (the worker died each time)"))
+        _drop_inputs(session, job_id)
         return None
     token, attempt, kind, options = uuid.uuid4().hex, job.attempts + 1, job.kind, job.options
     cond = Job.claim_token.is_(None) if job.claim_token is None else (
@@ -234,13 +242,16 @@ def finish_job(
     session.add_all(JobRender(job_id=claim.job_id, iteration=i, png=png)
                     for i, png in sorted(renders.items()))
     _close_open_events(session, claim.job_id, now)
+    _drop_inputs(session, claim.job_id)
 
 
 def fail_job(*, session: Session, claim: Claim, error: str) -> None:
     now = utcnow()
-    session.execute(update(Job).where(*_owned(claim)).values(
+    res = session.execute(update(Job).where(*_owned(claim)).values(
         state=FAILED, error=error, finished_at=now, heartbeat_at=now))
     _close_open_events(session, claim.job_id, now)
+    if res.rowcount == 1:
+        _drop_inputs(session, claim.job_id)
 
 
 def release_stale_jobs(*, session: Session, stale_after: timedelta) -> list[tuple[str, str]]:

@@ -98,6 +98,14 @@ def test_inputs_and_gallery_snapshot_travel_through_sql(tmp_path: Path, db_url: 
     assert images == worker.jobs_dir / job_id / "images"
     assert sorted(p.name for p in images.iterdir()) == sorted(p.name for p in api_images.iterdir())
     assert all((images / p.name).read_bytes() == p.read_bytes() for p in api_images.iterdir())
+    # Once the job is over, its images leave the database.
+    from service.crud.transfer import input_names
+
+    with session_scope(db_url) as s:
+        assert len(input_names(session=s, job_id=job_id)) == 4
+        assert crud.cancel_job(session=s, job_id=job_id)
+    with session_scope(db_url) as s:
+        assert input_names(session=s, job_id=job_id) == []
 
 
 @pytest.mark.slow
@@ -128,3 +136,7 @@ def test_job_runs_on_a_worker_with_its_own_data_folder(
     assert (hosts["worker"].gallery_dir / "snapshot.json").is_file()
     assert (hosts["worker"].jobs_dir / job_id / "images").is_dir()
     assert not api.gallery_dir.exists()
+    from service.crud.transfer import input_names
+
+    with session_scope(fresh_pg_url) as s:
+        assert input_names(session=s, job_id=job_id) == []  # dropped once it succeeded
