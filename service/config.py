@@ -7,12 +7,13 @@ environment themselves.
 
 from __future__ import annotations
 
+import json
 from functools import lru_cache
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
 
 from pydantic import Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 
 class Settings(BaseSettings):
@@ -50,6 +51,16 @@ class Settings(BaseSettings):
         None, description="Bearer token for admin API routes; unset disables them."
     )
     environment: Literal["development", "production"] = "development"
+    require_api_keys: bool | None = Field(
+        None,
+        description="Whether /jobs needs 'Authorization: Bearer <API key>' (keys from "
+                    "`geoloc api-key create`); default: yes in production, no in development.",
+    )
+    datasets_dir: Path | None = Field(
+        None,
+        description="The only folder POST /evaluations may read datasets from (as the workers "
+                    "see it); unset disables evaluations through the API.",
+    )
     # Upload caps of POST /jobs: the body is streamed to disk and the zip checked member by member
     # against these before anything is extracted (zip bombs, oversize archives).
     upload_max_bytes: int = Field(1 << 30, gt=0, description="Largest accepted upload (bytes).")
@@ -57,9 +68,31 @@ class Settings(BaseSettings):
         4 << 30, gt=0, description="Largest total uncompressed size of an uploaded zip (bytes)."
     )
     upload_max_members: int = Field(1000, gt=0, description="Most members in an uploaded zip.")
+    upload_max_image_pixels: int = Field(
+        50_000_000, gt=0,
+        description="Most pixels of one uploaded image, read from its header before decoding.",
+    )
+    task_soft_time_limit_s: int = Field(
+        4 * 3600, gt=0,
+        description="Seconds a job may run before it is failed with SoftTimeLimitExceeded.",
+    )
+    task_time_limit_s: int = Field(
+        4 * 3600 + 600, gt=0,
+        description="Seconds after which a job's worker process is killed (past the soft "
+                    "limit; must stay below the broker's 6 h visibility timeout).",
+    )
     public_base_url: str | None = Field(
         None,
-        description="Base of the URLs the API returns (behind a proxy); default: the request's.",
+        description=(
+            "Base of the absolute URLs the API returns (e.g. https://geoloc.example.org). "
+            "Unset: the request's own base when its Host is in GEOLOC_ALLOWED_HOSTS, else "
+            "URLs relative to the API root (never a host the client made up)."
+        ),
+    )
+    allowed_hosts: Annotated[list[str], NoDecode] = Field(
+        ["localhost", "127.0.0.1", "::1"],
+        description="Host names whose requests get absolute URLs built from their Host header "
+                    "(JSON list or comma-separated), when GEOLOC_PUBLIC_BASE_URL is unset.",
     )
 
     @field_validator("database_url", "broker_url", mode="before")
@@ -67,11 +100,36 @@ class Settings(BaseSettings):
     def _empty_is_unset(cls, v: object) -> object:
         return None if isinstance(v, str) and not v.strip() else v
 
+    @field_validator("allowed_hosts", mode="before")
+    @classmethod
+    def _comma_separated(cls, v: object) -> object:
+        if isinstance(v, str):
+            if v.strip().startswith("["):
+                return json.loads(v)
+            return [h.strip() for h in v.split(",") if h.strip()]
+        return v
+
+    @model_validator(mode="after")
+    def _time_limits_in_order(self) -> Settings:
+        if self.task_time_limit_s <= self.task_soft_time_limit_s:
+            raise ValueError("GEOLOC_TASK_TIME_LIMIT_S must exceed GEOLOC_TASK_SOFT_TIME_LIMIT_S")
+        return self
+
     @model_validator(mode="after")
     def _no_placeholder_secrets_in_production(self) -> Settings:
-        if self.environment == "production" and self.admin_token in (None, "", "changethis"):
-            raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production")
+        if self.environment == "production" and (
+            (self.admin_token or "").strip() in ("", "changethis")
+            or self.admin_token != (self.admin_token or "").strip()
+        ):
+            raise ValueError("GEOLOC_ADMIN_TOKEN must be set to a real secret in production "
+                             "(not blank, no surrounding whitespace)")
         return self
+
+    @property
+    def api_keys_required(self) -> bool:
+        if self.require_api_keys is not None:
+            return self.require_api_keys
+        return self.environment == "production"
 
     @property
     def resolved_database_url(self) -> str:

@@ -28,6 +28,7 @@ from service.crud import evaluations as eval_crud
 from service.crud import jobs as crud
 from service.db import session_scope
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
+from worker import job_io
 
 log = logging.getLogger(__name__)
 
@@ -93,12 +94,18 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
     job_dir = settings.jobs_dir / job_id
     try:
         with _heartbeat(beat, lost):
+            # No shared disk needed: the gallery and the job's images come from SQL when this
+            # worker's data folder lacks them (worker.job_io).
+            job_io.sync_gallery(settings)
             if claim.kind == KIND_LOCALIZE:
+                job_io.ensure_inputs(settings, job_id)
                 result, renders = _localize(job_dir, claim.options, progress, settings)
             elif claim.kind == KIND_INDEX_GALLERY:
                 result, renders = _index_gallery(claim.options, settings, progress), {}
+                job_io.publish_gallery(settings)
             elif claim.kind == KIND_REMOVE_TILES:
                 result, renders = _remove_tiles(claim.options, settings, progress), {}
+                job_io.publish_gallery(settings)
             else:
                 raise ValueError(f"unknown job kind {claim.kind!r}")
             with session_scope(url) as s:
@@ -106,6 +113,8 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
         return "succeeded"
     except crud.ClaimLost as exc:
         log.info("job %s: stopped, %s", job_id, exc)
+        if exc.state in ("cancelled", None):  # cancelled or deleted: its files go with it
+            remove_job_files(job_id, settings)
         return exc.state or "gone"
     except Exception as exc:
         log.exception("job %s failed", job_id)
@@ -134,7 +143,9 @@ def _localize(
     except ImportError as exc:
         raise _Unavailable(f"pipeline not available: {exc}") from exc
     # The job directory is the pipeline's work dir: render paths are relative to it.
-    result = localize_scene(job_dir / "images", job_dir, options, progress)
+    result = localize_scene(
+        job_dir / "images", job_dir, options, progress, device=settings.resolved_device
+    )
     result = _annotate(result, job_dir, options, settings)
     renders = {
         it.iteration: (job_dir / it.render_path).read_bytes()
@@ -266,9 +277,10 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
                                                dict(sc.truth)))
         if not rows:
             raise DatasetError(f"{root}: no scenes found ({layout} layout)")
-    except (DatasetError, OSError) as exc:
+    except Exception as exc:  # whatever the dataset holds, the evaluation ends with a reason
+        error = str(exc) if isinstance(exc, DatasetError | OSError) else _reason(exc)
         with session_scope(url) as s:
-            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=str(exc))
+            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=error)
         return []
     with session_scope(url) as s:
         eval_crud.add_scenes(session=s, evaluation_id=evaluation_id, scenes=rows)

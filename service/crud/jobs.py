@@ -24,6 +24,7 @@ from service.models.jobs import (
     TERMINAL_STATES,
     Job,
     JobEvent,
+    JobInput,
     JobRender,
     JobResult,
 )
@@ -41,9 +42,10 @@ def new_id() -> str:
 def create_job(
     *, session: Session, job_id: str, kind: str, options: dict[str, Any],
     images: list[str] | None = None, ignored: list[str] | None = None,
+    client_id: int | None = None,
 ) -> Job:
     job = Job(id=job_id, kind=kind, state=QUEUED, progress=0.0, options=options,
-              images=images or [], ignored=ignored or [], attempts=0)
+              images=images or [], ignored=ignored or [], attempts=0, client_id=client_id)
     session.add(job)
     session.flush()
     return job
@@ -56,10 +58,14 @@ def get_job(*, session: Session, job_id: str, with_details: bool = False) -> Job
     return session.scalars(stmt).one_or_none()
 
 
-def list_jobs(*, session: Session, limit: int, offset: int) -> tuple[list[Job], int]:
-    total = session.scalar(select(func.count()).select_from(Job)) or 0
+def list_jobs(*, session: Session, limit: int, offset: int,
+              client_id: int | None = None) -> tuple[list[Job], int]:
+    """Jobs newest first; only ``client_id``'s when given."""
+    where = [Job.client_id == client_id] if client_id is not None else []
+    total = session.scalar(select(func.count()).select_from(Job).where(*where)) or 0
     rows = session.scalars(
-        select(Job).order_by(Job.created_at.desc(), Job.id).limit(limit).offset(offset)
+        select(Job).where(*where).order_by(Job.created_at.desc(), Job.id)
+        .limit(limit).offset(offset)
     ).all()
     return list(rows), total
 
@@ -75,12 +81,19 @@ def cancel_job(*, session: Session, job_id: str) -> bool:
         .values(state=CANCELLED, finished_at=utcnow(), error="cancelled by request")
     )
     _close_open_events(session, job_id)
+    if res.rowcount == 1:
+        _drop_inputs(session, job_id)
     return res.rowcount == 1
+
+
+def _drop_inputs(session: Session, job_id: str) -> None:
+    """A finished job's input images leave the database (``job.images`` keeps their names)."""
+    session.execute(delete(JobInput).where(JobInput.job_id == job_id))
 
 
 def delete_job(*, session: Session, job_id: str) -> None:
     # Explicit child deletes: SQLite enforces ON DELETE CASCADE only with the pragma on.
-    for model in (JobRender, JobResult, JobEvent):
+    for model in (JobRender, JobResult, JobEvent, JobInput):
         session.execute(delete(model).where(model.job_id == job_id))
     session.execute(delete(Job).where(Job.id == job_id))
 
@@ -153,6 +166,7 @@ def claim_job(
         session.execute(update(Job).where(Job.id == job_id).values(
             state=FAILED, finished_at=now,
             error=f"gave up after {job.attempts} attempts (the worker died each time)"))
+        _drop_inputs(session, job_id)
         return None
     token, attempt, kind, options = uuid.uuid4().hex, job.attempts + 1, job.kind, job.options
     cond = Job.claim_token.is_(None) if job.claim_token is None else (
@@ -228,13 +242,16 @@ def finish_job(
     session.add_all(JobRender(job_id=claim.job_id, iteration=i, png=png)
                     for i, png in sorted(renders.items()))
     _close_open_events(session, claim.job_id, now)
+    _drop_inputs(session, claim.job_id)
 
 
 def fail_job(*, session: Session, claim: Claim, error: str) -> None:
     now = utcnow()
-    session.execute(update(Job).where(*_owned(claim)).values(
+    res = session.execute(update(Job).where(*_owned(claim)).values(
         state=FAILED, error=error, finished_at=now, heartbeat_at=now))
     _close_open_events(session, claim.job_id, now)
+    if res.rowcount == 1:
+        _drop_inputs(session, claim.job_id)
 
 
 def release_stale_jobs(*, session: Session, stale_after: timedelta) -> list[tuple[str, str]]:

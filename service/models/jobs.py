@@ -53,6 +53,9 @@ class Job(TimestampMixin, Base):
     ignored: Mapped[list[str]] = mapped_column(JSON, default=list)  # non-image members, skipped
     error: Mapped[str | None] = mapped_column(Text)
     task_id: Mapped[str | None] = mapped_column(String(64))  # Celery id, for revoke
+    # The API client that submitted it (None: admin, CLI or the open development mode).
+    client_id: Mapped[int | None] = mapped_column(
+        ForeignKey("api_clients.id", ondelete="SET NULL"), index=True)
     # Claim: the attempt that owns the job writes under its token; a re-run after a dead worker
     # takes a new token, so a late write from the old attempt matches nothing.
     attempts: Mapped[int] = mapped_column(Integer, default=0)
@@ -117,3 +120,16 @@ class JobRender(Base):
     job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
     iteration: Mapped[int] = mapped_column(Integer)
     png: Mapped[bytes] = mapped_column(LargeBinary)
+
+
+class JobInput(Base):
+    """One accepted image of a job's upload: the database carries a job's inputs to whichever
+    worker runs it (no shared disk between API and workers)."""
+
+    __tablename__ = "job_inputs"
+    __table_args__ = (UniqueConstraint("job_id", "name", name="uq_job_inputs_job_name"),)
+
+    id: Mapped[int] = mapped_column(Integer, primary_key=True, autoincrement=True)
+    job_id: Mapped[str] = mapped_column(ForeignKey("jobs.id", ondelete="CASCADE"), index=True)
+    name: Mapped[str] = mapped_column(String(200))
+    data: Mapped[bytes] = mapped_column(LargeBinary)
