@@ -156,25 +156,22 @@ def verify_candidates(
                 best = (m, cam)
         assert best is not None
         out.append(Verification(hit.tile_id, best[0], view=best[1]))
-    counts = [v.match.inliers for v in out]
+    # The scene-centre check first: the margin is then taken over the plausible candidates only,
+    # so a neighbour tile that shares half the scene cannot veto the one cut around it.
+    plausible = [_centre_check(v, state, config, size) for v in out]
+    counts = [v.match.inliers if ok == "" else 0 for v, ok in zip(out, plausible, strict=True)]
     for i, v in enumerate(out):
         others = max((c for j, c in enumerate(counts) if j != i), default=0)
         if not v.match.accepted(config.matching):
             v.reason = f"{v.match.inliers} inliers < N_m={config.matching.min_inliers}"
             continue
+        if plausible[i]:
+            v.reason = plausible[i]
+            continue
         if v.match.inliers < config.margin * others:
             v.reason = f"{v.match.inliers} inliers < {config.margin:g} x {others} (best other)"
             continue
         assert v.view is not None and v.match.similarity is not None
-        if config.centre_window is not None and state.centre_xy is not None:
-            px = v.view.plane_to_pixel(np.asarray(state.centre_xy)[None], size, size)[0]
-            uv = (v.match.similarity[:, :2] @ px + v.match.similarity[:, 2]) / size
-            if np.max(np.abs(uv - 0.5)) > config.centre_window:
-                v.reason = (
-                    f"scene centre maps to ({uv[0]:.2f}, {uv[1]:.2f}) of the tile, outside its "
-                    f"central ±{config.centre_window:g}"
-                )
-                continue
         v.verified = True
         cand = camera_from_alignment(v.view, v.match.similarity, size, size)
         check = verify_pose(
@@ -189,6 +186,24 @@ def verify_candidates(
         else:
             v.reason = f"pose check failed: Δd={check.delta_d:.2f}, Δθ={check.delta_theta_deg:.1f}°"
     return out
+
+
+def _centre_check(
+    v: Verification, state: IterationState, config: RefinementConfig, size: int
+) -> str:
+    """'' when the tile shows the scene centre within the centre window, else the reason."""
+    if v.match.similarity is None or v.view is None:
+        return "no alignment"
+    if config.centre_window is None or state.centre_xy is None:
+        return ""
+    px = v.view.plane_to_pixel(np.asarray(state.centre_xy)[None], size, size)[0]
+    uv = (v.match.similarity[:, :2] @ px + v.match.similarity[:, 2]) / size
+    if np.max(np.abs(uv - 0.5)) > config.centre_window:
+        return (
+            f"scene centre maps to ({uv[0]:.2f}, {uv[1]:.2f}) of the tile, outside its central "
+            f"±{config.centre_window:g}"
+        )
+    return ""
 
 
 def refine(
