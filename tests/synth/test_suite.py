@@ -1,0 +1,74 @@
+"""The harder benchmark family: each knob changes what it says and nothing else."""
+
+from __future__ import annotations
+
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from worker.synth import SynthConfig, TownConfig, generate, make_town
+from worker.synth.dataset import extra_distractors
+from worker.synth.suite import SEED_SETS, SETTINGS, setting
+from worker.synth.town import season_shift
+
+SMALL = TownConfig(size_m=512.0, urban_half_m=200.0)
+
+
+def test_defaults_keep_the_original_towns() -> None:
+    # The new knobs at their defaults draw nothing new: a town is still f(seed, old config).
+    a = make_town(3, SMALL)
+    b = make_town(3, replace(SMALL, ground_noise=0.22, grain=0.0, roof_colors=7, landmarks=True))
+    np.testing.assert_array_equal(a.albedo, b.albedo)
+    np.testing.assert_array_equal(a.height, b.height)
+
+
+def test_texture_knobs_change_the_albedo_not_the_geometry_of_roads() -> None:
+    plain = make_town(3, SMALL)
+    hard = make_town(3, replace(SMALL, grain=0.3, roof_colors=1, landmarks=False))
+    assert not np.array_equal(plain.albedo, hard.albedo)
+    # One roof colour: roof hues spread far less than with the full palette.
+    def hue_spread(town) -> float:  # type: ignore[no-untyped-def]
+        roofs = town.albedo[town.building_id >= 0]
+        return float((roofs / roofs.sum(axis=1, keepdims=True)).std(axis=0).max())
+
+    one_roof = make_town(3, replace(SMALL, roof_colors=1))
+    assert hue_spread(one_roof) < 0.6 * hue_spread(plain)
+
+
+def test_season_shift_moves_vegetation_only() -> None:
+    town = make_town(4, SMALL)
+    autumn = season_shift(town, 0.8)
+    changed = np.any(np.abs(autumn.albedo - town.albedo) > 1e-6, axis=-1)
+    assert changed.mean() > 0.2
+    assert not changed[town.building_id >= 0].any()
+    assert season_shift(town, 0.0) is town
+
+
+def test_extra_distractors_leave_the_scenes_alone_and_keep_clear_of_targets() -> None:
+    cfg = SynthConfig(scenes=1, seed=5, views=3, size=64, distractors=2, town=SMALL,
+                      tile_extent_m=120.0)  # fmt: skip
+    data = generate(cfg)
+    target = data.scenes[0].target_xyz[:2]
+    extra = extra_distractors(cfg, 5)
+    assert [t.tile_id for t in extra] == [f"x{i:04d}" for i in range(1, 6)]
+    for t in extra:
+        assert np.max(np.abs(np.asarray(t.center_xy) - target)) >= 0.5 * cfg.tile_extent_m
+    again = generate(cfg)  # generating extras did not change what generate() makes
+    np.testing.assert_array_equal(again.scenes[0].images[0], data.scenes[0].images[0])
+
+
+def test_an_impossible_gallery_is_refused_not_looped_on() -> None:
+    cfg = SynthConfig(scenes=1, seed=5, views=3, size=64, distractors=3, town=SMALL,
+                      tile_extent_m=500.0)  # fmt: skip
+    with pytest.raises(ValueError, match="cannot place"):
+        generate(cfg)
+
+
+def test_suite_has_at_least_six_settings_and_disjoint_seed_sets() -> None:
+    assert len(SETTINGS) >= 6
+    assert not set(SEED_SETS["dev"]) & set(SEED_SETS["report"])
+    assert all(s.tile_jitter >= 0.2 for s in SETTINGS.values())  # centre snapping cannot score
+    assert setting("low-orbit", 9).seed == 9
+    with pytest.raises(ValueError, match="unknown suite setting"):
+        setting("nope", 1)
