@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import importlib
+import logging
+import os
 import pkgutil
 import sys
+from importlib.metadata import PackageNotFoundError, version
 
 import click
 from pydantic import ValidationError
@@ -12,10 +15,37 @@ from pydantic import ValidationError
 from service.config import Settings, get_settings
 
 
+def package_version() -> str:
+    try:
+        return version("geoloc")
+    except PackageNotFoundError:  # run from a checkout that was never installed
+        return "unknown (not installed)"
+
+
+def configure_logging(verbose: int, quiet: bool) -> None:
+    """Log records to stderr: warnings by default, -v info, -vv debug, --quiet errors only."""
+    level = logging.ERROR if quiet else (logging.WARNING, logging.INFO, logging.DEBUG)[
+        min(verbose, 2)]
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s",
+                        stream=sys.stderr, force=True)
+
+
 @click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.version_option(package_version(), "--version", prog_name="geoloc",
+                      message="%(prog)s %(version)s")
+@click.option("-v", "--verbose", count=True,
+              help="More log output on stderr (-v info, -vv debug).")
+@click.option("-q", "--quiet", is_flag=True,
+              help="Only errors on stderr: no progress bars, no warnings.")
 @click.pass_context
-def cli(ctx: click.Context) -> None:
+def cli(ctx: click.Context, verbose: int, quiet: bool) -> None:
     """Training-free UAV-to-satellite geo-localization by iterative rendering."""
+    if verbose and quiet:
+        raise click.UsageError("--verbose and --quiet exclude each other")
+    configure_logging(verbose, quiet)
+    ctx.meta["geoloc.quiet"] = quiet
+    if quiet:
+        os.environ["TQDM_DISABLE"] = "1"  # every command's progress bars
     try:
         ctx.obj = get_settings()
     except ValidationError as exc:

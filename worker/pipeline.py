@@ -16,14 +16,13 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields, replace
+from dataclasses import field, make_dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import cv2
 import numpy as np
 
-from worker.localize.consistency_fusion import FusionMode
 from worker.localize.geofix import TileGeoRef, convergence_point, locate
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
@@ -42,109 +41,32 @@ from worker.localize.refinement import (
     refine,
     rerank_by_inliers,
 )
+from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
 
-Mode = Literal["single", "mean", "render", "full"]
 Progress = Callable[[str, float, dict], Any]
-MODES = ("single", "mean", "render", "full")
+__all__ = ["MODES", "PRESETS", "PipelineConfig", "PipelineError", "localize_scene"]
 
 
 class PipelineError(RuntimeError):
     """The scene cannot be localized; the message is the reason stored with the job."""
 
 
-# Named presets (hloc-style). "paper" is the paper's §IV-B values, our defaults. "cpu" is
-# measured by bench/modes.py on 24 synthetic scenes with 400-step CPU splats at 256 px: there
-# the true tile's verified inliers (21-35) stand far above any wrong tile's (<= 6) but below the
-# paper's N_m = 50, so nothing verifies and refinement never moves; N_m = 15 with K = 50 lifts
-# R@1 from 12.5 % to 91.7 % (K = 100 adds nothing, K = 25 gives 58 %), and re-ranking the final
-# top-K by verified inliers to 95.8 %, for about 4 s of retrieval per scene. Those runs trained
-# 400 splat steps without a Gaussian budget, which the preset keeps: with the trainer's default
-# budget (0.4 per pixel, ~25k Gaussians at 256 px) the same 24 scenes gave R@1 87.5 %.
-PRESETS: dict[str, dict[str, Any]] = {
-    "paper": {},
-    "cpu": {
-        "top_k": 50,
-        "min_inliers": 15,
-        "rerank": "inliers",
-        "splat_iterations": 400,
-        "splat_max_gaussians": 300_000,
-    },
-}
-
-
-@dataclass(frozen=True)
-class PipelineConfig:
-    preset: str = "paper"
-    mode: Mode = "full"
-    views: int | None = 50  # N_v, sampled evenly
-    iterations: int = 2  # T
-    top_k: int = 10  # K
-    fusion: FusionMode = "both"
-    interpolation: float = 0.8  # a
-    lambda_s: float = 0.5
-    min_inliers: int = 50  # N_m
-    render_size: int = 384
-    work_size: int | None = 512  # drone images are downscaled to this for SfM and training
-    splat_iterations: int | None = None  # None: the trainer's measured CPU default
-    splat_max_gaussians: int | None = None  # None: the trainer's per-pixel CPU budget
-    seed: int = 0  # picks the drone image behind f_0
-    ranking_size: int = 100
-    extractor: str | None = None  # must match the gallery's; None: the gallery's
-    prior: dict[str, float] | None = None  # {"lat", "lon", "radius_m"}: only tiles within it
-    reuse: bool = True  # keep a finished reconstruction + splats of the same input and settings
-    rerank: Literal["none", "inliers"] = "none"  # final order: fused cosine, or verified first
-    # Ours, measured on bench/modes.py --suite (paper behaviour at these defaults):
-    initial: Literal["single", "mean"] = "single"  # f0 of Eq. 8: one drone image or their mean
-    extent_factors: tuple[float, ...] = (1.0,)  # T=0 verified at these multiples of Eq. 7's
-    margin: float = 0.0  # verified: >= N_m inliers and >= margin x the best other candidate's
-    centre_window: float | None = None  # verified: scene centre within ± this of the tile middle
-    drone_candidates: bool = False  # also verify the drone images' own top-K tiles
-    fallback: Literal["fused", "rrf"] = "fused"  # order of unverified tiles (rrf: + drone mean)
+class _PipelineConfigMethods:
+    """What ``PipelineConfig`` adds to its fields, which ``worker.options.OPTIONS`` defines."""
 
     @classmethod
     def from_options(cls, options: dict[str, Any] | None) -> PipelineConfig:
-        """Validated config from a job's JSON options; unknown keys are an error, not ignored."""
-        # None means "not given" on every option surface (CLI flags, API fields): it must not
-        # override a preset's value.
-        options = {k: v for k, v in (options or {}).items() if v is not None}
-        preset = options.get("preset", "paper")
-        if preset not in PRESETS:
-            raise ValueError(f"unknown preset {preset!r}; known: {sorted(PRESETS)}")
-        options = {**PRESETS[preset], **options}
-        known = {f.name for f in fields(cls)}
-        unknown = sorted(set(options) - known)
-        if unknown:
-            raise ValueError(f"unknown option(s) {unknown}; known: {sorted(known)}")
-        cfg = cls(**options)
-        if cfg.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {cfg.mode!r}")
-        if cfg.fusion not in ("none", "self", "cross", "both"):
-            raise ValueError(f"fusion must be none|self|cross|both, got {cfg.fusion!r}")
-        if cfg.iterations < 0 or cfg.top_k < 1 or (cfg.views is not None and cfg.views < 1):
-            raise ValueError("iterations must be >= 0, top_k >= 1 and views >= 1")
-        if not 0.0 <= cfg.interpolation <= 1.0 or not 0.0 <= cfg.lambda_s <= 1.0:
-            raise ValueError("interpolation and lambda_s must be in [0, 1]")
-        if cfg.splat_max_gaussians is not None and cfg.splat_max_gaussians < 1000:
-            raise ValueError(f"splat_max_gaussians must be >= 1000, got {cfg.splat_max_gaussians}")
-        if cfg.initial not in ("single", "mean") or cfg.fallback not in ("fused", "rrf"):
-            raise ValueError("initial must be single|mean and fallback fused|rrf")
-        if not cfg.extent_factors or any(not 0.1 <= f <= 10 for f in cfg.extent_factors):
-            raise ValueError(f"extent_factors must be in [0.1, 10], got {cfg.extent_factors}")
-        if cfg.centre_window is not None and not 0.05 <= cfg.centre_window <= 5.0:
-            raise ValueError(f"centre_window must be in [0.05, 5], got {cfg.centre_window}")
-        if not 0.0 <= cfg.margin <= 10.0:
-            raise ValueError(f"margin must be in [0, 10], got {cfg.margin}")
-        if cfg.rerank not in ("none", "inliers"):
-            raise ValueError(f"rerank must be none|inliers, got {cfg.rerank!r}")
-        if cfg.prior is not None and (
-            set(cfg.prior) != {"lat", "lon", "radius_m"} or cfg.prior["radius_m"] <= 0
-        ):
-            raise ValueError("prior must be {lat, lon, radius_m} with radius_m > 0")
-        return cfg
+        """Validated config from a job's JSON options; unknown keys are an error, not ignored.
+
+        Defaults, then the preset's values, then the given ones (``None``: not given); every
+        value is checked by its row of ``worker.options.OPTIONS`` (``OptionError``, a
+        ``ValueError``, names the option and what it accepts).
+        """
+        return cls(**resolve(options))  # type: ignore[call-arg]
 
     def refinement(self) -> RefinementConfig:
         return RefinementConfig(
@@ -160,6 +82,18 @@ class PipelineConfig:
             margin=self.margin,
             centre_window=self.centre_window,
         )
+
+
+# The fields, their types and defaults come from the options table (each option defined once);
+# ``splat_iterations`` / ``splat_max_gaussians`` hold None for "auto" (the trainer's own) and
+# ``splat_max_gaussians`` 0 for "no budget".
+PipelineConfig = make_dataclass(
+    "PipelineConfig",
+    [(o.name, o.python_type, field(default=DEFAULTS[o.name])) for o in OPTIONS],
+    bases=(_PipelineConfigMethods,),
+    frozen=True,
+)
+PipelineConfig.__module__ = __name__
 
 
 class GalleryTiles:
@@ -430,6 +364,7 @@ def localize_scene(
 
 
 STAMP_NAME = "pipeline_stamp.json"
+UNBOUNDED_GAUSSIANS = 2**62  # the trainer's cap when splat_max_gaussians is 0 ("no budget")
 
 
 def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[str, Any]:
@@ -482,7 +417,9 @@ def _train_splats(
         )
         for v in record.views
     ]
-    tcfg = TrainConfig(max_gaussians=cfg.splat_max_gaussians, device=device)
+    # splat_max_gaussians: None is the trainer's per-pixel budget, 0 no budget at all.
+    budget = cfg.splat_max_gaussians
+    tcfg = TrainConfig(max_gaussians=UNBOUNDED_GAUSSIANS if budget == 0 else budget, device=device)
     if cfg.splat_iterations is not None:
         tcfg = replace(tcfg, iterations=cfg.splat_iterations)
     total = tcfg.iterations

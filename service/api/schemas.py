@@ -5,7 +5,9 @@ from __future__ import annotations
 from datetime import UTC, datetime
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, BaseModel, ConfigDict, Field
+from pydantic import AfterValidator, BaseModel, BeforeValidator, ConfigDict, Field, create_model
+
+from worker import options
 
 # SQLite hands back naive datetimes (stored as UTC): say so in the JSON, as PostgreSQL's do.
 UTCDateTime = Annotated[
@@ -14,44 +16,65 @@ UTCDateTime = Annotated[
 
 
 class Prior(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", allow_inf_nan=False)
 
-    lat: float = Field(ge=-90, le=90)
-    lon: float = Field(ge=-180, le=180)
-    radius_m: float = Field(gt=0, description="Search radius around the prior, metres.")
+    lat: float = Field(ge=options.PRIOR_LAT[0], le=options.PRIOR_LAT[1])
+    lon: float = Field(ge=options.PRIOR_LON[0], le=options.PRIOR_LON[1])
+    radius_m: float = Field(gt=0, le=options.PRIOR_MAX_RADIUS_M,
+                            description="Search radius around the prior, metres.")
 
 
-class JobOptions(BaseModel):
-    """The optional ``options`` form field of ``POST /jobs`` (JSON). Unknown keys are refused,
-    so that a typo is a 422 and not a silently ignored setting."""
+def _checked(option: options.Option) -> Any:
+    """The raw JSON value checked by the option's own ``check`` (the sentence CLI and worker
+    give too), then kept as sent: ``"auto"`` must not turn into ``None`` ("not given")."""
 
-    model_config = ConfigDict(extra="forbid")
+    def check(value: Any) -> Any:
+        if value is not None:
+            option.check(value)
+        return value
 
-    views: int | None = Field(None, ge=1, le=500, description="N_v: drone views used.")
-    iterations: int | None = Field(None, ge=0, le=50, description="T: refinement iterations.")
-    extractor: str | None = Field(None, max_length=100, description="Global feature extractor.")
-    mode: Literal["single", "mean", "render", "full"] | None = Field(
-        None, description="Pipeline mode (Table III ablation): single, mean, render or full."
-    )
-    preset: Literal["paper", "cpu"] | None = Field(
-        None, description="Named settings: the paper's (default) or measured CPU ones."
-    )
-    top_k: int | None = Field(None, ge=1, le=1000, description="K: candidates verified.")
-    min_inliers: int | None = Field(None, ge=4, le=10000, description="N_m: inliers to verify.")
-    fusion: Literal["none", "self", "cross", "both"] | None = Field(
-        None, description="Consistency terms used by the feature fusion (Eq. 11)."
-    )
-    splat_iterations: int | None = Field(
-        None, ge=1, le=30000, description="3DGS training steps (default: the measured CPU one)."
-    )
-    splat_max_gaussians: int | None = Field(
-        None, ge=1000, le=5_000_000,
-        description="3DGS Gaussian budget (default: 0.4 per training-image pixel).",
-    )
-    rerank: Literal["none", "inliers"] | None = Field(
-        None, description="Final order: fused cosine (paper) or verified tiles first."
-    )
-    prior: Prior | None = Field(None, description="Approximate location to restrict retrieval.")
+    return BeforeValidator(check)
+
+
+def _job_option_field(o: options.Option) -> tuple[Any, Any]:
+    base: Any = {"int": int, "float": float, "floats": list[float], "str": str, "bool": bool,
+                 "prior": Prior,
+                 "choice": Literal[o.choices] if o.choices else str}[o.kind]  # type: ignore[valid-type]
+    words = tuple(v for v in o.special if isinstance(v, str))
+    if words:
+        base = base | Literal[words]  # type: ignore[valid-type]
+    extra: dict[str, Any] = {"default": o.default}
+    if o.kind == "floats":
+        extra.update(default=list(o.default), minItems=1, maxItems=o.max_items,
+                     items={"type": "number", "minimum": o.min, "maximum": o.max})
+    else:
+        if o.min is not None:
+            extra["minimum"] = o.min
+        if o.max is not None:
+            extra["maximum"] = o.max
+    if o.max_length is not None:
+        extra["maxLength"] = o.max_length
+    desc = o.help
+    if o.kind in ("int", "float", "floats"):
+        desc += f" Accepts {o.bounds_text()}."
+    if o.default is None and o.none_means:
+        desc += f" Default: {o.none_means}."
+    if o.name in options.PAPER and options.PAPER[o.name] != o.default:
+        desc += f" Paper preset: {options.PAPER[o.name]}."
+    return Annotated[base | None, _checked(o)], Field(None, description=desc,
+                                                      json_schema_extra=extra)
+
+
+# The optional ``options`` form field of ``POST /jobs`` (JSON), one field per row of
+# ``worker.options.OPTIONS`` that the API exposes. A field left out (or null) is "not given":
+# the preset's value, then the table's default, applies (the schema's ``default`` says which).
+# Unknown keys are refused, so that a typo is a 422 and not a silently ignored setting.
+JobOptions = create_model(
+    "JobOptions",
+    __config__=ConfigDict(extra="forbid", allow_inf_nan=False),
+    __doc__="Options of a localization job; every one is also a `geoloc localize` flag.",
+    **{o.name: _job_option_field(o) for o in options.on("api")},
+)
 
 
 class JobCreated(BaseModel):

@@ -51,36 +51,58 @@ def _multipart(zip_path: Path, options: dict[str, Any]) -> tuple[bytes, str]:
 
 
 def _follow(base: str, job_id: str, timeout_s: float) -> dict[str, Any]:
-    deadline, last = time.monotonic() + timeout_s, ""
-    while time.monotonic() < deadline:
-        _, job = _request("GET", f"{base}/jobs/{job_id}")
-        it = f" iteration {job['iteration']}" if job.get("iteration") is not None else ""
-        line = f"  {job['state']:<15}{it:<13} {100 * job['progress']:5.1f}%"
-        if line != last:
-            click.echo(line)
-            last = line
-        if job["state"] in ("succeeded", "failed", "cancelled"):
-            return job
-        time.sleep(0.5)
+    """Poll the job until it ends; one progress bar (with ETA) per stage on stderr."""
+    from tqdm import tqdm
+
+    deadline, state, bar = time.monotonic() + timeout_s, None, None
+    try:
+        while time.monotonic() < deadline:
+            _, job = _request("GET", f"{base}/jobs/{job_id}")
+            if job["state"] != state:
+                if bar is not None:
+                    bar.close()
+                state = job["state"]
+                bar = tqdm(total=100, desc=f"  {state}", unit="%", file=sys.stderr,
+                           bar_format="{desc}: {percentage:3.0f}%|{bar}| [{elapsed}<{remaining}]"
+                           "{postfix}")
+            assert bar is not None
+            bar.update(max(0.0, round(100 * job["progress"], 1) - bar.n))
+            if job.get("iteration") is not None:
+                bar.set_postfix_str(f"iteration {job['iteration']}")
+            if state in ("succeeded", "failed", "cancelled"):
+                return job
+            time.sleep(0.5)
+    finally:
+        if bar is not None:
+            bar.close()
     raise click.ClickException(f"job {job_id} did not finish within {timeout_s:.0f} s")
+
+
+# The demo's scene. SfM on the synthetic orbit needs about 20 views at 256 px
+# (bench/reconstruct.py): fewer fail and the job falls back to the single-image path. The job is
+# submitted with the default configuration (worker/options.py) and nothing else but the views;
+# tests/test_demo.py localizes this same scene with it and asserts the true tile at rank 1.
+DEMO_VIEWS = 24
+DEMO_SIZE = 256
+
+
+def demo_synth_config(views: int = DEMO_VIEWS) -> Any:
+    from worker.synth import SynthConfig
+
+    return SynthConfig(scenes=1, views=views, size=DEMO_SIZE)
 
 
 @click.command("demo")
 @click.option("--port", default=8765, show_default=True, help="Port of the demo API.")
-# SfM on the synthetic orbit needs about 20 views at 256 px (bench/reconstruct.py): fewer fail
-# and the job falls back to the single-image path.
-@click.option("--views", default=24, show_default=True, help="Drone views of the scene.")
-@click.option("--splat-iterations", default=600, show_default=True,
-              help="3DGS steps; the pipeline default is longer, the demo favours a quick run.")
+@click.option("--views", default=DEMO_VIEWS, show_default=True, type=click.IntRange(3, 500),
+              help="Drone views of the scene.")
 @click.option("--timeout", "timeout_s", default=1800.0, show_default=True,
               help="Seconds to wait for the job.")
 @click.pass_obj
-def command(
-    settings: Settings, port: int, views: int, splat_iterations: int, timeout_s: float
-) -> None:
+def command(settings: Settings, port: int, views: int, timeout_s: float) -> None:
     """Run the main job end to end on a generated synthetic scene."""
     from worker.datasets import open_dataset
-    from worker.synth import SynthConfig, make_dataset
+    from worker.synth import make_dataset
 
     root = (settings.data_dir / "demo").resolve()
     shutil.rmtree(root, ignore_errors=True)
@@ -88,7 +110,7 @@ def command(
     data_dir.mkdir(parents=True)
     click.echo(f"demo directory: {root}")
     click.echo("1/5 generating a synthetic town: gallery and one drone scene ...")
-    make_dataset(root / "dataset", SynthConfig(scenes=1, views=views, size=256))
+    make_dataset(root / "dataset", demo_synth_config(views))
     ds = open_dataset(root / "dataset", "university1652")
     scene = ds.scenes[0]
     zip_path = root / "scene.zip"
@@ -122,18 +144,20 @@ def command(
         _, gallery = _request("GET", f"{base}/gallery")
         click.echo(f"  gallery: {gallery}")
         click.echo(f"4/5 submitting {len(scene.images)} drone views of scene {scene.scene_id} ...")
-        payload, ctype = _multipart(
-            zip_path, {"views": views, "splat_iterations": splat_iterations}
-        )
+        payload, ctype = _multipart(zip_path, {"views": views})  # the default configuration
         status, body = _request("POST", f"{base}/jobs", payload, {"Content-Type": ctype})
         if status != 202:
             raise click.ClickException(f"job refused ({status}): {body}")
         job = _follow(base, body["id"], timeout_s)
         click.echo("5/5 result")
-        _report(job, scene.true_tile, base)
+        rank = _report(job, scene)
         if job["state"] != "succeeded":
             raise click.ClickException(f"the job {job['state']}: {job['error']} "
                                        f"(logs in {root})")
+        if rank != 1:
+            raise click.ClickException(
+                f"the true tile {scene.true_tile} is at rank {rank or 'none'}, not 1: the "
+                f"default configuration missed it on the demo scene (logs in {root})")
     finally:
         for p in procs:
             _stop(p)
@@ -153,20 +177,33 @@ def _wait_healthy(base: str, procs: list[subprocess.Popen[bytes]], root: Path) -
     raise click.ClickException(f"the API did not become healthy; see {root / 'api.log'}")
 
 
-def _report(job: dict[str, Any], true_tile: str, base: str) -> None:
+def _report(job: dict[str, Any], scene: Any) -> int | None:
+    """Print the result; the true tile's rank in the job's ranking (None: not in it)."""
+    from worker.geo import distance_m
+
     click.echo(f"  job {job['id']}: {job['state']}  stage seconds: "
                + ", ".join(f"{k} {v:.1f}" for k, v in job["stage_timings"].items()))
     res = job.get("result")
     if not res:
-        return
-    loc = res.get("location")
-    click.echo(f"  top tile {res['top_tile_id']} (true tile {true_tile}), score "
-               f"{res['top_score']:.3f}")
-    if loc:
-        click.echo(f"  location lat {loc['lat']:.6f} lon {loc['lon']:.6f} "
-                   f"± {loc['uncertainty_m'] or float('nan'):.1f} m")
+        return None
     for it in res["iterations"]:
         click.echo(f"  iteration {it['iteration']}: render {it['render_url'] or '-'}")
+    for note in res["notes"]:
+        click.echo(f"  note: {note}")
+    ids = [t["tile_id"] for t in res["ranking"]]
+    rank = ids.index(scene.true_tile) + 1 if scene.true_tile in ids else None
+    click.echo(f"  top tile {res['top_tile_id']}, score {res['top_score']:.3f}; the true tile "
+               f"{scene.true_tile} is at rank {rank or f'> {len(ids)}'}")
+    loc = res.get("location")
+    if loc:
+        unc = "" if loc["uncertainty_m"] is None else f" ± {loc['uncertainty_m']:.1f} m"
+        click.echo(f"  location lat {loc['lat']:.6f} lon {loc['lon']:.6f}{unc}")
+        if "lat" in scene.truth:
+            err = distance_m(scene.truth["lat"], scene.truth["lon"], loc["lat"], loc["lon"])
+            click.echo(f"  error of the fix: {err:.1f} m from the true target")
+    else:
+        click.echo("  no location: the top tile has no geo-reference")
+    return rank
 
 
 def _stop(p: subprocess.Popen[bytes]) -> None:

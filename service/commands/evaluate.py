@@ -3,82 +3,56 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import click
 
+from service.commands._common import given_options, job_options, open_gallery
 from service.config import Settings
 
 
 @click.command("evaluate")
 @click.argument("dataset_root", type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--layout", type=click.Choice(["university1652", "sues200"]), required=True)
-@click.option("--views", type=int, default=50, show_default=True, help="N_v per scene.")
 @click.option(
     "--height",
     type=click.Choice(["150", "200", "250", "300"]),
     default=None,
     help="SUES-200 flight height (default 300).",
 )
-@click.option(
-    "--mode",
-    "modes",
-    multiple=True,
-    type=click.Choice(["single", "mean", "render", "full"]),
-    default=("full",),
-    show_default=True,
-    help="Repeat to evaluate several modes.",
-)
-@click.option("--iterations", type=int, default=2, show_default=True)
-@click.option("--fusion", type=click.Choice(["none", "self", "cross", "both"]), default="both")
-@click.option("--preset", type=click.Choice(["paper", "cpu"]), default="paper", show_default=True)
-@click.option("--top-k", type=int, default=None, help="K (preset's).")
-@click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
-@click.option("--splat-iterations", type=int, default=None)
-@click.option(
-    "--splat-max-gaussians", type=int, default=None,
-    help="3DGS Gaussian budget (default: 0.4 per training pixel).",
-)
-@click.option("--limit", type=int, default=None, help="Only the first N scenes.")
-@click.option("--out", "out_dir", type=click.Path(path_type=Path), required=True)
-@click.pass_obj
+@job_options("evaluate", multiple=("mode",))
+@click.option("--limit", type=click.IntRange(min=1), default=None, help="Only the first N scenes.")
+@click.option("--out", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True)
+@click.pass_context
 def command(
-    settings: Settings,
+    ctx: click.Context,
     dataset_root: Path,
     layout: str,
-    views: int,
     height: str | None,
-    modes: tuple[str, ...],
-    iterations: int,
-    fusion: str,
-    preset: str,
-    top_k: int | None,
-    min_inliers: int | None,
-    splat_iterations: int | None,
-    splat_max_gaussians: int | None,
+    mode: tuple[str, ...],
     limit: int | None,
     out_dir: Path,
+    **_: Any,
 ) -> None:
     """Localize every scene (resumable) and write metrics.json, metrics.md and plots to --out."""
     from tqdm import tqdm
 
     from worker.datasets import DatasetError, open_dataset
     from worker.evaluate import run_scenes, write_report
-    from worker.gallery.store import Gallery
-    from worker.pipeline import localize_scene
+    from worker.pipeline import PipelineConfig, localize_scene
 
+    settings: Settings = ctx.obj
+    given = given_options(ctx, "evaluate")
+    given.pop("mode", None)
     try:
         ds = open_dataset(dataset_root, layout, int(height) if height else None)  # type: ignore[arg-type]
     except DatasetError as exc:
+        open_gallery(settings)  # a fresh data folder: say that first
         raise click.ClickException(str(exc)) from exc
+    gallery = open_gallery(settings, str(ds.gallery_dir.parent))
     scenes = list(ds.scenes[:limit] if limit else ds.scenes)
     if not scenes:
         raise click.ClickException(f"no scenes found under {dataset_root}")
-    gallery = Gallery.open(settings)
-    if not len(gallery):
-        raise click.ClickException(
-            f"no gallery indexed in {settings.gallery_dir}: run "
-            f"`geoloc index-gallery {ds.gallery_dir.parent}` first"
-        )
     missing = sorted({s.true_tile for s in scenes} - set(gallery.tile_ids()))
     if missing:
         click.echo(
@@ -95,26 +69,17 @@ def command(
 
     _refuse_other_options(out_dir, {
         "dataset_root": str(dataset_root.resolve()), "layout": layout, "height": height,
-        "extractor_id": gallery.extractor_id, "options": _effective({
-            "views": views, "iterations": iterations, "fusion": fusion, "preset": preset,
-            "splat_iterations": splat_iterations, "splat_max_gaussians": splat_max_gaussians,
-            "top_k": top_k, "min_inliers": min_inliers}),
+        "extractor_id": gallery.extractor_id, "options": _effective(given),
     })
     records = {}
-    for mode in modes:
-        options = {
-            "views": views,
-            "iterations": iterations,
-            "mode": mode,
-            "fusion": fusion,
-            "preset": preset,
-            "splat_iterations": splat_iterations,
-            "splat_max_gaussians": splat_max_gaussians,
-            # Unset (None) options are dropped by PipelineConfig: the preset's values stay.
-            "top_k": top_k,
-            "min_inliers": min_inliers,
-        }
-        bar = tqdm(total=len(scenes), desc=mode, unit="scene")
+    for m in dict.fromkeys(mode):  # each mode once, in the order given
+        # Options left unset stay unset: the preset's values, then the defaults, apply.
+        options = {**given, "mode": m}
+        try:
+            PipelineConfig.from_options(options)
+        except ValueError as exc:  # before any scene runs, not once per scene
+            raise click.BadParameter(str(exc)) from exc
+        bar = tqdm(total=len(scenes), desc=m, unit="scene")
 
         def localize(scene, options=options):  # type: ignore[no-untyped-def]
             # One work dir per scene: modes after the first reuse its reconstruction and splats.
@@ -128,7 +93,7 @@ def command(
             r = outcome.record
             bar.set_postfix(rank=r.get("rank"), skipped=outcome.skipped)
 
-        records[mode] = run_scenes(scenes, mode, out_dir, localize, tile_geo, done)
+        records[m] = run_scenes(scenes, m, out_dir, localize, tile_geo, done)
         bar.close()
     metrics = write_report(out_dir, records)
     click.echo((out_dir / "metrics.md").read_text())
@@ -142,6 +107,7 @@ RUN_FILE = "run.json"
 
 def _effective(options: dict) -> dict:
     """Every pipeline setting the records depend on (the preset's values filled in)."""
+    import json
     from dataclasses import asdict
 
     from worker.pipeline import PipelineConfig
@@ -149,9 +115,9 @@ def _effective(options: dict) -> dict:
     try:
         cfg = asdict(PipelineConfig.from_options(options))
     except ValueError as exc:
-        raise click.ClickException(str(exc)) from exc
+        raise click.BadParameter(str(exc)) from exc
     cfg.pop("mode")  # one folder holds several modes: each has its own records
-    return cfg
+    return json.loads(json.dumps(cfg))  # as run.json reads back (tuples are lists there)
 
 
 def _refuse_other_options(out_dir: Path, run: dict) -> None:

@@ -1,4 +1,8 @@
-"""``geoloc localize SCENE_DIR_OR_ZIP``: localize one scene against the indexed gallery."""
+"""``geoloc localize SCENE_DIR_OR_ZIP``: localize one scene against the indexed gallery.
+
+Every job option is a flag (``service.commands._common.job_options``, from the one table in
+``worker.options``); the flags below it are this command's own.
+"""
 
 from __future__ import annotations
 
@@ -6,50 +10,64 @@ import json
 import re
 import sys
 from pathlib import Path
+from typing import Any
 
 import click
 
+from service.commands._common import given_options, job_options, open_gallery
 from service.config import Settings
 
 
-def _progress(stage: str, fraction: float, detail: dict) -> None:
-    extra = f" iteration {detail['iteration']}" if "iteration" in detail else ""
-    click.echo(f"  {stage:<15}{extra:<13} {100 * fraction:5.1f}%", err=True)
+class ProgressReport:
+    """The pipeline's ``progress(stage, fraction, detail)`` on stderr: one line when a stage
+    starts, one tqdm bar with an ETA over the splat training steps; nothing when ``quiet``."""
+
+    def __init__(self, quiet: bool = False) -> None:
+        self.quiet = quiet
+        self.stage: str | None = None
+        self.bar: Any = None
+        self.iteration: int | None = None
+
+    def __call__(self, stage: str, fraction: float, detail: dict) -> None:
+        if self.quiet:
+            return
+        if stage != self.stage:
+            self.close()
+            self.stage, self.iteration = stage, None
+            if stage != "training":
+                click.echo(f"{stage} ...", err=True)
+        if stage == "training":
+            self._training(fraction, detail)
+        elif "iteration" in detail and detail["iteration"] != self.iteration:
+            self.iteration = detail["iteration"]
+            click.echo(f"  iteration {self.iteration}", err=True)
+
+    def _training(self, fraction: float, detail: dict) -> None:
+        from tqdm import tqdm
+
+        if self.bar is None:
+            total = detail.get("iterations")
+            self.bar = tqdm(total=total, desc="training splats", unit="step", file=sys.stderr,
+                            dynamic_ncols=True)
+        if "iteration" in detail:
+            self.bar.update(max(0, detail["iteration"] - self.bar.n))
+            self.bar.set_postfix(loss=f"{detail['loss']:.4f}", gaussians=detail["gaussians"],
+                                 refresh=False)
+        if fraction >= 1.0 and self.bar.total:
+            self.bar.update(self.bar.total - self.bar.n)  # closed when the next stage starts
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+            self.bar = None
 
 
 @click.command("localize")
 @click.argument("scene", type=click.Path(exists=True, path_type=Path))
-@click.option("--views", type=int, default=50, show_default=True, help="N_v, sampled evenly.")
-@click.option("--iterations", type=int, default=2, show_default=True, help="T.")
-@click.option(
-    "--mode",
-    type=click.Choice(["single", "mean", "render", "full"]),
-    default="full",
-    show_default=True,
-)
-@click.option(
-    "--fusion",
-    type=click.Choice(["none", "self", "cross", "both"]),
-    default="both",
-    show_default=True,
-)
-@click.option(
-    "--preset",
-    type=click.Choice(["paper", "cpu"]),
-    default="paper",
-    show_default=True,
-    help="paper: the paper's K/N_m; cpu: measured for CPU-trained splats.",
-)
-@click.option("--top-k", type=int, default=None, help="K candidates verified (preset's).")
-@click.option("--min-inliers", type=int, default=None, help="N_m (preset's).")
-@click.option("--splat-iterations", type=int, default=None, help="3DGS steps (default: measured).")
-@click.option(
-    "--splat-max-gaussians", type=int, default=None,
-    help="3DGS Gaussian budget (default: 0.4 per training pixel).",
-)
+@job_options("localize")
 @click.option(
     "--work-dir",
-    type=click.Path(path_type=Path),
+    type=click.Path(file_okay=False, path_type=Path),
     default=None,
     help="Run folder for the artefacts (default: ./geoloc-runs/<scene>/).",
 )
@@ -58,53 +76,34 @@ def _progress(stage: str, fraction: float, detail: dict) -> None:
     "--geojson", "geojson_path", type=click.Path(dir_okay=False, path_type=Path), default=None,
     help="Also write the fix and ranked tiles as an RFC 7946 GeoJSON file.",
 )
-@click.pass_obj
+@click.pass_context
 def command(
-    settings: Settings,
+    ctx: click.Context,
     scene: Path,
-    views: int,
-    iterations: int,
-    mode: str,
-    fusion: str,
-    preset: str,
-    top_k: int | None,
-    min_inliers: int | None,
-    splat_iterations: int | None,
-    splat_max_gaussians: int | None,
     work_dir: Path | None,
     as_json: bool,
     geojson_path: Path | None,
+    **_: Any,  # the job options, read with given_options
 ) -> None:
     """Localize the drone images of SCENE (a folder or a zip) in GEOLOC_DATA_DIR's gallery."""
-    from worker.gallery.store import Gallery
     from worker.pipeline import PipelineError, localize_scene
 
-    gallery = Gallery.open(settings)
-    if not len(gallery):
-        raise click.ClickException(
-            f"no gallery indexed in {settings.gallery_dir}: run `geoloc index-gallery` first"
-        )
-    options = {
-        "preset": preset,
-        "views": views,
-        "iterations": iterations,
-        "mode": mode,
-        "fusion": fusion,
-        "splat_iterations": splat_iterations,
-        "splat_max_gaussians": splat_max_gaussians,
-        # Unset (None) options are dropped by PipelineConfig: the preset's values stay.
-        "top_k": top_k,
-        "min_inliers": min_inliers,
-    }
+    settings: Settings = ctx.obj
+    options = given_options(ctx, "localize")
+    gallery = open_gallery(settings)
+    quiet = bool(ctx.find_root().meta.get("geoloc.quiet"))
     # A run folder that outlives the command: every path printed below exists afterwards.
     work_dir = (work_dir or Path("geoloc-runs") / _run_name(scene)).resolve()
+    progress = ProgressReport(quiet)
     try:
         extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
         result = localize_scene(
-            scene, work_dir, options, _progress, gallery=gallery, extractor=extractor
+            scene, work_dir, options, progress, gallery=gallery, extractor=extractor
         )
     except (PipelineError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
+    finally:
+        progress.close()
     result = _annotate(result, gallery, options, work_dir, geojson_path)
     (work_dir / "result.json").write_text(json.dumps(result.to_json(), indent=1) + "\n")
     out = result.to_json()
@@ -113,15 +112,20 @@ def command(
         json.dump(out, sys.stdout)
         sys.stdout.write("\n")
     else:
-        click.echo(f"mode {result.mode}; top tiles:")
-        for t in result.ranking[:5]:
-            click.echo(f"  {t.tile_id}  {t.score:.4f}")
-        if result.location is not None:
-            loc = result.location
-            click.echo(f"location: {loc.lat:.6f}, {loc.lon:.6f} ± {loc.uncertainty_m:.1f} m")
-        for note in result.notes:
-            click.echo(f"note: {note}")
-        click.echo(f"run folder: {work_dir} (result.json, renders/, matches/, recon/)")
+        print_result(result, work_dir)
+
+
+def print_result(result: Any, work_dir: Path) -> None:
+    click.echo(f"mode {result.mode}; top tiles:")
+    for t in result.ranking[:5]:
+        click.echo(f"  {t.tile_id}  {t.score:.4f}")
+    if result.location is not None:
+        loc = result.location
+        unc = "" if loc.uncertainty_m is None else f" ± {loc.uncertainty_m:.1f} m"
+        click.echo(f"location: {loc.lat:.6f}, {loc.lon:.6f}{unc}")
+    for note in result.notes:
+        click.echo(f"note: {note}")
+    click.echo(f"run folder: {work_dir} (result.json, renders/, matches/, recon/)")
 
 
 def _run_name(scene: Path) -> str:

@@ -58,7 +58,9 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     result = localize_scene(
         _scene_dir(town),
         tmp_path / "job",
-        {"mode": "full", "views": 20, "iterations": 1, "splat_iterations": 150},
+        # The paper's setting (K = 10, fused-cosine order): the default re-ranks by inliers.
+        {"preset": "paper", "mode": "full", "views": 20, "iterations": 1,
+         "splat_iterations": 150},
         lambda stage, fraction, detail: stages.append(stage),
         gallery=g,
         extractor=extractor,
@@ -82,7 +84,7 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     again = localize_scene(
         _scene_dir(town),
         tmp_path / "job",
-        {"mode": "render", "views": 20, "splat_iterations": 150},
+        {"preset": "paper", "mode": "render", "views": 20, "splat_iterations": 150},
         gallery=g,
         extractor=extractor,
     )
@@ -137,8 +139,8 @@ def test_empty_gallery_is_refused(tmp_path: Path) -> None:
         localize_scene(tmp_path, tmp_path / "job", {}, gallery=Gallery.open(settings))
 
 
-def test_options_round_trip_defaults_match_paper() -> None:
-    cfg = PipelineConfig.from_options({})
+def test_options_round_trip_paper_preset_matches_paper() -> None:
+    cfg = PipelineConfig.from_options({"preset": "paper"})
     assert (cfg.iterations, cfg.top_k, cfg.interpolation, cfg.lambda_s, cfg.min_inliers) == (
         2,
         10,
@@ -147,6 +149,7 @@ def test_options_round_trip_defaults_match_paper() -> None:
         50,
     )
     assert cfg.render_size == 384 and cfg.preset == "paper"
+    assert PipelineConfig.from_options({}).preset == "cpu"  # the measured values are the default
     cpu = PipelineConfig.from_options({"preset": "cpu", "top_k": 30})
     assert (cpu.top_k, cpu.min_inliers) == (30, 15)  # explicit options win over the preset
     with pytest.raises(ValueError, match="preset"):

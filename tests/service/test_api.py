@@ -239,7 +239,7 @@ def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-un
         "from service.api.main import create_app\n"
         "create_app()\n"
         "bad = sorted(m for m in sys.modules if m.startswith('worker.')"
-        " and m not in ('worker.celery_app', 'worker.archive'))\n"
+        " and m not in ('worker.celery_app', 'worker.archive', 'worker.options'))\n"
         "print(bad)\n"
         "sys.exit(1 if bad else 0)\n"
     )
