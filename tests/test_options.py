@@ -25,7 +25,7 @@ from worker.pipeline import PipelineConfig
 # Each command's own parameters, which are not job options. A flag added to a command and to
 # no other surface fails test_cli_flags_are_the_table below unless it is declared here.
 OWN_PARAMS = {
-    "localize": {"scene", "work_dir", "as_json"},
+    "localize": {"scene", "work_dir", "as_json", "geojson_path"},
     "evaluate": {"dataset_root", "layout", "height", "limit", "out_dir"},
 }
 COMMANDS = {"localize": localize.command, "evaluate": evaluate.command}
@@ -51,14 +51,15 @@ def test_cli_flags_are_the_table(surface: str) -> None:
     for o in on(surface):  # type: ignore[arg-type]
         p = params[o.name]
         assert isinstance(p, click.Option) and o.flag in p.opts
+        if o.kind == "bool":
+            assert p.is_flag and p.default == o.default and p.secondary_opts
+            continue
         if surface == "evaluate" and o.name == "mode":
             assert p.multiple and p.default == (o.default,)
         else:
             assert p.default == o.default, o.name
         if o.kind == "choice":
             assert isinstance(p.type, click.Choice) and tuple(p.type.choices) == o.choices
-        elif o.kind == "bool":
-            assert p.is_flag
         else:
             assert isinstance(p.type, OptionType) and p.type.option is o
 
@@ -75,6 +76,11 @@ def test_job_options_schema_is_the_table() -> None:
     for o in on("api"):
         prop = props[o.name]
         assert JobOptions.model_fields[o.name].default is None  # not given: preset, default
+        if o.kind == "floats":
+            assert prop["default"] == list(o.default), o.name
+            assert (prop["items"]["minimum"], prop["items"]["maximum"]) == (o.min, o.max)
+            assert (prop["minItems"], prop["maxItems"]) == (1, o.max_items)
+            continue
         assert prop["default"] == o.default, o.name
         assert prop.get("minimum") == o.min and prop.get("maximum") == o.max, o.name
         if o.kind == "choice":
@@ -122,6 +128,12 @@ def _bad_and_good(o: options.Option) -> tuple[list[Any], list[Any]]:
         return ["nope", ""], list(o.choices)
     if o.kind == "str":
         return ["", "x" * ((o.max_length or 0) + 1)], ["offline"]
+    if o.kind == "bool":
+        return [1, "yes"], [True, False]
+    if o.kind == "floats":
+        assert o.min is not None and o.max is not None and o.max_items
+        return ([[], [o.min - 1e-6], [o.max + 1e-6], [1.0] * (o.max_items + 1), [math.nan],
+                 [math.inf]], [[o.min], [o.max], [1.0] * o.max_items])
     if o.kind == "prior":
         return ([{"lat": 91.0, "lon": 0.0, "radius_m": 1.0},
                  {"lat": 0.0, "lon": 181.0, "radius_m": 1.0},
@@ -142,10 +154,27 @@ def _bad_and_good(o: options.Option) -> tuple[list[Any], list[Any]]:
     return bad, [o.min, o.max, *o.special]
 
 
-def _cli_text(o: options.Option, value: Any) -> str:
+def _cli_args_for(o: options.Option, value: Any) -> list[str] | None:
+    """The flag spelling ``value``, or None where a command line cannot spell it."""
+    if o.kind == "bool":
+        if not isinstance(value, bool):
+            return None  # a switch: --x / --no-x
+        return [o.flag if value else "--no-" + o.flag[2:]]
     if o.kind == "prior":
-        return ",".join(repr(value[k]) for k in ("lat", "lon", "radius_m"))
-    return str(value)
+        return [o.flag, ",".join(repr(value[k]) for k in ("lat", "lon", "radius_m"))]
+    if o.kind == "floats":
+        if not value:
+            return None  # no empty flag value
+        return [o.flag, ",".join(repr(v) for v in value)]
+    if isinstance(value, bool) or (o.kind == "int" and isinstance(value, float)):
+        return None  # not something a command line can spell differently from an int
+    return [o.flag, str(value)]
+
+
+def _as_stored(o: options.Option, value: Any) -> Any:
+    if value == "auto":
+        return None
+    return tuple(value) if o.kind == "floats" else value
 
 
 API_OPTIONS = [o for o in on("api")]
@@ -159,19 +188,22 @@ def test_bounds_agree_on_every_surface(o: options.Option, tmp_path: Path) -> Non
             PipelineConfig.from_options({o.name: value})
         with pytest.raises(ValidationError, match=o.name):
             JobOptions.model_validate({o.name: value})
-        if isinstance(value, bool) or (o.kind == "int" and isinstance(value, float)):
-            continue  # not something a command line can spell differently from an int
+        flag = _cli_args_for(o, value)
+        if flag is None:
+            continue
         for surface in ("localize", "evaluate"):
-            args = _cli_args(surface, tmp_path) + [o.flag, _cli_text(o, value)]
+            args = _cli_args(surface, tmp_path) + flag
             with pytest.raises(click.BadParameter) as info:
                 COMMANDS[surface].make_context(surface, args)
             assert info.value.exit_code == 2 and o.name in info.value.format_message()
     for value in good:
         cfg = PipelineConfig.from_options({o.name: value})
-        assert getattr(cfg, o.name) == (None if value == "auto" else value)
+        assert getattr(cfg, o.name) == _as_stored(o, value)
         assert JobOptions.model_validate({o.name: value}).model_dump()[o.name] == value
+        flag = _cli_args_for(o, value)
+        assert flag is not None, f"{o.name}: an accepted value the command line cannot spell"
         for surface in ("localize", "evaluate"):
-            args = _cli_args(surface, tmp_path) + [o.flag, _cli_text(o, value)]
+            args = _cli_args(surface, tmp_path) + flag
             ctx = COMMANDS[surface].make_context(surface, args)
             given = given_options(ctx, surface)
             expected = (value,) if (surface, o.name) == ("evaluate", "mode") else value

@@ -254,7 +254,10 @@ def test_result_says_what_produced_it(stored_job: str, ui_settings: Settings) ->
     stored = LocalizationResult.from_json(_payload(ui_settings, stored_job))
     assert stored.schema_version == 2 and stored.extractor_id == "offline-test"
     assert stored.options["min_inliers"] == 15 and stored.options["views"] == 3
-    assert stored.options["top_k"] == 10  # the effective value, not only what was asked
+    from worker.options import DEFAULTS
+
+    # the effective value, not only what was asked
+    assert stored.options["top_k"] == DEFAULTS["top_k"]
     from worker.result import package_version
 
     assert stored.package_version == package_version() == "0.1.0"
