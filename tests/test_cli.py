@@ -165,6 +165,15 @@ def _fresh_weights(tmp_path: Path) -> None:
     assert out.returncode == 1 and "unknown DINOv2 checkpoint" in out.stderr
 
 
+def _fresh_api_key(tmp_path: Path) -> None:
+    out = _run(tmp_path, "api-key", "list")
+    assert out.returncode == 0 and "no API clients" in out.stdout + out.stderr
+    out = _run(tmp_path, "api-key", "revoke", "nobody")
+    assert out.returncode == 1 and "no active API client named 'nobody'" in out.stderr
+    out = _run(tmp_path, "api-key", "create", "laptop")
+    assert out.returncode == 0 and out.stdout.strip()
+
+
 def _fresh_demo(tmp_path: Path) -> None:
     out = _run(tmp_path, "demo", "--port", str(_free_port()), timeout=1800)
     print(out.stdout)  # shown with -s: the demo's own report
@@ -181,6 +190,7 @@ FRESH_RUNS: dict[str, Any] = {
     "serve": _fresh_serve,
     "worker": _fresh_worker,
     "weights": _fresh_weights,
+    "api-key": _fresh_api_key,
     "demo": pytest.param(_fresh_demo, marks=pytest.mark.slow),
 }
 

@@ -20,9 +20,13 @@ def _post(client: TestClient, options: str):
     ('{"min_inliers": 0}', "min_inliers must be 4..10000, got 0"),
     ('{"splat_iterations": 0}', "splat_iterations must be 1..30000"),
     ('{"splat_max_gaussians": 10}', "or 0 (no budget)"),
-    ('{"prior": {"lat": 30, "lon": 114, "radius_m": Infinity}}', "prior.radius_m must be a finite"),
+    # Non-standard JSON is refused when the form is parsed; a standard number that overflows
+    # to infinity reaches the option's own check.
+    ('{"prior": {"lat": 30, "lon": 114, "radius_m": Infinity}}', "Infinity is not standard JSON"),
+    ('{"prior": {"lat": 30, "lon": 114, "radius_m": 1e999}}', "prior.radius_m must be a finite"),
     ('{"prior": {"lat": 30, "lon": 114, "radius_m": 0}}', "prior.radius_m must be > 0"),
-    ('{"interpolation": NaN}', "interpolation must be 0..1"),
+    ('{"interpolation": NaN}', "NaN is not standard JSON"),
+    ('{"interpolation": -1e999}', "interpolation must be 0..1"),
     ('{"top_k": true}', "top_k must be 1..1000"),
     ('{"preset": "fast"}', "preset must be one of cpu, paper"),
 ])
