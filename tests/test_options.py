@@ -106,7 +106,10 @@ def test_measured_configuration_is_the_default() -> None:
     cfg = PipelineConfig.from_options({})
     assert cfg.preset == "cpu"
     assert (cfg.top_k, cfg.min_inliers, cfg.rerank, cfg.splat_iterations,
-            cfg.splat_max_gaussians) == (50, 15, "inliers", 400, 0)  # 0: no Gaussian budget
+            cfg.splat_max_gaussians) == (100, 8, "inliers", 400, 0)  # 0: no Gaussian budget
+    assert (cfg.initial, cfg.extent_factors, cfg.margin, cfg.centre_window,
+            cfg.drone_candidates, cfg.fallback) == ("mean", (1.0, 1.5, 2.0, 3.0, 4.0), 1.3, 0.4,
+                                                    True, "rrf")
 
 
 def test_explicit_options_win_and_none_is_not_given() -> None:
@@ -221,8 +224,8 @@ def _cli_args(surface: str, tmp_path: Path) -> list[str]:
 def test_flags_left_out_are_not_given(tmp_path: Path) -> None:
     ctx = localize.command.make_context("localize", [str(tmp_path), "--preset", "paper"])
     assert given_options(ctx, "localize") == {"preset": "paper"}  # so the preset's K = 10 holds
-    ctx = localize.command.make_context("localize", [str(tmp_path), "--top-k", "50"])
-    assert given_options(ctx, "localize") == {"top_k": 50}  # explicit, even when the default
+    ctx = localize.command.make_context("localize", [str(tmp_path), "--top-k", "100"])
+    assert given_options(ctx, "localize") == {"top_k": 100}  # explicit, even when the default
 
 
 def test_cli_refuses_with_exit_code_2_and_the_reason(tmp_path: Path, monkeypatch) -> None:  # type: ignore[no-untyped-def]

@@ -202,7 +202,7 @@ PAPER: dict[str, Any] = {
     "initial": "single",
     "extent_factors": (1.0,),
     "margin": 0.0,
-    "centre_window": None,
+    "centre_window": 0,
     "drone_candidates": False,
     "fallback": "fused",
 }
@@ -213,13 +213,12 @@ PRESETS: dict[str, dict[str, Any]] = {"cpu": {}, "paper": PAPER}
 DEFAULT_PRESET = "cpu"
 
 
-# The table. Defaults are the measured configuration (bench/modes.py on 24 synthetic scenes with
-# 400-step CPU splats at 256 px): there the true tile's verified inliers (21-35) stand far above
-# any wrong tile's (<= 6) but below the paper's N_m = 50, so with the paper's values nothing
-# verifies and refinement never moves (R@1 12.5 %); N_m = 15 with K = 50 gives R@1 91.7 %
-# (K = 100 adds nothing, K = 25 gives 58 %), and re-ranking the final top-K by verified inliers
-# 95.8 %, for about 4 s of retrieval per scene. Those runs trained without a Gaussian budget;
-# with the trainer's per-pixel budget (~25k Gaussians at 256 px) the same scenes gave 87.5 %.
+# The table. Defaults are the measured configuration, chosen on the dev seeds of the harder
+# suite (`python bench/modes.py --suite --seed-set dev`) and reported on its other seeds
+# (README, "Benchmark suite"): SfM has no metric scale and CPU splats are soft, so the tile is
+# verified on T=0 renders at several extents, with a low N_m made safe by the scene-centre window
+# and a margin over the other plausible tiles; K = 100 plus the drone images' own top-K keep the
+# true tile among the candidates when the global descriptor ranks it low.
 OPTIONS: tuple[Option, ...] = (
     Option("preset", "choice", DEFAULT_PRESET, choices=tuple(PRESETS),
            help="Named settings: cpu, the measured defaults; paper, the paper's §IV-B values "
@@ -229,8 +228,8 @@ OPTIONS: tuple[Option, ...] = (
                 "render at T=0, or the full iterative refinement."),
     Option("views", "int", 50, min=1, max=500, help="N_v: drone images used, sampled evenly."),
     Option("iterations", "int", 2, min=0, max=50, help="T: refinement iterations."),
-    Option("top_k", "int", 50, min=1, max=1000, help="K: candidates verified per iteration."),
-    Option("min_inliers", "int", 15, min=4, max=10_000,
+    Option("top_k", "int", 100, min=1, max=1000, help="K: candidates verified per iteration."),
+    Option("min_inliers", "int", 8, min=4, max=10_000,
            help="N_m: RANSAC inliers for a candidate to count as verified."),
     Option("fusion", "choice", "both", choices=FUSIONS,
            help="Consistency terms of the feature fusion (Eq. 11)."),
@@ -257,19 +256,19 @@ OPTIONS: tuple[Option, ...] = (
     Option("prior", "prior", None, none_means="the whole gallery",
            help="Approximate location: only tiles within RADIUS_M metres of LAT,LON."),
     # Ours, measured on bench/modes.py --suite; at these defaults the paper's behaviour.
-    Option("initial", "choice", "single", choices=("single", "mean"),
+    Option("initial", "choice", "mean", choices=("single", "mean"),
            help="f_0 of Eq. 8: one drone image's feature, or the mean of all of them."),
-    Option("extent_factors", "floats", (1.0,), min=0.1, max=10.0, max_items=8,
+    Option("extent_factors", "floats", (1.0, 1.5, 2.0, 3.0, 4.0), min=0.1, max=10.0, max_items=8,
            help="At T=0 candidates are also verified on renders of these multiples of Eq. "
                 "7's footprint."),
-    Option("margin", "float", 0.0, min=0.0, max=10.0,
+    Option("margin", "float", 1.3, min=0.0, max=10.0,
            help="Verified also needs this many times the best other candidate's inliers."),
-    Option("centre_window", "float", None, min=0.05, max=5.0, none_means="off",
+    Option("centre_window", "float", 0.4, min=0.05, max=5.0, special={0: "off"},
            help="Verified also needs the scene centre within ± this fraction of the tile's "
                 "middle."),
-    Option("drone_candidates", "bool", False,
+    Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
-    Option("fallback", "choice", "fused", choices=("fused", "rrf"),
+    Option("fallback", "choice", "rrf", choices=("fused", "rrf"),
            help="Order of the tiles nothing verified: fused cosine, or reciprocal-rank fusion "
                 "with the drone images' mean."),
     Option("reuse", "bool", True, surfaces=frozenset({"localize"}),

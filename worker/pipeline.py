@@ -80,7 +80,7 @@ class _PipelineConfigMethods:
             ranking_size=self.ranking_size,
             extent_factors=tuple(self.extent_factors),
             margin=self.margin,
-            centre_window=self.centre_window,
+            centre_window=self.centre_window or None,  # 0: off
         )
 
 

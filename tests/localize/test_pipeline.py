@@ -151,7 +151,7 @@ def test_options_round_trip_paper_preset_matches_paper() -> None:
     assert cfg.render_size == 384 and cfg.preset == "paper"
     assert PipelineConfig.from_options({}).preset == "cpu"  # the measured values are the default
     cpu = PipelineConfig.from_options({"preset": "cpu", "top_k": 30})
-    assert (cpu.top_k, cpu.min_inliers) == (30, 15)  # explicit options win over the preset
+    assert (cpu.top_k, cpu.min_inliers) == (30, 8)  # explicit options win over the preset
     with pytest.raises(ValueError, match="preset"):
         PipelineConfig.from_options({"preset": "fast"})
     assert np.isclose(cfg.refinement().interpolation, 0.8)
@@ -160,7 +160,7 @@ def test_options_round_trip_paper_preset_matches_paper() -> None:
 def test_unset_options_keep_the_preset_and_budget_is_validated() -> None:
     # CLI flags and API fields left out arrive as None: they must not erase a preset's value.
     cpu = PipelineConfig.from_options({"preset": "cpu", "splat_iterations": None, "top_k": None})
-    assert (cpu.splat_iterations, cpu.top_k) == (400, 50)
+    assert (cpu.splat_iterations, cpu.top_k) == (400, 100)
     assert PipelineConfig.from_options({"splat_max_gaussians": 20000}).splat_max_gaussians == 20000
     with pytest.raises(ValueError, match="splat_max_gaussians"):
         PipelineConfig.from_options({"splat_max_gaussians": 10})

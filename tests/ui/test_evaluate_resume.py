@@ -27,7 +27,7 @@ def test_same_settings_resume_other_settings_are_refused(tmp_path: Path) -> None
         _refuse_other_options(out, _run(views=20, preset="cpu"))
     msg = exc.value.message
     assert "views: 50 then, 20 now" in msg and "preset: 'paper' then, 'cpu' now" in msg
-    assert "min_inliers: 50 then, 15 now" in msg  # the preset's effective values too
+    assert "min_inliers: 50 then, 8 now" in msg  # the preset's effective values too
     other = {**_run(), "extractor_id": "y"}
     with pytest.raises(click.ClickException, match="extractor_id: 'x' then, 'y' now"):
         _refuse_other_options(out, other)
