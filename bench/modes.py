@@ -106,7 +106,10 @@ SUITE_RUNS = {
     "mean": {"mode": "mean"},
     "render": {"mode": "render"},
     "full": {"mode": "full"},
-    "full_paper": {"mode": "full", "preset": "paper"},
+    # The paper's values on the same 400-step splats as the default (its own 2000-step training
+    # would triple the suite's time without changing what it verifies; --run to override).
+    "full_paper": {"mode": "full", "preset": "paper", "splat_iterations": 400,
+                   "splat_max_gaussians": 0},
 }
 
 

@@ -252,7 +252,7 @@ def localize_scene(
             record = reconstruct_scene(images_dir, recon_dir, ingest_cfg)
             images = [v.path for v in record.views]
         except SfMFailure as exc:
-            notes.append(f"SfM failed ({exc}); single-image fallback")
+            notes.append(f"SfM failed ({exc}); retrieval from the drone images alone")
             log.warning("SfM failed for %s: %s; falling back to one image", images_dir, exc)
         except IngestError as exc:
             raise PipelineError(str(exc)) from exc
@@ -280,7 +280,9 @@ def localize_scene(
     else:
         query = extractor.extract([_read_rgb(images[f0_index])])[0]
     timings["drone_features_s"] = time.perf_counter() - t0
-    mode_used = cfg.mode if record is not None or cfg.mode in ("single", "mean") else "single"
+    # Without a reconstruction the drone images are all the evidence: their mean when f0 is.
+    fallback_mode = "mean" if drone_mean is not None and query is drone_mean else "single"
+    mode_used = cfg.mode if record is not None or cfg.mode in ("single", "mean") else fallback_mode
 
     iterations: list[IterationRecord] = []
     location: GeoFix | None = None

@@ -92,16 +92,21 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     assert [t.tile_id for t in again.ranking] == [t.tile_id for t in result.iterations[0].ranking]
 
 
-def test_two_images_take_the_single_image_path(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
+def test_two_images_fall_back_to_the_drone_images(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     g, extractor = gallery
     src = tmp_path / "two"
     src.mkdir()
     for p in sorted(_scene_dir(town).iterdir())[:2]:
         (src / p.name).write_bytes(p.read_bytes())
+    # Defaults: f0 is the drone images' mean, and so is the fallback without a reconstruction.
     result = localize_scene(src, tmp_path / "job", {"mode": "full"}, gallery=g, extractor=extractor)
-    assert result.mode == "single"
-    assert any("single-image fallback" in n for n in result.notes)
+    assert result.mode == "mean"
+    assert any("drone images alone" in n for n in result.notes)
     assert len(result.ranking) == 6 and len(result.iterations) == 1
+    # The paper's f0 is one drone image: its fallback is the single-image path.
+    paper = localize_scene(src, tmp_path / "job2", {"mode": "full", "preset": "paper"},
+                           gallery=g, extractor=extractor)  # fmt: skip
+    assert paper.mode == "single"
 
 
 def test_mean_baseline_needs_no_reconstruction(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
