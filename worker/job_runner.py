@@ -342,7 +342,9 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
     scene = Scene(claim.scene_id, images, claim.true_tile_id, claim.truth)
     work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
     work_dir.mkdir(parents=True, exist_ok=True)
-    result = localize_scene(images_dir, work_dir, claim.options, lambda *_: None)
+    result = localize_scene(
+        images_dir, work_dir, claim.options, lambda *_: None, device=settings.resolved_device
+    )
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:
         with session_scope(settings.resolved_database_url) as s:

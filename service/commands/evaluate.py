@@ -85,7 +85,8 @@ def command(
             # One work dir per scene: modes after the first reuse its reconstruction and splats.
             work = out_dir / "work" / scene.scene_id
             return localize_scene(
-                scene.images[0].parent, work, options, gallery=gallery, extractor=extractor
+                scene.images[0].parent, work, options, gallery=gallery, extractor=extractor,
+                device=settings.resolved_device,
             )
 
         def done(outcome, bar=bar):  # type: ignore[no-untyped-def]

@@ -98,7 +98,8 @@ def command(
     try:
         extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
         result = localize_scene(
-            scene, work_dir, options, progress, gallery=gallery, extractor=extractor
+            scene, work_dir, options, progress, gallery=gallery, extractor=extractor,
+            device=settings.resolved_device,
         )
     except (PipelineError, ValueError) as exc:
         raise click.ClickException(str(exc)) from exc
