@@ -290,6 +290,14 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
         return todo
 
 
+EVALUATION_ONLY_OPTIONS = ("heights",)  # which scene sets to plan, not how to localize one
+
+
+def scene_options(options: dict[str, Any]) -> dict[str, Any]:
+    """An evaluation's options as one scene's pipeline options."""
+    return {k: v for k, v in options.items() if k not in EVALUATION_ONLY_OPTIONS}
+
+
 def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
     """Evaluate one scene and store its rank, AP and metric error; skipped if already done.
 
@@ -343,7 +351,8 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
     work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
     work_dir.mkdir(parents=True, exist_ok=True)
     result = localize_scene(
-        images_dir, work_dir, claim.options, lambda *_: None, device=settings.resolved_device
+        images_dir, work_dir, scene_options(claim.options), lambda *_: None,
+        device=settings.resolved_device,
     )
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:

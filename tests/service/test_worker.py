@@ -275,3 +275,14 @@ def test_index_gallery_job_runs_and_reports(settings: Settings, town) -> None:  
         assert result is not None
         assert result.payload["tiles"] == 6 and result.payload["added"] == 6
     assert run_job("ix", settings) == "skipped"  # finished jobs never run again
+
+
+def test_evaluation_heights_do_not_reach_the_pipeline() -> None:
+    # POST /evaluations stores `heights` beside the pipeline options; a scene must not see it.
+    from worker.job_runner import scene_options
+    from worker.pipeline import PipelineConfig
+
+    opts = {"heights": [150, 300], "views": 20, "preset": "paper"}
+    with pytest.raises(ValueError, match="heights"):
+        PipelineConfig.from_options(opts)
+    assert PipelineConfig.from_options(scene_options(opts)).views == 20
