@@ -191,3 +191,19 @@ def test_margin_and_centre_window_reject_with_a_reason(world) -> None:  # type: 
     checks = verify_candidates(state, gallery, TileFeatureCache(), strict)
     assert not any(c.verified for c in checks)
     assert "1000 x" in next(c for c in checks if c.tile_id == "true").reason
+
+
+def test_a_collapsed_similarity_is_rejected_not_raised(world, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    # RANSAC on a handful of inliers can return a zero-scale similarity; that tile is not
+    # verified (with the reason) and the scene goes on — it used to fail the whole scene.
+    import worker.localize.refinement as refinement
+    from worker.localize.matching_verification import MatchResult
+
+    town, true_xy, gallery, extractor = world
+    cam = VirtualCamera(np.eye(4), true_xy, 0.5, EXTENT, EXTENT, 100.0)
+    state = _start(town, extractor, gallery, cam)
+    collapsed = MatchResult(60, 80, np.zeros((2, 3)), 1.0)
+    monkeypatch.setattr(refinement, "match_features", lambda *a, **k: collapsed)
+    cfg = RefinementConfig(render_size=SIZE)
+    checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
+    assert checks and all(not v.verified and "degenerate" in v.reason for v in checks)

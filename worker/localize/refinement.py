@@ -172,8 +172,12 @@ def verify_candidates(
             v.reason = f"{v.match.inliers} inliers < {config.margin:g} x {others} (best other)"
             continue
         assert v.view is not None and v.match.similarity is not None
+        try:
+            cand = camera_from_alignment(v.view, v.match.similarity, size, size)
+        except ValueError as exc:  # RANSAC can return a collapsed similarity on few inliers
+            v.reason = f"degenerate alignment: {exc}"
+            continue
         v.verified = True
-        cand = camera_from_alignment(v.view, v.match.similarity, size, size)
         check = verify_pose(
             v.view.to_viewmat(),
             cand.to_viewmat(),
