@@ -204,6 +204,7 @@ PAPER: dict[str, Any] = {
     "margin": 0.0,
     "centre_window": 0,
     "drone_candidates": False,
+    "match_clahe": False,
     "fallback": "fused",
 }
 
@@ -266,6 +267,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("centre_window", "float", 0.4, min=0.05, max=5.0, special={0: "off"},
            help="Verified also needs the scene centre within ± this fraction of the tile's "
                 "middle."),
+    Option("match_clahe", "bool", False,
+           help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
     Option("fallback", "choice", "rrf", choices=("fused", "rrf"),

@@ -23,6 +23,7 @@ class MatchingConfig:
     ratio: float = 0.8
     ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
     ransac_iters: int = 5000
+    clahe: bool = False  # local contrast equalisation before SIFT (sun, season, soft renders)
 
 
 @dataclass(frozen=True)
@@ -70,7 +71,10 @@ def extract_local_features(
     config = config or MatchingConfig()
     sift = cv2.SIFT_create(nfeatures=config.max_features)
     m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
-    kps, desc = sift.detectAndCompute(_gray(image), m)
+    gray = _gray(image)
+    if config.clahe:
+        gray = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(gray)
+    kps, desc = sift.detectAndCompute(gray, m)
     if desc is None or len(kps) == 0:
         return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
     desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
