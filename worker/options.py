@@ -219,7 +219,8 @@ DEFAULT_PRESET = "cpu"
 # (README, "Benchmark suite"): SfM has no metric scale and CPU splats are soft, so the tile is
 # verified on T=0 renders at several extents, with a low N_m made safe by the scene-centre window
 # and a margin over the other plausible tiles; K = 100 plus the drone images' own top-K keep the
-# true tile among the candidates when the global descriptor ranks it low.
+# true tile among the candidates when the global descriptor ranks it low; CLAHE before SIFT
+# (dev: R@1 53.6 -> 60.7 %, season-sun and low-texture) makes sun and season differences matchable.
 OPTIONS: tuple[Option, ...] = (
     Option("preset", "choice", DEFAULT_PRESET, choices=tuple(PRESETS),
            help="Named settings: cpu, the measured defaults; paper, the paper's §IV-B values "
@@ -267,7 +268,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("centre_window", "float", 0.4, min=0.05, max=5.0, special={0: "off"},
            help="Verified also needs the scene centre within ± this fraction of the tile's "
                 "middle."),
-    Option("match_clahe", "bool", False,
+    Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),

@@ -68,3 +68,16 @@ def test_mask_excludes_empty_render_area() -> None:
     feats = extract_local_features(img, mask)
     assert len(feats.keypoints) > 0
     assert feats.keypoints[:, 0].max() < 305
+
+
+def test_clahe_recovers_matches_across_a_flat_dark_exposure() -> None:
+    # A dull, dark copy (as under another sun and season) against the original: equalising local
+    # contrast before SIFT finds the structure the plain gray image hides.
+    img = _texture(4, 384)
+    dark = np.clip(img.astype(np.float32) * 0.18 + 8, 0, 255).astype(np.uint8)
+    plain, eq = MatchingConfig(), MatchingConfig(clahe=True)
+    m_plain = match_features(extract_local_features(dark, None, plain),
+                             extract_local_features(img, None, plain), plain)  # fmt: skip
+    m_eq = match_features(extract_local_features(dark, None, eq),
+                          extract_local_features(img, None, eq), eq)  # fmt: skip
+    assert m_eq.inliers > 1.2 * m_plain.inliers, (m_eq.inliers, m_plain.inliers)
