@@ -40,6 +40,7 @@ from worker.localize.refinement import (
     fuse_rankings,
     refine,
     rerank_by_inliers,
+    wider_views,
 )
 from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
@@ -310,15 +311,11 @@ def localize_scene(
     drone_ranking = (
         tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
     )
-    wider = [
-        replace(record.camera, extent_w=record.camera.extent_w * f,
-                extent_h=record.camera.extent_h * f)
-        for f in cfg.extent_factors if f != 1.0
-    ]  # fmt: skip
+    full = cfg.mode == "full"  # only refinement and its re-rank verify the T=0 state
     state0 = IterationState(
         0, record.camera, render0, e0, ranking0,
-        views=[(c, renderer.render(c)) for c in wider],
-        extra=drone_ranking[: cfg.top_k] if cfg.drone_candidates else [],
+        views=wider_views(record.camera, renderer, cfg.refinement().extent_factors) if full else [],
+        extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
         centre_xy=record.camera.world_to_plane(_scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
     iterations.append(

@@ -21,6 +21,7 @@ from worker.localize.refinement import (
     refine,
     rerank_by_inliers,
     verify_candidates,
+    wider_views,
 )
 from worker.virtual_camera import VirtualCamera
 
@@ -152,15 +153,8 @@ def test_wider_views_verify_a_tile_the_t0_footprint_only_fills_a_third_of(world)
     cam = VirtualCamera(np.eye(4), (true_xy[0] + 8, true_xy[1] - 5), 0.9, EXTENT / 3,
                         EXTENT / 3, 100.0)  # fmt: skip
     state = _start(town, extractor, gallery, cam)
-    state.views = [
-        (w, IdealRenderer(town).render(w))
-        for w in (
-            VirtualCamera(np.eye(4), cam.center_xy, cam.yaw, f * cam.extent_w, f * cam.extent_h,
-                          100.0)  # fmt: skip
-            for f in (2.0, 3.0)
-        )
-    ]
     cfg = RefinementConfig(render_size=SIZE, extent_factors=(1.0, 2.0, 3.0))
+    state.views = wider_views(cam, IdealRenderer(town), cfg.extent_factors)
     checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
     true = checks["true"]
     assert true.verified and true.camera is not None, true.reason

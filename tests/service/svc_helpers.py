@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import time
 import zipfile
+from pathlib import Path
 
 from fastapi.testclient import TestClient
 
@@ -29,6 +30,20 @@ def make_zip(members: dict[str, bytes], compression: int = zipfile.ZIP_STORED) -
 
 def good_zip(n: int = 4) -> bytes:
     return make_zip({f"views/img{i:02d}.jpg": image_bytes(seed=i) for i in range(n)})
+
+
+def tiny_town(root: Path) -> tuple[Path, bytes]:
+    """A one-scene synthetic town under ``root``: its gallery folder and the drone scene as an
+    upload zip."""
+    from worker.synth import SynthConfig, make_dataset
+
+    make_dataset(root, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
+    scene = next((root / "test" / "query_drone").iterdir())
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w") as zf:
+        for p in sorted(scene.iterdir()):
+            zf.write(p, p.name)
+    return root / "test", buf.getvalue()
 
 
 def wait_for(client: TestClient, job_id: str, states: tuple[str, ...],

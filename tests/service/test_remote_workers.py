@@ -4,16 +4,14 @@ and the gallery travel through SQL; each process has a data folder of its own.""
 from __future__ import annotations
 
 import hashlib
-import io
 import json
 import shutil
-import zipfile
 from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import update
-from svc_helpers import good_zip, wait_for
+from svc_helpers import good_zip, tiny_town, wait_for
 
 from service.api.deps import TaskQueue
 from service.api.main import create_app
@@ -32,16 +30,7 @@ JOB_OPTIONS = '{"views": 20, "iterations": 1, "splat_iterations": 60}'
 
 @pytest.fixture(scope="module")
 def town(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, bytes]:
-    from worker.synth import SynthConfig, make_dataset
-
-    root = tmp_path_factory.mktemp("town")
-    make_dataset(root, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
-    scene = next((root / "test" / "query_drone").iterdir())
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for p in sorted(scene.iterdir()):
-            zf.write(p, p.name)
-    return root / "test", buf.getvalue()
+    return tiny_town(tmp_path_factory.mktemp("town"))
 
 
 def _hosts(tmp_path: Path, db_url: str, broker_url: str | None = None) -> dict[str, Settings]:

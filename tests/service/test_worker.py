@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from fastapi.testclient import TestClient
 from sqlalchemy import func, select, update
-from svc_helpers import good_zip, image_bytes, wait_for
+from svc_helpers import good_zip, image_bytes, tiny_town, wait_for
 
 from service.api.deps import TaskQueue
 from service.api.main import create_app
@@ -34,19 +34,7 @@ def _client(s: Settings, queue: str) -> TestClient:
 @pytest.fixture(scope="module")
 def town(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, bytes]:
     """A tiny synthetic town: its gallery folder and one drone scene as an upload zip."""
-    import io
-    import zipfile
-
-    from worker.synth import SynthConfig, make_dataset
-
-    root = tmp_path_factory.mktemp("town")
-    make_dataset(root, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
-    scene = next((root / "test" / "query_drone").iterdir())
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w") as zf:
-        for p in sorted(scene.iterdir()):
-            zf.write(p, p.name)
-    return root / "test", buf.getvalue()
+    return tiny_town(tmp_path_factory.mktemp("town"))
 
 
 # Small enough for CI: SfM on 20 views, a short splat fit, one refinement iteration.

@@ -20,6 +20,21 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 
 @pytest.fixture
+def indexed_town(tmp_path: Path) -> tuple[Settings, Path]:
+    """A one-scene synthetic town whose gallery is indexed into a fresh data folder: the
+    settings of that folder and the drone scene's directory."""
+    from worker.gallery.indexing import index_gallery
+    from worker.synth import SynthConfig, make_dataset
+
+    town = tmp_path / "town"
+    make_dataset(town, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
+    settings = Settings(data_dir=tmp_path / "data")
+    upgrade_database(settings.resolved_database_url)
+    index_gallery(town / "test", "university1652", settings=settings)
+    return settings, next((town / "test" / "query_drone").iterdir())
+
+
+@pytest.fixture
 def ui_settings(tmp_path: Path) -> Settings:
     s = Settings(data_dir=tmp_path / "data")  # SQLite DB + the embedded SQLite broker
     upgrade_database(s.resolved_database_url)

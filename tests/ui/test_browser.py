@@ -82,21 +82,11 @@ class Proc:
 
 
 @pytest.fixture
-def live_service(tmp_path: Path) -> Iterator[tuple[str, Path]]:
+def live_service(tmp_path: Path, indexed_town) -> Iterator[tuple[str, Path]]:  # type: ignore[no-untyped-def]
     """A synthetic town's gallery indexed into a fresh data dir, an API and a worker on it;
     yields the base URL and the scene zip to upload."""
     _require_browser()
-    from service.config import Settings
-    from service.db import upgrade_database
-    from worker.gallery.indexing import index_gallery
-    from worker.synth import SynthConfig, make_dataset
-
-    town = tmp_path / "town"
-    make_dataset(town, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
-    settings = Settings(data_dir=tmp_path / "data")
-    upgrade_database(settings.resolved_database_url)
-    index_gallery(town / "test", "university1652", settings=settings)
-    scene = next((town / "test" / "query_drone").iterdir())
+    settings, scene = indexed_town
     zip_path = tmp_path / f"{scene.name}.zip"
     with zipfile.ZipFile(zip_path, "w") as zf:
         for p in sorted(scene.iterdir()):

@@ -14,18 +14,8 @@ from rfc7946 import validate_rfc7946
 pytestmark = pytest.mark.slow
 
 
-def test_localize_keeps_its_run_folder_and_writes_geojson(tmp_path: Path) -> None:
-    from service.config import Settings
-    from service.db import upgrade_database
-    from worker.gallery.indexing import index_gallery
-    from worker.synth import SynthConfig, make_dataset
-
-    town = tmp_path / "town"
-    make_dataset(town, SynthConfig(scenes=1, views=20, size=256, distractors=5, seed=11))
-    settings = Settings(data_dir=tmp_path / "data")
-    upgrade_database(settings.resolved_database_url)
-    index_gallery(town / "test", "university1652", settings=settings)
-    scene = next((town / "test" / "query_drone").iterdir())
+def test_localize_keeps_its_run_folder_and_writes_geojson(tmp_path: Path, indexed_town) -> None:  # type: ignore[no-untyped-def]
+    settings, scene = indexed_town
 
     env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
     env["GEOLOC_DATA_DIR"] = str(settings.data_dir)

@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -130,6 +130,19 @@ class Verification:
     verified: bool = False  # matching verification passed (count and margin)
 
 
+def wider_views(
+    camera: VirtualCamera, renderer: SceneRenderer, factors: Sequence[float]
+) -> list[tuple[VirtualCamera, Render]]:
+    """Renders of ``camera`` at these multiples of its extent (factor 1, the camera's own render,
+    is left out): the ``views`` a T=0 state is verified on besides its own render."""
+    cams = [
+        replace(camera, extent_w=camera.extent_w * f, extent_h=camera.extent_h * f)
+        for f in factors
+        if f != 1.0
+    ]
+    return [(c, renderer.render(c)) for c in cams]
+
+
 def verify_candidates(
     state: IterationState,
     gallery: TileGallery,
@@ -224,7 +237,9 @@ def refine(
     states = [initial]
     prev = initial
     for t in range(1, config.iterations + 1):
-        checks = prev.checks or verify_candidates(prev, gallery, cache, config)
+        checks = prev.checks if prev.checks is not None else verify_candidates(
+            prev, gallery, cache, config
+        )
         inliers = {v.tile_id: v.match.inliers for v in checks}
         survivors = [v for v in checks if v.camera is not None]
         if not survivors:
@@ -282,7 +297,10 @@ def rerank_by_inliers(
     descriptors without training often leave the true tile a few ranks down while its verified
     inliers stand far above every wrong tile's.
     """
-    checks = state.checks or verify_candidates(state, gallery, cache, config)
+    checks = (
+        state.checks if state.checks is not None
+        else verify_candidates(state, gallery, cache, config)
+    )  # fmt: skip
     inliers = {v.tile_id: v.match.inliers for v in checks}
     verified = sorted((v for v in checks if v.verified), key=lambda v: -v.match.inliers)
     front = {v.tile_id for v in verified}

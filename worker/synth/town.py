@@ -10,7 +10,7 @@ function of ``(seed, TownConfig)``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -357,16 +357,4 @@ def season_shift(town: Town, amount: float) -> Town:
     lum = a.mean(axis=-1, keepdims=True)
     straw = np.clip(lum * np.array([1.55, 1.3, 0.75], np.float32) + 0.06, 0, 1)
     shifted = np.where(veg[..., None], (1 - amount) * a + amount * straw, a)
-    return Town(
-        seed=town.seed,
-        config=town.config,
-        x0=town.x0,
-        y0=town.y0,
-        cell=town.cell,
-        height=town.height,
-        albedo=np.ascontiguousarray(shifted, np.float32),
-        normal=town.normal,
-        building_id=town.building_id,
-        facade=town.facade,
-        buildings=town.buildings,
-    )
+    return replace(town, albedo=np.ascontiguousarray(shifted, np.float32))
