@@ -58,7 +58,7 @@ services:
     stop_grace_period: 30s
     deploy: {replicas: 1}  # scale workers, not --concurrency: a job uses every core
     healthcheck:
-      test: ["CMD", "python", "-c", "from service.config import get_settings; from worker.celery_app import make_celery; c = make_celery(get_settings()).connection_for_write(); c.ensure_connection(max_retries=1); c.default_channel"]
+      test: ["CMD", "python", "-c", "from service.config import get_settings; from service.jobs.celery_app import make_celery; c = make_celery(get_settings()).connection_for_write(); c.ensure_connection(max_retries=1); c.default_channel"]
       interval: 30s
       timeout: 10s
       retries: 3

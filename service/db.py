@@ -25,13 +25,17 @@ def migrations_dir() -> Path:
     return Path(locations[0])
 
 
+# API and worker processes share one SQLite file (and the embedded broker's): wait this long for
+# its lock instead of failing at once.
+SQLITE_BUSY_TIMEOUT_S = 30
+
+
 def make_engine(url: str) -> Engine:
     if url.startswith("sqlite"):
         path = url.split("///", 1)[-1]
         if path and path != ":memory:":
             Path(path).parent.mkdir(parents=True, exist_ok=True)
-        # API and worker processes share one file: wait for locks instead of failing at once.
-        engine = create_engine(url, connect_args={"timeout": 30})
+        engine = create_engine(url, connect_args={"timeout": SQLITE_BUSY_TIMEOUT_S})
 
         @event.listens_for(engine, "connect")
         def _sqlite_pragmas(dbapi_conn, _record):  # type: ignore[no-untyped-def]

@@ -104,7 +104,7 @@ async def _lifespan(app: FastAPI) -> AsyncIterator[None]:
 
 def create_app(settings: Settings | None = None, queue: TaskQueue | None = None) -> FastAPI:
     """Build the app. ``geoloc serve`` runs the migrations before serving it."""
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     settings = settings or get_settings()
     app = FastAPI(

@@ -23,7 +23,7 @@ from service.api.deps import TaskQueue
 from service.config import Settings
 from service.crud import jobs as crud
 from service.crud.transfer import store_inputs
-from service.models.jobs import TASK_FOR_KIND
+from service.jobs.celery_app import TASK_FOR_KIND
 from service.uploads import UploadError, ZipSink, too_large
 
 MAX_OPTIONS_BYTES = 64 << 10

@@ -7,12 +7,14 @@ import os
 import click
 
 from service.config import Settings
+from service.jobs import DEFAULT_QUEUE, WORKER_CONCURRENCY
 
 
 @click.command("worker")
-@click.option("--concurrency", default=1, show_default=True, type=click.IntRange(1),
+@click.option("--concurrency", default=WORKER_CONCURRENCY, show_default=True,
+              type=click.IntRange(1),
               help="Jobs at once; keep 1 (a job uses every core) and run more workers instead.")
-@click.option("--queues", default="geoloc", show_default=True,
+@click.option("--queues", default=DEFAULT_QUEUE, show_default=True,
               help="Comma-separated queues to consume; the first also receives re-sent jobs.")
 @click.option("--loglevel", default="INFO", show_default=True)
 @click.pass_obj
@@ -21,7 +23,7 @@ def command(settings: Settings, concurrency: int, queues: str, loglevel: str) ->
     from celery.signals import worker_ready
 
     from service.db import upgrade_database
-    from worker.celery_app import make_celery, start_reaper
+    from service.jobs.celery_app import make_celery, start_reaper
 
     upgrade_database(settings.resolved_database_url)
     first = queues.split(",")[0]

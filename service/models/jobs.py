@@ -32,12 +32,6 @@ TERMINAL_STATES = (SUCCEEDED, FAILED, CANCELLED)
 ALL_STATES = (QUEUED, *RUNNING_STATES, *TERMINAL_STATES)
 
 KIND_LOCALIZE, KIND_INDEX_GALLERY, KIND_REMOVE_TILES = "localize", "index_gallery", "remove_tiles"
-# The Celery task (worker.tasks) that runs each kind; the API sends by these names.
-TASK_FOR_KIND = {
-    KIND_LOCALIZE: "geoloc.localize",
-    KIND_INDEX_GALLERY: "geoloc.index_gallery",
-    KIND_REMOVE_TILES: "geoloc.remove_tiles",
-}
 
 
 class Job(TimestampMixin, Base):

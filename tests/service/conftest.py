@@ -74,7 +74,7 @@ def settings(tmp_path: Path, db_url: str) -> Settings:
 
 @pytest.fixture
 def client(settings: Settings, queue_name: str) -> Iterator[TestClient]:
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     app = create_app(settings, TaskQueue(make_celery(settings, queue=queue_name)))
     with TestClient(app) as c:

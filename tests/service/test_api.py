@@ -69,7 +69,7 @@ def test_oversize_upload_is_413(tmp_path, db_url: str, queue_name: str) -> None:
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     s = Settings(data_dir=tmp_path / "data", database_url=db_url, upload_max_bytes=2000)
     upgrade_database(s.resolved_database_url)
@@ -89,7 +89,7 @@ def test_cancel_queued_job_then_delete_it(client: TestClient, settings: Settings
     job = client.get(f"/jobs/{job_id}").json()
     assert job["state"] == "cancelled" and job["finished_at"]
     # A worker that receives it now does not run it.
-    from worker.job_runner import run_job
+    from service.jobs.runner import run_job
 
     assert run_job(job_id, settings) == "skipped"
     assert client.delete(f"/jobs/{job_id}").status_code == 204  # finished: removed
@@ -157,7 +157,7 @@ def test_healthz_degraded_when_broker_is_down(tmp_path, db_url: str) -> None:  #
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     s = Settings(data_dir=tmp_path / "data", database_url=db_url,
                  broker_url="redis://127.0.0.1:1/0")  # nothing listens on port 1
@@ -202,7 +202,7 @@ def test_evaluation_post_is_idempotent_and_reads_back(tmp_path, db_url: str,  # 
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     s = Settings(data_dir=tmp_path / "data", database_url=db_url, admin_token="s3cret",
                  datasets_dir=tmp_path / "datasets")
@@ -239,7 +239,7 @@ def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-un
         "from service.api.main import create_app\n"
         "create_app()\n"
         "bad = sorted(m for m in sys.modules if m.startswith('worker.')"
-        " and m not in ('worker.celery_app', 'worker.archive', 'worker.options'))\n"
+        " and m not in ('service.jobs.celery_app', 'worker.archive', 'worker.options'))\n"
         "print(bad)\n"
         "sys.exit(1 if bad else 0)\n"
     )

@@ -36,7 +36,7 @@ def _cli(settings: Settings, *args: str):  # type: ignore[no-untyped-def]
 def _app(settings: Settings, queue_name: str) -> TestClient:
     from service.api.deps import TaskQueue
     from service.api.main import create_app
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     return TestClient(create_app(settings, TaskQueue(make_celery(settings, queue=queue_name))))
 

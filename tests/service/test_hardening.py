@@ -211,7 +211,7 @@ def test_every_413_has_one_shape(tmp_path: Path, queue_name: str) -> None:
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     s = Settings(data_dir=tmp_path / "data", upload_max_bytes=200_000,
                  upload_max_unzipped_bytes=50_000)
@@ -295,7 +295,7 @@ def test_response_urls_do_not_follow_a_forged_host(tmp_path: Path, queue_name: s
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     def status_url(settings: Settings, host: str) -> str:
         upgrade_database(settings.resolved_database_url)
@@ -328,7 +328,7 @@ def test_body_is_streamed_into_the_job_folder(tmp_path: Path, queue_name: str,
     from service.api.deps import TaskQueue
     from service.api.main import create_app
     from service.db import upgrade_database
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     systmp = tmp_path / "systmp"
     systmp.mkdir()
@@ -392,7 +392,7 @@ def test_body_is_streamed_into_the_job_folder(tmp_path: Path, queue_name: str,
 def test_malformed_ground_truth_fails_the_evaluation_with_a_reason(tmp_path: Path) -> None:
     from service.crud import evaluations as eval_crud
     from service.db import session_scope, upgrade_database
-    from worker.job_runner import plan_evaluation
+    from service.jobs.runner import plan_evaluation
 
     s = Settings(data_dir=tmp_path / "data")
     upgrade_database(s.resolved_database_url)

@@ -63,7 +63,7 @@ def test_metrics_report_jobs_stages_and_queue_depth(client: TestClient,
 
 
 def test_celery_time_limits_and_events_come_from_settings(tmp_path: Path) -> None:
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     s = Settings(data_dir=tmp_path, task_soft_time_limit_s=60, task_time_limit_s=90)
     conf = make_celery(s).conf
@@ -79,10 +79,10 @@ def test_every_log_line_of_a_task_names_its_job(tmp_path: Path,
                                                 caplog: pytest.LogCaptureFixture) -> None:
     from celery.signals import task_postrun, task_prerun
 
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     app = make_celery(Settings(data_dir=tmp_path))
-    import worker.tasks  # noqa: F401 - registers the tasks
+    import service.jobs.tasks  # noqa: F401 - registers the tasks
 
     task = app.tasks["geoloc.localize"]
     with caplog.at_level(logging.INFO):

@@ -20,9 +20,9 @@ from service.crud import jobs as crud
 from service.db import session_scope, upgrade_database
 from service.models.gallery import GallerySnapshot
 from service.models.jobs import KIND_INDEX_GALLERY
-from worker import job_io
-from worker.celery_app import make_celery
-from worker.job_runner import run_job
+from service.jobs import sync as job_io
+from service.jobs.celery_app import make_celery
+from service.jobs.runner import run_job
 
 pytestmark = pytest.mark.services
 JOB_OPTIONS = '{"views": 20, "iterations": 1, "splat_iterations": 60}'

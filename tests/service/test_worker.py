@@ -20,8 +20,8 @@ from service.config import Settings
 from service.crud import jobs as crud
 from service.db import session_scope, upgrade_database
 from service.models.jobs import Job, JobEvent, JobResult
-from worker.celery_app import make_celery
-from worker.job_runner import STALE_AFTER, run_job
+from service.jobs.celery_app import make_celery
+from service.jobs.runner import STALE_AFTER, run_job
 
 pytestmark = pytest.mark.services
 PIPELINE = importlib.util.find_spec("worker.pipeline") is not None
@@ -267,7 +267,7 @@ def test_index_gallery_job_runs_and_reports(settings: Settings, town) -> None:  
 
 def test_evaluation_heights_do_not_reach_the_pipeline() -> None:
     # POST /evaluations stores `heights` beside the pipeline options; a scene must not see it.
-    from worker.job_runner import scene_options
+    from service.jobs.runner import scene_options
     from worker.pipeline import PipelineConfig
 
     opts = {"heights": [150, 300], "views": 20, "preset": "paper"}

@@ -44,7 +44,7 @@ def ui_settings(tmp_path: Path) -> Settings:
 
 @pytest.fixture
 def ui_client(ui_settings: Settings) -> Iterator[TestClient]:
-    from worker.celery_app import make_celery
+    from service.jobs.celery_app import make_celery
 
     app = create_app(ui_settings, TaskQueue(make_celery(ui_settings, queue="geoloc-ui-test")))
     with TestClient(app) as c:

@@ -54,7 +54,7 @@ CENTRES = {"t0": (0.0, 0.0), "t1": (240.0, 0.0), "t2": (0.0, -240.0), "t3": (500
 
 @pytest.fixture
 def stored_job(ui_settings: Settings, tmp_path: Path, images: dict[str, np.ndarray]) -> str:
-    from worker.job_runner import _annotate, _artefacts
+    from service.jobs.runner import _annotate, _artefacts
 
     tiles_dir = tmp_path / "tiles"
     tiles_dir.mkdir()

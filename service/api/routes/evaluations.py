@@ -11,6 +11,7 @@ from service.api import schemas
 from service.api.deps import AdminDep, QueueDep, SessionDep, SettingsDep
 from service.config import Settings
 from service.crud import evaluations as crud
+from service.jobs import TASK_PLAN_EVALUATION
 
 _AUTH = {401: {"description": "No bearer token."},
          403: {"description": "Wrong token, admin routes disabled, or no GEOLOC_DATASETS_DIR."}}
@@ -53,7 +54,7 @@ def create_evaluation(body: schemas.EvaluationCreate, request: Request, session:
                                                 layout=body.layout, options=options)
     session.commit()
     try:
-        queue.send("geoloc.plan_evaluation", ev.id)
+        queue.send(TASK_PLAN_EVALUATION, ev.id)
     except Exception as exc:
         raise HTTPException(503, f"could not queue the evaluation: {exc}") from exc
     if not created:

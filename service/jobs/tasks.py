@@ -1,6 +1,6 @@
-"""Celery tasks: each is one call into :mod:`worker.job_runner`. The API sends them by name.
+"""Celery tasks: each is one call into :mod:`service.jobs.runner`. The API sends them by name.
 
-All are acks_late with reject_on_worker_lost (set app-wide in worker.celery_app): a message is
+All are acks_late with reject_on_worker_lost (set app-wide in service.jobs.celery_app): a message is
 acknowledged only after its job reached a terminal state in SQL, so a crash redelivers it, and
 the runner's claim makes the redelivery harmless.
 """
@@ -9,25 +9,32 @@ from __future__ import annotations
 
 from celery import group, shared_task
 
-from worker import job_runner
+from service.jobs import (
+    TASK_EVALUATE_SCENE,
+    TASK_INDEX_GALLERY,
+    TASK_LOCALIZE,
+    TASK_PLAN_EVALUATION,
+    TASK_REMOVE_TILES,
+)
+from service.jobs import runner as job_runner
 
 
-@shared_task(name="geoloc.localize")
+@shared_task(name=TASK_LOCALIZE)
 def localize(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
-@shared_task(name="geoloc.index_gallery")
+@shared_task(name=TASK_INDEX_GALLERY)
 def index_gallery(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
-@shared_task(name="geoloc.remove_tiles")
+@shared_task(name=TASK_REMOVE_TILES)
 def remove_tiles(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
-@shared_task(name="geoloc.plan_evaluation")
+@shared_task(name=TASK_PLAN_EVALUATION)
 def plan_evaluation(evaluation_id: str) -> int:
     # Fan-out without a chord: each scene task stores its own row and the last one to finish
     # closes the evaluation, so no result backend is needed.
@@ -37,6 +44,6 @@ def plan_evaluation(evaluation_id: str) -> int:
     return len(todo)
 
 
-@shared_task(name="geoloc.evaluate_scene")
+@shared_task(name=TASK_EVALUATE_SCENE)
 def evaluate_scene(scene_pk: int) -> str:
     return job_runner.run_scene(scene_pk)

@@ -1,6 +1,6 @@
 """What the Celery tasks run: one job or one evaluation scene, start to finish, state in SQL.
 
-Plain functions (the tasks in :mod:`worker.tasks` are one call into them; tests call them
+Plain functions (the tasks in :mod:`service.jobs.tasks` are one call into them; tests call them
 directly too). Pipeline code is imported lazily, inside the run, so that a worker without it
 fails the job with an honest reason instead of failing to start.
 
@@ -27,8 +27,8 @@ from service.config import Settings, get_settings
 from service.crud import evaluations as eval_crud
 from service.crud import jobs as crud
 from service.db import session_scope
+from service.jobs import sync as job_io
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
-from worker import job_io
 
 log = logging.getLogger(__name__)
 
@@ -95,7 +95,7 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
     try:
         with _heartbeat(beat, lost):
             # No shared disk needed: the gallery and the job's images come from SQL when this
-            # worker's data folder lacks them (worker.job_io).
+            # worker's data folder lacks them (service.jobs.sync).
             job_io.sync_gallery(settings)
             if claim.kind == KIND_LOCALIZE:
                 job_io.ensure_inputs(settings, job_id)

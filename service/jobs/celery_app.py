@@ -1,7 +1,7 @@
-"""The Celery application. Tasks live in :mod:`worker.tasks` and are one call into the pipeline.
+"""The Celery application. Tasks live in :mod:`service.jobs.tasks`, one call into the runner.
 
-The API builds the same app only to *send* tasks by name; it never imports :mod:`worker.tasks`
-(autodiscovery runs when a worker starts, not when the app is made).
+The API builds the same app only to *send* tasks by name; it never imports
+:mod:`service.jobs.tasks` (autodiscovery runs when a worker starts, not when the app is made).
 """
 
 from __future__ import annotations
@@ -16,15 +16,30 @@ from celery import Celery
 from celery.signals import task_postrun, task_prerun
 
 from service.config import Settings, get_settings
+from service.db import SQLITE_BUSY_TIMEOUT_S
+from service.jobs import (
+    DEFAULT_QUEUE,
+    TASK_INDEX_GALLERY,
+    TASK_LOCALIZE,
+    TASK_REMOVE_TILES,
+    TASK_SUBJECT,
+    WORKER_CONCURRENCY,
+)
+from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES
 
 log = logging.getLogger(__name__)
 
 # Longest expected job (SfM + splat training + refinement of a 54-view scene on 2 cores) is well
 # under 2 h; the broker must not hand an unacknowledged job to another worker before that. Crash
-# recovery does not wait for it: the SQL heartbeat reaper (worker.job_runner) re-sends sooner.
+# recovery does not wait for it: the SQL heartbeat reaper (service.jobs.runner) re-sends sooner.
 VISIBILITY_TIMEOUT_S = 6 * 3600
-DEFAULT_QUEUE = "geoloc"
 REAP_EVERY_S = 5.0
+# The task that runs each job kind: the API submits and the reaper re-sends by it.
+TASK_FOR_KIND = {
+    KIND_LOCALIZE: TASK_LOCALIZE,
+    KIND_INDEX_GALLERY: TASK_INDEX_GALLERY,
+    KIND_REMOVE_TILES: TASK_REMOVE_TILES,
+}
 
 
 def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) -> Celery:
@@ -36,7 +51,8 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
         # kombu's SQL transport hands its options to create_engine and has no visibility
         # timeout (an unacked message is restored only at a clean shutdown; the reaper covers
         # crashes). SQLite is shared by API and workers: wait for its lock instead of failing.
-        transport_options: dict[str, object] = {"connect_args": {"timeout": 30}}
+        transport_options: dict[str, object] = {
+            "connect_args": {"timeout": SQLITE_BUSY_TIMEOUT_S}}
     else:
         transport_options = {"visibility_timeout": VISIBILITY_TIMEOUT_S}
     app = Celery("geoloc", broker=broker, set_as_current=False)
@@ -45,7 +61,7 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
         task_acks_late=True,
         task_reject_on_worker_lost=True,
         worker_prefetch_multiplier=1,
-        worker_concurrency=1,  # splat training is CPU-bound: one job per worker process
+        worker_concurrency=WORKER_CONCURRENCY,
         broker_transport_options=transport_options,
         broker_connection_retry_on_startup=True,
         task_serializer="json",
@@ -65,17 +81,14 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
         raise ValueError(f"task_time_limit_s must stay below the broker's visibility timeout "
                          f"({VISIBILITY_TIMEOUT_S} s)")
     install_job_log_context()
-    app.autodiscover_tasks(["worker"], related_name="tasks", force=False)
+    app.autodiscover_tasks(["service.jobs"], related_name="tasks", force=False)
     return app
 
 
 # --- logs: every line logged while a task runs names its job --------------------------------
 
-# What each task's first argument is. One task at a time per worker process (concurrency 1,
-# prefork), so a process-wide value covers the job's own threads (heartbeat) too.
-_TASK_SUBJECT = {"geoloc.localize": "job", "geoloc.index_gallery": "job",
-                 "geoloc.remove_tiles": "job", "geoloc.plan_evaluation": "evaluation",
-                 "geoloc.evaluate_scene": "scene"}
+# One task at a time per worker process (concurrency 1, prefork), so a process-wide value
+# covers the job's own threads (heartbeat) too.
 _current: str | None = None
 
 
@@ -113,7 +126,7 @@ _open_contexts: dict[str, contextlib.ExitStack] = {}
 @task_prerun.connect
 def _task_started(task_id: str | None = None, task: Any = None, args: Any = None,
                   **_: Any) -> None:
-    subject = _TASK_SUBJECT.get(getattr(task, "name", ""))
+    subject = TASK_SUBJECT.get(getattr(task, "name", ""))
     if subject and args and task_id:
         stack = contextlib.ExitStack()
         stack.enter_context(job_logging(subject, args[0]))
@@ -132,8 +145,8 @@ def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event
     and re-send them. Returns the event that stops it."""
     from service.crud.jobs import release_stale_jobs
     from service.db import session_scope
+    from service.jobs.runner import STALE_AFTER
     from service.models.jobs import TASK_FOR_KIND
-    from worker.job_runner import STALE_AFTER
 
     stop = threading.Event()
 

@@ -7,7 +7,7 @@ folder. A worker that changed the gallery (index / remove jobs) publishes its fi
 tile images); every worker checks the version before a job and, when its copy is older, fetches
 the tar, verifies its SHA-256 and swaps it in atomically.
 
-The jobs layer (like :mod:`worker.job_runner`): it reads SQL and settings; pipeline stages
+The jobs layer (like :mod:`service.jobs.runner`): it reads SQL and settings; pipeline stages
 never do.
 """
 
