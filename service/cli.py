@@ -30,7 +30,22 @@ def configure_logging(verbose: int, quiet: bool) -> None:
                         stream=sys.stderr, force=True)
 
 
-@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+class _Group(click.Group):
+    """Any project error ends the command with its one-line message and the exit code of
+    :data:`worker.errors.CODES`, never a traceback."""
+
+    def invoke(self, ctx: click.Context) -> object:
+        from worker.errors import GeolocError, exit_code
+
+        try:
+            return super().invoke(ctx)
+        except GeolocError as exc:
+            error = click.ClickException(str(exc))
+            error.exit_code = exit_code(exc)
+            raise error from exc
+
+
+@click.group(cls=_Group, context_settings={"help_option_names": ["-h", "--help"]})
 @click.version_option(package_version(), "--version", prog_name="geoloc",
                       message="%(prog)s %(version)s")
 @click.option("-v", "--verbose", count=True,

@@ -16,6 +16,7 @@ from worker.archive import (
     ArchiveError,
     ArchiveLimits,
     ArchiveReport,
+    ArchiveTooLarge,
     extract_images,
 )
 
@@ -31,7 +32,7 @@ __all__ = ["MIN_IMAGES", "UploadError", "UploadLimits", "UploadReport", "ZipSink
 
 def too_large(limit: int, what: str = "upload") -> UploadError:
     """The one 413 of the API (its body is ``{"detail": <this message>}``)."""
-    return UploadError(413, f"{what} exceeds the limit of {limit} bytes")
+    return ArchiveTooLarge(f"{what} exceeds the limit of {limit} bytes")
 
 
 class ZipSink:
@@ -68,7 +69,7 @@ class ZipSink:
         self.close()
         try:
             if self.size == 0:
-                raise UploadError(422, "the upload is empty")
+                raise UploadError("the upload is empty")
             report = extract_images(self.path, self.job_dir / "images", limits)
         except BaseException:
             self.discard()

@@ -26,6 +26,14 @@ from dataclasses import dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import BinaryIO
 
+from worker.errors import (
+    InputError,
+    StorageError,
+    TooLargeError,
+    UnsupportedInputError,
+    http_status,
+)
+
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MIN_IMAGES = 3  # SfM needs at least three views
 # Per member: more than this ratio is refused outright, for members above the floor.
@@ -47,11 +55,28 @@ _EOCD64_LOCATOR = struct.Struct("<4sLQL")  # 20 bytes
 _MAX_COMMENT = 0xFFFF
 
 
-class ArchiveError(Exception):
-    def __init__(self, status: int, message: str) -> None:
-        super().__init__(message)
-        self.status = status
-        self.message = message
+class ArchiveError(InputError):
+    """An archive we refuse; its HTTP status comes from :data:`worker.errors.CODES`."""
+
+    @property
+    def status(self) -> int:
+        return http_status(self)
+
+    @property
+    def message(self) -> str:
+        return str(self)
+
+
+class ArchiveTooLarge(ArchiveError, TooLargeError):
+    """Over a cap: size, members, inflated bytes."""
+
+
+class NotAZip(ArchiveError, UnsupportedInputError):
+    """The file is no zip archive."""
+
+
+class ArchiveStoreError(StorageError, ArchiveError):
+    """The upload could not be written on our side."""
 
 
 @dataclass(frozen=True)
@@ -79,14 +104,14 @@ class ArchiveReport:
 def read_central_directory_bounds(f: BinaryIO, size: int) -> tuple[int, int]:
     """(entries, central directory bytes) from the end-of-central-directory record (Zip64 too).
 
-    Raises ArchiveError(415) when the file has no such record (it is not a zip).
+    Raises NotAZip when the file has no such record (it is not a zip).
     """
     tail_len = min(size, _EOCD.size + _MAX_COMMENT)
     f.seek(size - tail_len)
     tail = f.read(tail_len)
     pos = tail.rfind(b"PK\x05\x06")
     if pos < 0 or len(tail) - pos < _EOCD.size:
-        raise ArchiveError(415, "the upload is not a zip archive")
+        raise NotAZip("the upload is not a zip archive")
     _, _, _, _, entries, cd_size, _, _ = _EOCD.unpack_from(tail, pos)
     if entries == 0xFFFF or cd_size == 0xFFFFFFFF:
         loc = pos - _EOCD64_LOCATOR.size
@@ -175,12 +200,12 @@ def _check_image(path: Path, kind: str) -> str | None:
 def _safe_member_name(name: str) -> str:
     """Reject names that would escape the target if a naive extractor used them."""
     if "\x00" in name or "\\" in name:
-        raise ArchiveError(422, f"unsafe member path {name!r}: backslash or NUL in name")
+        raise ArchiveError(f"unsafe member path {name!r}: backslash or NUL in name")
     path = PurePosixPath(name)
     if path.is_absolute() or re.match(r"^[A-Za-z]:", name):
-        raise ArchiveError(422, f"unsafe member path {name!r}: absolute path")
+        raise ArchiveError(f"unsafe member path {name!r}: absolute path")
     if ".." in path.parts:
-        raise ArchiveError(422, f"unsafe member path {name!r}: '..' component")
+        raise ArchiveError(f"unsafe member path {name!r}: '..' component")
     return name
 
 
@@ -229,12 +254,12 @@ def extract_images(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
     except ArchiveError:
         raise
     except OSError as exc:  # our side: disk full, permissions ... never the client's path
-        raise ArchiveError(503, f"could not store the upload: {exc.strerror or exc}") from exc
+        raise ArchiveStoreError(f"could not store the upload: {exc.strerror or exc}") from exc
     except Exception as exc:
         # zipfile reports corrupt data as BadZipFile, EOFError, zlib/lzma/bz2 errors, ValueError,
         # NotImplementedError (unknown method) ... none of them is the client's business.
         msg = str(exc).replace(str(images_dir.parent), "<job>").replace(str(zip_path), "<zip>")
-        raise ArchiveError(422, f"corrupt zip archive: {type(exc).__name__}: {msg}") from exc
+        raise ArchiveError(f"corrupt zip archive: {type(exc).__name__}: {msg}") from exc
 
 
 def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
@@ -243,28 +268,28 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
     with open(zip_path, "rb") as f:
         entries, cd_size = read_central_directory_bounds(f, archive_bytes)
     if entries > limits.max_members:
-        raise ArchiveError(413, f"zip has {entries} members, more than the limit of "
+        raise ArchiveTooLarge(f"zip has {entries} members, more than the limit of "
                                 f"{limits.max_members}")
     if cd_size > max(limits.max_members, 1) * MAX_ENTRY_BYTES:
-        raise ArchiveError(413, f"zip central directory is {cd_size} bytes, more than "
+        raise ArchiveTooLarge(f"zip central directory is {cd_size} bytes, more than "
                                 f"{limits.max_members} members need")
     budget = inflate_budget(archive_bytes, limits)
     report = ArchiveReport()
     with zipfile.ZipFile(zip_path) as zf:
         members = zf.infolist()
         if len(members) > limits.max_members:  # the record's count may lie
-            raise ArchiveError(
-                413, f"zip has {len(members)} members, more than the limit of {limits.max_members}"
+            raise ArchiveTooLarge(
+                f"zip has {len(members)} members, more than the limit of {limits.max_members}"
             )
         for m in members:  # vet every name before writing anything
             _safe_member_name(m.filename)
             if stat.S_ISLNK(m.external_attr >> 16):
-                raise ArchiveError(422, f"zip member {m.filename!r} is a symbolic link")
+                raise ArchiveError(f"zip member {m.filename!r} is a symbolic link")
         wanted = [m for m in members if not m.is_dir()
                   and m.filename.lower().endswith(IMAGE_SUFFIXES) and not _is_clutter(m.filename)]
         declared = sum(m.file_size for m in wanted)
         if declared > budget:
-            raise ArchiveError(413, _inflate_message(declared, budget, limits))
+            raise ArchiveTooLarge(_inflate_message(declared, budget, limits))
 
         images_dir.mkdir(parents=True)
         used: set[str] = set()
@@ -277,7 +302,7 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
                 report.ignored.append(f"{name}: not an image")
                 continue
             if m.flag_bits & 0x1:
-                raise ArchiveError(422, f"zip member {name!r} is encrypted")
+                raise ArchiveError(f"zip member {name!r} is encrypted")
             out = images_dir / out_name(name, used)
             # O_EXCL|O_NOFOLLOW: never follow or overwrite anything already in the directory.
             fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
@@ -288,13 +313,13 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
                     written_total += len(chunk)
                     # The header's sizes may lie: count what actually inflates.
                     if written_total > budget:
-                        raise ArchiveError(413, _inflate_message(written_total, budget, limits))
+                        raise ArchiveTooLarge(_inflate_message(written_total, budget, limits))
                     if written > RATIO_FLOOR_BYTES and written > MAX_MEMBER_RATIO * max(
                         m.compress_size, 1
                     ):
                         raise ArchiveError(
-                            422, f"zip member {name!r} inflates more than {MAX_MEMBER_RATIO}x: "
-                                 "refusing a likely zip bomb"
+                            f"zip member {name!r} inflates more than {MAX_MEMBER_RATIO}x: "
+                            "refusing a likely zip bomb"
                         )
                     dst.write(chunk)
             reason = _image_problem(out, written, limits)
@@ -308,7 +333,7 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
     if len(report.images) < min_images:
         detail = f"; skipped: {', '.join(report.ignored[:10])}" if report.ignored else ""
         raise ArchiveError(
-            422, f"need at least {min_images} usable images, found {len(report.images)}{detail}"
+            f"need at least {min_images} usable images, found {len(report.images)}{detail}"
         )
     return report
 

@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from worker.errors import InputError
 from worker.ingest import natural_key
 
 Layout = Literal["university1652", "sues200"]
@@ -21,7 +22,7 @@ IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 SUES_HEIGHTS = (150, 200, 250, 300)
 
 
-class DatasetError(ValueError):
+class DatasetError(InputError):
     """The folder is not in the layout asked for; the message says what was expected."""
 
 

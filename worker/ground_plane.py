@@ -13,10 +13,12 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from worker.errors import ReconstructionError
+
 log = logging.getLogger(__name__)
 
 
-class PlaneFitError(ValueError):
+class PlaneFitError(ReconstructionError, ValueError):
     pass
 
 

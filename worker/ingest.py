@@ -19,13 +19,15 @@ from typing import TypeVar
 import cv2
 import numpy as np
 
+from worker.errors import InputError
+
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-class IngestError(ValueError):
+class IngestError(InputError):
     """The input cannot give a usable image list. ``bad_files`` names what was rejected."""
 
     def __init__(self, reason: str, bad_files: list[tuple[str, str]] | None = None) -> None:
@@ -77,12 +79,12 @@ def even_subsample(items: list[T], n: int | None) -> list[T]:
 def _safe_extract(zip_path: Path, dest: Path, skipped: list[tuple[str, str]]) -> dict[str, str]:
     """Extract image members into ``dest`` (must not exist) with the API's own validator and
     caps (:mod:`worker.archive`); returns extracted file name -> member name."""
-    from worker.archive import DEFAULT_LIMITS, ArchiveError, extract_images
+    from worker.archive import DEFAULT_LIMITS, ArchiveError, NotAZip, extract_images
 
     try:
         report = extract_images(zip_path, dest, DEFAULT_LIMITS, min_images=0)
     except ArchiveError as exc:
-        if exc.status == 415:
+        if isinstance(exc, NotAZip):
             raise IngestError(f"{zip_path.name} is not a valid zip archive") from exc
         raise IngestError(f"{zip_path.name}: {exc.message}") from exc
     for entry in report.ignored:

@@ -23,6 +23,8 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from typing import Any, Literal
 
+from worker.errors import InputError
+
 Kind = Literal["int", "float", "floats", "choice", "str", "bool", "prior"]
 Surface = Literal["api", "localize", "evaluate"]
 
@@ -39,7 +41,7 @@ PRIOR_LON = (-180.0, 180.0)
 PRIOR_MAX_RADIUS_M = 20_037_509.0  # half the Earth's circumference: anything beyond is everywhere
 
 
-class OptionError(ValueError):
+class OptionError(InputError):
     """A value an option refuses; the message is one sentence that names the option."""
 
 

@@ -23,6 +23,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from worker.errors import StageError
 from worker.localize.geofix import TileGeoRef, convergence_point, locate
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
@@ -52,7 +53,7 @@ Progress = Callable[[str, float, dict], Any]
 __all__ = ["MODES", "PRESETS", "PipelineConfig", "PipelineError", "localize_scene"]
 
 
-class PipelineError(RuntimeError):
+class PipelineError(StageError):
     """The scene cannot be localized; the message is the reason stored with the job."""
 
 

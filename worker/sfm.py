@@ -18,10 +18,12 @@ from typing import Literal
 
 import numpy as np
 
+from worker.errors import ReconstructionError
+
 log = logging.getLogger(__name__)
 
 
-class SfMFailure(RuntimeError):
+class SfMFailure(ReconstructionError):
     """Reconstruction is impossible or unusable; ``reason`` says why, ``stats`` what was seen."""
 
     def __init__(self, reason: str, **stats: object) -> None:

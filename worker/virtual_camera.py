@@ -24,10 +24,12 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from worker.errors import ReconstructionError
+
 log = logging.getLogger(__name__)
 
 
-class VirtualCameraError(ValueError):
+class VirtualCameraError(ReconstructionError, ValueError):
     pass
 
 

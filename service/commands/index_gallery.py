@@ -48,29 +48,26 @@ def command(
     from tqdm import tqdm
 
     from service.db import upgrade_database
-    from worker.features import ExtractorError
-    from worker.gallery import GalleryError, GalleryInputError, index_gallery
+    from worker.gallery import index_gallery
     from worker.gallery.ingest import scan_gallery
 
     if settings is None:  # invoked outside the `geoloc` group
         from service.config import get_settings
 
         settings = get_settings()
-    try:
-        total = len(scan_gallery(path, layout, csv_path).tiles)  # type: ignore[arg-type]
-        upgrade_database(settings.resolved_database_url)
-        with tqdm(total=total, unit="tile", desc="index-gallery") as bar:
-            summary = index_gallery(
-                path,
-                layout,  # type: ignore[arg-type]
-                csv_path,
-                extractor,
-                settings,
-                weights=weights,
-                progress=bar.update,
-            )
-            bar.update(total - bar.n)  # skipped tiles count as done
-    except (GalleryInputError, GalleryError, ExtractorError) as exc:
-        raise click.ClickException(str(exc)) from exc
+    # Input, gallery and extractor errors end the command as one line (service.cli).
+    total = len(scan_gallery(path, layout, csv_path).tiles)  # type: ignore[arg-type]
+    upgrade_database(settings.resolved_database_url)
+    with tqdm(total=total, unit="tile", desc="index-gallery") as bar:
+        summary = index_gallery(
+            path,
+            layout,  # type: ignore[arg-type]
+            csv_path,
+            extractor,
+            settings,
+            weights=weights,
+            progress=bar.update,
+        )
+        bar.update(total - bar.n)  # skipped tiles count as done
     for line in summary.lines():
         click.echo(line)

@@ -86,7 +86,7 @@ def command(
     **_: Any,  # the job options, read with given_options
 ) -> None:
     """Localize the drone images of SCENE (a folder or a zip) in GEOLOC_DATA_DIR's gallery."""
-    from worker.pipeline import PipelineError, localize_scene
+    from worker.pipeline import localize_scene
 
     settings: Settings = ctx.obj
     options = given_options(ctx, "localize")
@@ -95,14 +95,12 @@ def command(
     # A run folder that outlives the command: every path printed below exists afterwards.
     work_dir = (work_dir or Path("geoloc-runs") / _run_name(scene)).resolve()
     progress = ProgressReport(quiet)
-    try:
+    try:  # a project error ends the command as one line (service.cli)
         extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
         result = localize_scene(
             scene, work_dir, options, progress, gallery=gallery, extractor=extractor,
             device=settings.resolved_device,
         )
-    except (PipelineError, ValueError) as exc:
-        raise click.ClickException(str(exc)) from exc
     finally:
         progress.close()
     result = _annotate(result, gallery, options, work_dir, geojson_path)

@@ -31,6 +31,7 @@ from sqlalchemy import select
 from service.config import Settings
 from service.crud import transfer
 from service.db import session_scope
+from worker.errors import ServiceError
 
 log = logging.getLogger(__name__)
 
@@ -39,8 +40,8 @@ GALLERY_FILES = ("vectors.f32", "index.faiss", "manifest.json", "extractor_state
 TILES_DIR = "tiles"  # tile images, named <vector_row><suffix>
 
 
-class SnapshotError(RuntimeError):
-    pass
+class SnapshotError(ServiceError):
+    """A published gallery snapshot cannot be fetched intact."""
 
 
 @contextlib.contextmanager

@@ -14,8 +14,10 @@ from typing import Any
 
 import numpy as np
 
+from worker.errors import StageError
 
-class ExtractorError(RuntimeError):
+
+class ExtractorError(StageError):
     """A configuration problem the operator must fix (missing weights, bad options)."""
 
 

@@ -18,6 +18,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Literal
 
+from worker.errors import InputError
+
 Layout = Literal["university1652", "sues200", "folder"]
 LAYOUTS: tuple[Layout, ...] = ("university1652", "sues200", "folder")
 IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
@@ -30,7 +32,7 @@ _DEFAULT_CSV = {
 REQUIRED_COLUMNS = ("tile_id", "lat", "lon", "extent_m")
 
 
-class GalleryInputError(ValueError):
+class GalleryInputError(InputError):
     """The input as a whole is unusable (missing folder, no tiles, CSV without the columns)."""
 
 

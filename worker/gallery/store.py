@@ -31,6 +31,7 @@ from sqlalchemy import delete, select
 from service.config import Settings
 from service.db import session_scope
 from service.models.gallery import GalleryTile
+from worker.errors import StateError
 from worker.features import FeatureExtractor, get_extractor
 from worker.gallery.index import (
     IndexParams,
@@ -46,7 +47,7 @@ from worker.gallery.ingest import TileRecord
 MANIFEST_VERSION = 1
 
 
-class GalleryError(RuntimeError):
+class GalleryError(StateError):
     """The gallery cannot do what was asked (mixed extractors, unknown tiles, corrupt files)."""
 
 
