@@ -312,9 +312,8 @@ def end_to_end(views: int = 24, tiles: int = 20, extractor: str = "offline") -> 
                       GEOLOC_EXTRACTOR=extractor)  # fmt: skip
     from service.config import get_settings
     from service.db import upgrade_database
+    from service.jobs.gallery import index_gallery, open_gallery
     from worker import pipeline
-    from worker.gallery.indexing import index_gallery
-    from worker.gallery.store import Gallery
     from worker.synth import SynthConfig, make_dataset
 
     get_settings.cache_clear()
@@ -324,7 +323,7 @@ def end_to_end(views: int = 24, tiles: int = 20, extractor: str = "offline") -> 
     data = make_dataset(root / "ds", SynthConfig(scenes=1, views=views, size=256,
                                                  distractors=tiles - 1, seed=5))  # fmt: skip
     index_gallery(root / "ds" / "test", "university1652", settings=settings)
-    gallery = Gallery.open(settings)
+    gallery = open_gallery(settings)
     ext = gallery.load_extractor(settings.resolved_device)
     scene = data.scenes[0]
     images = root / "ds" / "test" / "query_drone" / scene.scene_id

@@ -35,8 +35,7 @@ def main() -> None:
         os.environ["GEOLOC_DATA_DIR"] = str(root / "data")
         from service.config import get_settings
         from service.db import upgrade_database
-        from worker.gallery.indexing import index_gallery
-        from worker.gallery.store import Gallery
+        from service.jobs.gallery import index_gallery, open_gallery
         from worker.pipeline import localize_scene
         from worker.synth import SynthConfig, make_dataset
 
@@ -51,7 +50,7 @@ def main() -> None:
         t = time.perf_counter()
         index_gallery(root / "ds" / "test", "university1652", settings=settings)
         index_s = time.perf_counter() - t
-        gallery = Gallery.open(settings)
+        gallery = open_gallery(settings)
         extractor = gallery.load_extractor()
         scene = data.scenes[0]
         images = root / "ds" / "test" / "query_drone" / scene.scene_id

@@ -21,6 +21,7 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
 # `python bench/x.py` puts bench/ first on sys.path, where bench/service.py would shadow the
 # `service` package.
@@ -197,10 +198,9 @@ def run_suite(args: argparse.Namespace) -> None:
     out.mkdir(parents=True, exist_ok=True)
     from service.config import Settings
     from service.db import upgrade_database
+    from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
     from worker.evaluate import run_scenes
-    from worker.gallery.indexing import index_gallery
-    from worker.gallery.store import Gallery
     from worker.pipeline import localize_scene
 
     merged = build_suite(out, args.seed_set, _suite_order())  # all: fixes each town's slot
@@ -216,15 +216,15 @@ def run_suite(args: argparse.Namespace) -> None:
         cfg = Settings(data_dir=out / "data" / setting)
         cfg.data_dir.mkdir(parents=True, exist_ok=True)
         upgrade_database(cfg.resolved_database_url)
-        if not len(Gallery.open(cfg)):
+        if not len(open_gallery(cfg)):
             folder = _setting_gallery(out, merged, setting, args.seed_set, args.extra_distractors)
             index_gallery(folder, "university1652", settings=cfg)
-        gallery = Gallery.open(cfg)
+        gallery = open_gallery(cfg)
         extractor = gallery.load_extractor()
         scenes = [s for s in ds.scenes if s.scene_id.split(".")[0] == setting]
         print(f"{setting}: {len(scenes)} scenes, {len(gallery)} tiles", flush=True)
 
-        def tile_geo(tid: str, gallery: Gallery = gallery) -> tuple[float, float] | None:
+        def tile_geo(tid: str, gallery: Any = gallery) -> tuple[float, float] | None:
             m = gallery.metadata(tid)
             return None if m.get("lat") is None else (m["lat"], m["lon"])
 
@@ -301,17 +301,16 @@ def main() -> None:
     os.environ["GEOLOC_DATA_DIR"] = str(args.out / "data")
     from service.config import get_settings
     from service.db import upgrade_database
+    from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
     from worker.evaluate import run_scenes, write_report
-    from worker.gallery.indexing import index_gallery
-    from worker.gallery.store import Gallery
     from worker.pipeline import localize_scene
 
     merged = build(args.out, args.seeds, args.scenes_per_town, args.distractors, args.views)
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
     index_gallery(merged, "university1652", settings=settings)
-    gallery = Gallery.open(settings)
+    gallery = open_gallery(settings)
     extractor = gallery.load_extractor()
     ds = open_dataset(merged.parent, "university1652")
     print(f"{len(ds.scenes)} scenes, {len(gallery)} tiles, towns {args.seeds}", flush=True)

@@ -14,10 +14,9 @@ import pytest
 from service.commands.demo import DEMO_VIEWS, demo_synth_config
 from service.config import get_settings
 from service.db import upgrade_database
+from service.jobs.gallery import index_gallery, open_gallery
 from worker.datasets import open_dataset
 from worker.evaluate import scene_record
-from worker.gallery import index_gallery
-from worker.gallery.store import Gallery
 from worker.pipeline import localize_scene
 from worker.synth import make_dataset
 
@@ -29,7 +28,7 @@ def test_demo_scene_with_the_defaults_is_rank_1(tmp_path: Path) -> None:
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
     index_gallery(ds.gallery_dir.parent, "university1652", settings=settings)
-    gallery = Gallery.open(settings)
+    gallery = open_gallery(settings)
     scene = ds.scenes[0]
 
     result = localize_scene(scene.images[0].parent, tmp_path / "job", {"views": DEMO_VIEWS},

@@ -33,8 +33,8 @@ from worker.errors import (
     UnsupportedInputError,
     http_status,
 )
+from worker.images import IMAGE_SUFFIXES
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 MIN_IMAGES = 3  # SfM needs at least three views
 # Per member: more than this ratio is refused outright, for members above the floor.
 MAX_MEMBER_RATIO = 100

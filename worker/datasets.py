@@ -15,10 +15,10 @@ from pathlib import Path
 from typing import Literal
 
 from worker.errors import InputError
+from worker.images import image_files
 from worker.ingest import natural_key
 
 Layout = Literal["university1652", "sues200"]
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png"}
 SUES_HEIGHTS = (150, 200, 250, 300)
 
 
@@ -43,8 +43,7 @@ class Dataset:
 
 
 def _images_in(folder: Path) -> tuple[Path, ...]:
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
-    return tuple(sorted(files, key=lambda p: natural_key(p.name)))
+    return tuple(sorted(image_files(folder), key=lambda p: natural_key(p.name)))
 
 
 def _load_truth(folder: Path) -> dict[str, dict]:

@@ -20,11 +20,11 @@ import cv2
 import numpy as np
 
 from worker.errors import InputError
+from worker.images import IMAGE_SUFFIXES
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
 
-IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
 class IngestError(InputError):

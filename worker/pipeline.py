@@ -16,14 +16,16 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import field, make_dataclass, replace
+from dataclasses import dataclass, field, make_dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
-from worker.errors import StageError
+from worker.errors import ReconstructionError, StageError
+from worker.geo import distance_m
+from worker.ingest import IngestConfig, IngestError, ingest_images
 from worker.localize.geofix import TileGeoRef, convergence_point, locate
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
@@ -45,6 +47,8 @@ from worker.localize.refinement import (
 )
 from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
+from worker.scene import SPLATS_RELPATH, SceneRecord, reconstruct_scene
+from worker.sfm import SfMFailure
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -107,8 +111,6 @@ class GalleryTiles:
         self._images: dict[tuple[str, int], np.ndarray] = {}
 
     def _near_prior(self, meta: dict[str, Any]) -> bool:
-        from worker.geo import distance_m
-
         p = self.prior
         assert p is not None
         if meta.get("lat") is None or meta.get("lon") is None:
@@ -186,39 +188,73 @@ def _scores(hits: list[Hit]) -> list[TileScore]:
     return [TileScore(h.tile_id, float(h.score)) for h in hits]
 
 
+@dataclass
+class _Run:
+    """What every stage of one ``localize_scene`` call shares: the config, where artefacts go,
+    the progress callback, and the timings, notes and per-iteration records it builds up."""
+
+    cfg: PipelineConfig
+    work_dir: Path
+    report: Progress
+    device: str
+    timings: dict[str, float] = field(default_factory=dict)
+    notes: list[str] = field(default_factory=list)
+    iterations: list[IterationRecord] = field(default_factory=list)
+
+    def result(self, mode: str, ranking: list[Hit], location: GeoFix | None) -> LocalizationResult:
+        return LocalizationResult(mode, _scores(ranking), location, self.iterations,
+                                  self.timings, self.notes)
+
+
 def localize_scene(
     images_dir: Path,
     work_dir: Path,
     options: dict[str, Any] | PipelineConfig | None,
     progress: Progress | None = None,
     *,
-    gallery: Any | None = None,
+    gallery: Any,
     extractor: Any | None = None,
     device: str = "cpu",
 ) -> LocalizationResult:
-    """Localize the drone images in ``images_dir`` (folder or zip) against the indexed gallery.
+    """Localize the drone images in ``images_dir`` (folder or zip) against ``gallery``.
 
     Artefacts go under ``work_dir``: ``recon/`` (working images, COLMAP model, scene record,
     splats) and ``renders/T<t>.png``; render paths in the result are relative to ``work_dir``.
     ``progress(stage, fraction, detail)`` reports "reconstructing", "training" and "retrieving".
-    ``gallery``, ``extractor``: default to the settings' gallery and the extractor that built it.
-    ``device``: where the splats train (``cpu``, ``cuda``, ``auto``; CUDA trains through gsplat).
+    ``gallery``: the indexed tiles (``worker.gallery.Gallery``); ``extractor``: defaults to the
+    one that built it. ``device``: where the splats train (``cpu``, ``cuda``; CUDA trains
+    through gsplat).
     """
     cfg = options if isinstance(options, PipelineConfig) else PipelineConfig.from_options(options)
-    work_dir = Path(work_dir)
-    report = progress or (lambda *_: None)
-    timings: dict[str, float] = {}
-    notes: list[str] = []
+    run = _Run(cfg, Path(work_dir), progress or (lambda *_: None), device)
     log.info("localize %s with %s", images_dir, cfg)
+    tiles, extractor = _open_gallery(gallery, extractor, cfg)
+    stamp = _stamp(images_dir, cfg, device)
+    record, model, images = _reconstruct(run, Path(images_dir), stamp)
+    query, drone_mean = _drone_features(run, extractor, images)
+    if record is None:  # no scene: the drone images are all the evidence (paper §III-A.1)
+        return _retrieve_from_drone_images(run, tiles, query, drone_mean)
+    if model is None:
+        model = _train_splats(record, cfg, run.report, run.timings, device)
+        (run.work_dir / "recon" / STAMP_NAME).write_text(json.dumps(stamp))
+    renderer = SplatRenderer(model, cfg.render_size)
+    run.report("retrieving", 0.0, {"iteration": 0})
+    t0 = time.perf_counter()
+    state0, drone_ranking = _initial_state(run, record, renderer, extractor, tiles, query,
+                                           drone_mean)
+    cache = TileFeatureCache()
+    final = _refine(run, state0, renderer, extractor, tiles, cache)
+    run.timings["retrieve_s"] = time.perf_counter() - t0
+    final, checks = _final_ranking(run, final, tiles, cache, drone_ranking)
+    location = _geofix(record, final, tiles, cfg, checks)
+    run.report("retrieving", 1.0, {"iteration": final.iteration})
+    return run.result(cfg.mode, final.ranking, location)
 
-    if gallery is None:
-        from service.config import get_settings
-        from worker.gallery.store import Gallery
 
-        settings = get_settings()
-        gallery = Gallery.open(settings)
-        if extractor is None and len(gallery):
-            extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
+def _open_gallery(gallery: Any, extractor: Any | None,
+                  cfg: PipelineConfig) -> tuple[GalleryTiles, Any]:
+    """The gallery as the refinement's tile interface, checked against the config, and the
+    extractor that built it."""
     if not len(gallery):
         raise PipelineError("the satellite gallery is empty: index one with `geoloc index-gallery`")
     if cfg.extractor is not None and cfg.extractor != gallery.extractor_name:
@@ -226,51 +262,59 @@ def localize_scene(
             f"the gallery was indexed with extractor {gallery.extractor_name!r}, not "
             f"{cfg.extractor!r}: re-index it with that extractor or drop the option"
         )
-    if extractor is None:
-        extractor = gallery.load_extractor()
-    tiles = GalleryTiles(gallery, cfg.prior)
+    return GalleryTiles(gallery, cfg.prior), extractor or gallery.load_extractor()
 
-    from worker.ingest import IngestConfig
 
+def _reconstruct(run: _Run, images_dir: Path,
+                 stamp: dict[str, Any]) -> tuple[Any, Any, list[Path]]:
+    """Stage 1 (ingest → SfM → ground plane → T_0, Eq. 7): the scene record, the splats of an
+    earlier identical run, and the working images. Without a scene (modes ``single`` /
+    ``mean``, or a reconstruction that failed) the record is None and only the images remain.
+    """
+    cfg, recon_dir = run.cfg, run.work_dir / "recon"
     ingest_cfg = IngestConfig(n_views=cfg.views, max_size=cfg.work_size)
-    recon_dir = work_dir / "recon"
-
     t0 = time.perf_counter()
-    report("reconstructing", 0.0, {})
+    run.report("reconstructing", 0.0, {})
     record = model = None
-    stamp = _stamp(images_dir, cfg, device)
     if cfg.mode in ("render", "full") and cfg.reuse:
         record, model = _reuse(recon_dir, stamp)
         if record is not None:
-            images = [v.path for v in record.views]
-            notes.append("reused the reconstruction and splats of an earlier run")
+            run.notes.append("reused the reconstruction and splats of an earlier run")
     if cfg.mode in ("render", "full") and record is None:
         (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
-        from worker.ingest import IngestError
-        from worker.scene import reconstruct_scene
-        from worker.sfm import SfMFailure
+        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, run.notes)
+    try:
+        images = ([v.path for v in record.views] if record is not None
+                  else ingest_images(images_dir, recon_dir, ingest_cfg).images)
+    except IngestError as exc:
+        raise PipelineError(str(exc)) from exc
+    run.timings["reconstruct_s"] = time.perf_counter() - t0
+    run.report("reconstructing", 1.0, {"images": len(images)})
+    return record, model, images
 
-        try:
-            record = reconstruct_scene(images_dir, recon_dir, ingest_cfg)
-            images = [v.path for v in record.views]
-        except SfMFailure as exc:
-            notes.append(f"SfM failed ({exc}); retrieval from the drone images alone")
-            log.warning("SfM failed for %s: %s; falling back to one image", images_dir, exc)
-        except IngestError as exc:
-            raise PipelineError(str(exc)) from exc
-    if record is None:
-        from worker.ingest import IngestError, ingest_images
 
-        try:
-            images = ingest_images(images_dir, recon_dir, ingest_cfg).images
-        except IngestError as exc:
-            raise PipelineError(str(exc)) from exc
-    timings["reconstruct_s"] = time.perf_counter() - t0
-    report("reconstructing", 1.0, {"images": len(images)})
+def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig,
+                              notes: list[str]) -> Any:
+    """The scene record, or None with a note when the scene cannot be reconstructed (SfM, the
+    ground plane or the virtual camera failed): the paper's single-image path takes over."""
+    try:
+        return reconstruct_scene(images_dir, recon_dir, ingest_cfg)
+    except ReconstructionError as exc:
+        what = "SfM" if isinstance(exc, SfMFailure) else type(exc).__name__
+        notes.append(f"{what} failed ({exc}); retrieval from the drone images alone")
+        log.warning("%s failed for %s: %s; falling back to one image", what, images_dir, exc)
+        return None
+    except IngestError as exc:
+        raise PipelineError(str(exc)) from exc
 
-    rng = np.random.default_rng(cfg.seed)
-    f0_index = int(rng.integers(len(images)))
+
+def _drone_features(run: _Run, extractor: Any,
+                    images: list[Path]) -> tuple[np.ndarray, np.ndarray | None]:
+    """f_0 (one drone image, drawn with the seed, or their mean) and the drone images' mean
+    feature when a mode or the fusion needs it."""
+    cfg = run.cfg
     t0 = time.perf_counter()
+    f0_index = int(np.random.default_rng(cfg.seed).integers(len(images)))
     drone_mean = None
     if cfg.mode == "mean" or (
         cfg.mode in ("render", "full") and (cfg.initial == "mean" or cfg.drone_candidates
@@ -281,31 +325,35 @@ def localize_scene(
         query = drone_mean
     else:
         query = extractor.extract([_read_rgb(images[f0_index])])[0]
-    timings["drone_features_s"] = time.perf_counter() - t0
+    run.timings["drone_features_s"] = time.perf_counter() - t0
+    return query, drone_mean
+
+
+def _retrieve_from_drone_images(run: _Run, tiles: GalleryTiles, query: np.ndarray,
+                                drone_mean: np.ndarray | None) -> LocalizationResult:
+    """Retrieval with f_0 alone; the fix is the top tile's centre."""
+    cfg = run.cfg
     # Without a reconstruction the drone images are all the evidence: their mean when f0 is.
     fallback_mode = "mean" if drone_mean is not None and query is drone_mean else "single"
-    mode_used = cfg.mode if record is not None or cfg.mode in ("single", "mean") else fallback_mode
+    mode = cfg.mode if cfg.mode in ("single", "mean") else fallback_mode
+    run.report("retrieving", 0.0, {"iteration": 0})
+    hits = tiles.search(query[None], cfg.ranking_size)[0]
+    run.iterations.append(IterationRecord(0, _scores(hits)))
+    location = None
+    if hits and (ref := tiles.georef(hits[0].tile_id)) is not None:
+        location = locate((0.0, 0.0), None, ref, (cfg.render_size, cfg.render_size))
+    run.report("retrieving", 1.0, {"iteration": 0})
+    return run.result(mode, hits, location)
 
-    iterations: list[IterationRecord] = []
-    location: GeoFix | None = None
-    if record is None:
-        report("retrieving", 0.0, {"iteration": 0})
-        hits = tiles.search(query[None], cfg.ranking_size)[0]
-        iterations.append(IterationRecord(0, _scores(hits)))
-        if hits and (ref := tiles.georef(hits[0].tile_id)) is not None:
-            location = locate((0.0, 0.0), None, ref, (cfg.render_size, cfg.render_size))
-        report("retrieving", 1.0, {"iteration": 0})
-        return LocalizationResult(mode_used, _scores(hits), location, iterations, timings, notes)
 
-    if model is None:
-        model = _train_splats(record, cfg, report, timings, device)
-        (recon_dir / STAMP_NAME).write_text(json.dumps(stamp))
-    renderer = SplatRenderer(model, cfg.render_size)
-
-    report("retrieving", 0.0, {"iteration": 0})
-    t0 = time.perf_counter()
+def _initial_state(run: _Run, record: Any, renderer: SplatRenderer, extractor: Any,
+                   tiles: GalleryTiles, query: np.ndarray,
+                   drone_mean: np.ndarray | None) -> tuple[IterationState, list[Hit]]:
+    """Render at T_0, e_0 (Eq. 8) and its ranking: the refinement's state 0; also the drone
+    images' own ranking (candidates and fusion)."""
+    cfg = run.cfg
     render0 = renderer.render(record.camera)
-    _save_png(work_dir / "renders" / "T0.png", render0.image)
+    _save_png(run.work_dir / "renders" / "T0.png", render0.image)
     fr = extractor.extract([render0.image])[0]
     e0 = initial_scene_feature(query, fr)
     ranking0 = tiles.search(e0[None], cfg.ranking_size)[0]
@@ -319,31 +367,39 @@ def localize_scene(
         extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
         centre_xy=record.camera.world_to_plane(_scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
-    iterations.append(
+    run.iterations.append(
         IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
     )
-    states = [state0]
-    cache = TileFeatureCache()
-    if cfg.mode == "full" and cfg.iterations > 0:
+    return state0, drone_ranking
 
-        def on_iteration(state: IterationState) -> None:
-            path = f"renders/T{state.iteration}.png"
-            _save_png(work_dir / path, state.render.image)
-            iterations.append(
-                IterationRecord(
-                    state.iteration,
-                    _scores(state.ranking),
-                    state.inliers,
-                    state.camera.to_json(),
-                    path,
-                    accepted=list(state.accepted),
-                )
-            )
-            report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
 
-        states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
-    timings["retrieve_s"] = time.perf_counter() - t0
-    final = states[-1]
+def _refine(run: _Run, state0: IterationState, renderer: SplatRenderer, extractor: Any,
+            tiles: GalleryTiles, cache: TileFeatureCache) -> IterationState:
+    """Iterative refinement (Eq. 9–11) in ``full`` mode; each iteration's render is saved and
+    recorded. Returns the last state."""
+    cfg = run.cfg
+    if cfg.mode != "full" or cfg.iterations <= 0:
+        return state0
+
+    def on_iteration(state: IterationState) -> None:
+        path = f"renders/T{state.iteration}.png"
+        _save_png(run.work_dir / path, state.render.image)
+        run.iterations.append(IterationRecord(
+            state.iteration, _scores(state.ranking), state.inliers, state.camera.to_json(),
+            path, accepted=list(state.accepted),
+        ))
+        run.report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
+
+    states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
+    return states[-1]
+
+
+def _final_ranking(run: _Run, final: IterationState, tiles: GalleryTiles,
+                   cache: TileFeatureCache,
+                   drone_ranking: list[Hit]) -> tuple[IterationState, list[Verification]]:
+    """The last state's ranking, re-ranked by verified inliers (``full`` mode) or fused with
+    the drone images' ranking (``fallback="rrf"``); the verifications it made."""
+    cfg = run.cfg
     checks: list[Verification] = []
     fallback = (
         fuse_rankings([final.ranking, drone_ranking])
@@ -353,14 +409,10 @@ def localize_scene(
     if cfg.mode == "full" and cfg.rerank == "inliers":
         ranking, inl, checks = rerank_by_inliers(final, tiles, cache, cfg.refinement(), fallback)
         final = replace(final, ranking=ranking, inliers=inl)
-        notes.append("final ranking: tiles verified against the last render first (by inliers)")
+        run.notes.append("final ranking: tiles verified against the last render first (by inliers)")
     elif fallback is not None:
         final = replace(final, ranking=fallback[: cfg.ranking_size])
-    location = _geofix(record, final, tiles, cfg, checks)
-    report("retrieving", 1.0, {"iteration": final.iteration})
-    return LocalizationResult(
-        mode_used, _scores(final.ranking), location, iterations, timings, notes
-    )
+    return final, checks
 
 
 STAMP_NAME = "pipeline_stamp.json"
@@ -383,7 +435,6 @@ def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[s
 
 
 def _reuse(recon_dir: Path, stamp: dict[str, Any]) -> tuple[Any, Any]:
-    from worker.scene import SPLATS_RELPATH, SceneRecord
     from worker.splat.model import GaussianModel
 
     path = recon_dir / STAMP_NAME
@@ -402,7 +453,6 @@ def _train_splats(
 ) -> Any:
     import torch
 
-    from worker.scene import SPLATS_RELPATH
     from worker.splat.model import GaussianModel
     from worker.splat.trainer import TrainConfig, TrainView, train
 

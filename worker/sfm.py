@@ -19,6 +19,7 @@ from typing import Literal
 import numpy as np
 
 from worker.errors import ReconstructionError
+from worker.images import image_files
 
 log = logging.getLogger(__name__)
 
@@ -138,9 +139,7 @@ def _run_sfm(
     pycolmap: object, image_dir: Path, work_dir: Path, cfg: SfMConfig, image_names: list[str] | None
 ) -> SfMResult:
     t0 = time.perf_counter()
-    names = image_names or sorted(
-        p.name for p in image_dir.iterdir() if p.suffix.lower() in (".png", ".jpg", ".jpeg")
-    )
+    names = image_names or [p.name for p in image_files(image_dir)]
     if len(names) < cfg.min_images:
         raise SfMFailure(
             f"{len(names)} image(s): multi-view reconstruction needs >= {cfg.min_images}",

@@ -9,7 +9,6 @@ left.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -185,8 +184,4 @@ def submit_job(
 def discard_job(*, session: Session, settings: Settings, job_id: str) -> None:
     crud.delete_job(session=session, job_id=job_id)
     session.commit()
-    remove_job_files(settings, job_id)
-
-
-def remove_job_files(settings: Settings, job_id: str) -> None:
-    shutil.rmtree(settings.jobs_dir / job_id, ignore_errors=True)
+    crud.remove_job_files(jobs_dir=settings.jobs_dir, job_id=job_id)

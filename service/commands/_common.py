@@ -112,18 +112,18 @@ def given_options(ctx: click.Context, surface: str) -> dict[str, Any]:
     return out
 
 
-def open_gallery(settings: Settings, index_hint: str = "PATH") -> Any:
+def ready_gallery(settings: Settings, index_hint: str = "PATH") -> Any:
     """The data folder's gallery, its database migrated first; ``NotReady`` (exit code 2) with
     what to do when nothing is indexed yet or the database cannot be reached."""
     from sqlalchemy.exc import SQLAlchemyError
 
     from service.db import upgrade_database
+    from service.jobs.gallery import open_gallery
     from worker.gallery import GalleryError
-    from worker.gallery.store import Gallery
 
     try:
         upgrade_database(settings.resolved_database_url)
-        gallery = Gallery.open(settings)
+        gallery = open_gallery(settings)
     except SQLAlchemyError as exc:
         raise NotReady(f"cannot open the database {settings.resolved_database_url}: "
                        f"{type(exc).__name__}: {exc.args[0] if exc.args else exc}") from exc

@@ -7,7 +7,7 @@ from typing import Any
 
 import click
 
-from service.commands._common import given_options, job_options, open_gallery
+from service.commands._common import given_options, job_options, ready_gallery
 from service.config import Settings
 
 
@@ -47,9 +47,9 @@ def command(
     try:
         ds = open_dataset(dataset_root, layout, int(height) if height else None)  # type: ignore[arg-type]
     except DatasetError as exc:
-        open_gallery(settings)  # a fresh data folder: say that first
+        ready_gallery(settings)  # a fresh data folder: say that first
         raise click.ClickException(str(exc)) from exc
-    gallery = open_gallery(settings, str(ds.gallery_dir.parent))
+    gallery = ready_gallery(settings, str(ds.gallery_dir.parent))
     scenes = list(ds.scenes[:limit] if limit else ds.scenes)
     if not scenes:
         raise click.ClickException(f"no scenes found under {dataset_root}")

@@ -48,7 +48,7 @@ def command(
     from tqdm import tqdm
 
     from service.db import upgrade_database
-    from worker.gallery import index_gallery
+    from service.jobs.gallery import index_gallery
     from worker.gallery.ingest import scan_gallery
 
     if settings is None:  # invoked outside the `geoloc` group

@@ -14,7 +14,7 @@ from typing import Any
 
 import click
 
-from service.commands._common import given_options, job_options, open_gallery
+from service.commands._common import given_options, job_options, ready_gallery
 from service.config import Settings
 
 
@@ -90,7 +90,7 @@ def command(
 
     settings: Settings = ctx.obj
     options = given_options(ctx, "localize")
-    gallery = open_gallery(settings)
+    gallery = ready_gallery(settings)
     quiet = bool(ctx.find_root().meta.get("geoloc.quiet"))
     # A run folder that outlives the command: every path printed below exists afterwards.
     work_dir = (work_dir or Path("geoloc-runs") / _run_name(scene)).resolve()

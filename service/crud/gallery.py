@@ -1,38 +1,68 @@
-"""Read-only gallery summary for the API: tile rows in SQL plus the index manifest on disk.
+"""Gallery tile rows in SQL: what the gallery's tile repository and the API read and write.
 
-The API does not open the FAISS index (that is the workers' job, and can be large); the
-manifest written beside it (worker.gallery.store) names the extractor and index kind.
+The API does not open the FAISS index (that is the workers' job, and can be large): its
+summary is counted here, the extractor and index kind come from the published manifest.
 """
 
 from __future__ import annotations
 
-import json
-from pathlib import Path
+from collections.abc import Iterable, Sequence
 from typing import Any
 
-from sqlalchemy import func, select
+from sqlalchemy import delete, func, select
 from sqlalchemy.orm import Session
 
 from service.models.gallery import GalleryTile
 
+DELETE_BATCH = 500  # ids per DELETE ... IN (...): far below every backend's parameter limit
 
-def gallery_summary(*, session: Session, gallery_dir: Path) -> dict[str, Any]:
+
+def tile_counts(*, session: Session) -> tuple[int, int]:
+    """(tiles, tiles with a geo-reference)."""
     count = session.scalar(select(func.count()).select_from(GalleryTile)) or 0
     with_geo = session.scalar(select(func.count()).select_from(GalleryTile)
                               .where(GalleryTile.lat.is_not(None))) or 0
-    from service.crud.transfer import latest_manifest
-
-    # The published snapshot's manifest (API hosts hold no gallery files), else the local one.
-    manifest: dict[str, Any] = latest_manifest(session=session) or {}
-    path = gallery_dir / "manifest.json"
-    if not manifest and path.is_file():
-        try:
-            manifest = json.loads(path.read_text())
-        except ValueError:
-            manifest = {}
-    return {"count": count, "with_geo": with_geo, "extractor": manifest.get("extractor_name"),
-            "index_type": (manifest.get("index") or {}).get("kind")}
+    return count, with_geo
 
 
 def tile_exists(*, session: Session, tile_id: str) -> bool:
     return session.scalar(select(GalleryTile.id).where(GalleryTile.tile_id == tile_id)) is not None
+
+
+def tile_rows(*, session: Session) -> list[tuple[str, int]]:
+    """Every tile as (tile_id, vector_row)."""
+    return [(t, r) for t, r in session.execute(select(GalleryTile.tile_id,
+                                                      GalleryTile.vector_row))]
+
+
+def add_tiles(*, session: Session, tiles: Iterable[dict[str, Any]]) -> None:
+    """Insert tile rows: each a dict of the GalleryTile columns."""
+    session.add_all(GalleryTile(**t) for t in tiles)
+
+
+def remove_tiles(*, session: Session, tile_ids: Sequence[str]) -> None:
+    for i in range(0, len(tile_ids), DELETE_BATCH):
+        session.execute(delete(GalleryTile).where(
+            GalleryTile.tile_id.in_(tile_ids[i : i + DELETE_BATCH])))
+
+
+def tiles_by_row(*, session: Session, rows: Iterable[int]) -> dict[int, dict[str, Any]]:
+    tiles = session.scalars(select(GalleryTile).where(GalleryTile.vector_row.in_(rows))).all()
+    return {t.vector_row: t.to_json() for t in tiles}
+
+
+def tiles_by_id(*, session: Session, tile_ids: Iterable[str]) -> dict[str, GalleryTile]:
+    ids = sorted(set(tile_ids))
+    rows = session.scalars(select(GalleryTile).where(GalleryTile.tile_id.in_(ids))).all()
+    return {t.tile_id: t for t in rows}
+
+
+def known_tile_ids(*, session: Session, tile_ids: Iterable[str]) -> set[str]:
+    ids = sorted(set(tile_ids))
+    return set(session.scalars(select(GalleryTile.tile_id).where(GalleryTile.tile_id.in_(ids))))
+
+
+def snapshot_tiles(*, session: Session) -> list[tuple[int, str]]:
+    """(vector_row, source_path) of every tile: what a gallery snapshot carries."""
+    return [(r, p) for r, p in session.execute(select(GalleryTile.vector_row,
+                                                      GalleryTile.source_path))]

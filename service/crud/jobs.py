@@ -7,9 +7,11 @@ after its worker died is never written by the old attempt.
 
 from __future__ import annotations
 
+import shutil
 import uuid
 from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
+from pathlib import Path
 from typing import Any
 
 from sqlalchemy import delete, func, select, update
@@ -89,6 +91,12 @@ def cancel_job(*, session: Session, job_id: str) -> bool:
 def _drop_inputs(session: Session, job_id: str) -> None:
     """A finished job's input images leave the database (``job.images`` keeps their names)."""
     session.execute(delete(JobInput).where(JobInput.job_id == job_id))
+
+
+def remove_job_files(*, jobs_dir: Path, job_id: str) -> None:
+    """A job's files on disk (``<jobs_dir>/<job_id>``: upload, images, artefacts), gone; its
+    rows are removed with :func:`delete_job`."""
+    shutil.rmtree(Path(jobs_dir) / job_id, ignore_errors=True)
 
 
 def delete_job(*, session: Session, job_id: str) -> None:

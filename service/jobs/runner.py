@@ -1,8 +1,8 @@
 """What the Celery tasks run: one job or one evaluation scene, start to finish, state in SQL.
 
 Plain functions (the tasks in :mod:`service.jobs.tasks` are one call into them; tests call them
-directly too). Pipeline code is imported lazily, inside the run, so that a worker without it
-fails the job with an honest reason instead of failing to start.
+directly too). This is where stages meet the database: the stages get paths, configs and the
+gallery (its tile rows in SQL, :mod:`service.jobs.gallery`); they never see settings or SQL.
 
 Crash safety: a job is claimed with a fresh token and an attempt counter; a heartbeat thread
 keeps the claim alive; if the worker dies, the reaper of any live worker releases the claim after
@@ -13,22 +13,32 @@ from __future__ import annotations
 
 import logging
 import os
-import shutil
 import socket
 import threading
 import traceback
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
+from dataclasses import asdict
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
 
 from service.config import Settings, get_settings
 from service.crud import evaluations as eval_crud
+from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
 from service.db import session_scope
 from service.jobs import sync as job_io
+from service.jobs.gallery import index_gallery, open_gallery
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
+from worker.datasets import DatasetError, Scene, open_dataset
+from worker.evaluate import scene_record
+from worker.images import image_files
+from worker.localize.geofix import TileGeoRef
+from worker.localize.match_picture import add_match_pictures
+from worker.localize.matching_verification import MatchingConfig
+from worker.pipeline import PipelineConfig, localize_scene
+from worker.result import LocalizationResult, with_provenance, with_tile_geo
 
 log = logging.getLogger(__name__)
 
@@ -42,7 +52,7 @@ def worker_name() -> str:
 
 
 @contextmanager
-def _heartbeat(beat: Callable[[], None], lost: threading.Event) -> Iterator[None]:
+def _heartbeat(beat: Callable[[], None], lost: threading.Event | None = None) -> Iterator[None]:
     """Call ``beat`` every HEARTBEAT_S in a thread; ``lost`` is set when the claim is gone."""
     stop = threading.Event()
 
@@ -51,7 +61,8 @@ def _heartbeat(beat: Callable[[], None], lost: threading.Event) -> Iterator[None
             try:
                 beat()
             except crud.ClaimLost:
-                lost.set()
+                if lost is not None:
+                    lost.set()
                 return
             except Exception:  # a DB hiccup: the next beat may succeed
                 log.warning("heartbeat failed", exc_info=True)
@@ -114,7 +125,7 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
     except crud.ClaimLost as exc:
         log.info("job %s: stopped, %s", job_id, exc)
         if exc.state in ("cancelled", None):  # cancelled or deleted: its files go with it
-            remove_job_files(job_id, settings)
+            crud.remove_job_files(jobs_dir=settings.jobs_dir, job_id=job_id)
         return exc.state or "gone"
     except Exception as exc:
         log.exception("job %s failed", job_id)
@@ -124,27 +135,18 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
 
 
 def _reason(exc: BaseException) -> str:
-    if isinstance(exc, _Unavailable):
-        return str(exc)
     last = traceback.extract_tb(exc.__traceback__)[-1:] if exc.__traceback__ else []
     where = f" (at {Path(last[0].filename).name}:{last[0].lineno})" if last else ""
     return f"{type(exc).__name__}: {exc}{where}"
 
 
-class _Unavailable(RuntimeError):
-    """A pipeline piece this worker does not have (not installed / not built yet)."""
-
-
 def _localize(
     job_dir: Path, options: dict[str, Any], progress: Callable[..., None], settings: Settings
 ) -> tuple[JobResult, dict[int, bytes]]:
-    try:
-        from worker.pipeline import localize_scene
-    except ImportError as exc:
-        raise _Unavailable(f"pipeline not available: {exc}") from exc
     # The job directory is the pipeline's work dir: render paths are relative to it.
     result = localize_scene(
-        job_dir / "images", job_dir, options, progress, device=settings.resolved_device
+        job_dir / "images", job_dir, options, progress, **_gallery_and_extractor(settings),
+        device=settings.resolved_device,
     )
     result = _annotate(result, job_dir, options, settings)
     renders = {
@@ -164,23 +166,24 @@ def _localize(
 MATCH_PICTURES_PER_ITERATION = 3  # top candidates of each iteration's render
 
 
-def _annotate(result: Any, job_dir: Path, options: dict[str, Any], settings: Settings) -> Any:
+def _gallery_and_extractor(settings: Settings) -> dict[str, Any]:
+    """The settings' gallery and the extractor that built it (None while it is empty: the
+    pipeline says so)."""
+    gallery = open_gallery(settings)
+    extractor = (gallery.load_extractor(settings.resolved_device, settings.weights)
+                 if len(gallery) else None)
+    return {"gallery": gallery, "extractor": extractor}
+
+
+def _annotate(result: LocalizationResult, job_dir: Path, options: dict[str, Any],
+              settings: Settings) -> LocalizationResult:
     """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table, what
     produced the result (options, extractor, versions), and a match picture of each iteration's
     render against its top candidates, under ``matches/``."""
-    from dataclasses import asdict
-
-    from service.models.gallery import GalleryTile
-    from worker.localize.geofix import TileGeoRef
-    from worker.localize.match_picture import add_match_pictures
-    from worker.localize.matching_verification import MatchingConfig
-    from worker.pipeline import PipelineConfig
-    from worker.result import with_provenance, with_tile_geo
-
     ids = {t.tile_id for t in result.ranking}
     ids |= {t.tile_id for it in result.iterations for t in it.ranking}
     with session_scope(settings.resolved_database_url) as s:
-        rows = s.query(GalleryTile).filter(GalleryTile.tile_id.in_(sorted(ids))).all()
+        rows = list(gallery_crud.tiles_by_id(session=s, tile_ids=ids).values())
         meta = {r.tile_id: (r.lat, r.lon, r.extent_m, r.rotation, r.source_path) for r in rows}
         extractor = next((r.extractor_id for r in rows), None)
 
@@ -215,10 +218,6 @@ def _artefacts(job_dir: Path) -> dict[str, str]:
 def _index_gallery(
     options: dict[str, Any], settings: Settings, progress: Callable[..., None]
 ) -> JobResult:
-    try:
-        from worker.gallery import index_gallery
-    except ImportError as exc:
-        raise _Unavailable(f"gallery indexing not available: {exc}") from exc
     progress("indexing", 0.0, {"path": options["path"]})
     csv = options.get("csv")
     summary = index_gallery(Path(options["path"]), options.get("layout"),
@@ -238,18 +237,9 @@ def _index_gallery(
 def _remove_tiles(
     options: dict[str, Any], settings: Settings, progress: Callable[..., None]
 ) -> JobResult:
-    try:
-        from worker.gallery.store import Gallery
-    except ImportError as exc:
-        raise _Unavailable(f"gallery not available: {exc}") from exc
     progress("removing", 0.0, {"tiles": len(options["tile_ids"])})
-    removed = Gallery.open(settings).remove(options["tile_ids"])
+    removed = open_gallery(settings).remove(options["tile_ids"])
     return JobResult(mode="remove_tiles", payload={"removed": removed, **options}, artefacts={})
-
-
-def remove_job_files(job_id: str, settings: Settings | None = None) -> None:
-    settings = settings or get_settings()
-    shutil.rmtree(settings.jobs_dir / job_id, ignore_errors=True)
 
 
 # --- batch evaluation -------------------------------------------------------------------------
@@ -258,8 +248,6 @@ def remove_job_files(job_id: str, settings: Settings | None = None) -> None:
 def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> list[int]:
     """Enumerate the dataset's scenes into rows (existing rows kept) and return the ids of
     those still to run; re-planning a finished or half-done evaluation skips finished scenes."""
-    from worker.datasets import DatasetError, open_dataset
-
     settings = settings or get_settings()
     url = settings.resolved_database_url
     with session_scope(url) as s:
@@ -311,14 +299,12 @@ def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
         claim = eval_crud.claim_scene(session=s, scene_pk=scene_pk, stale_after=STALE_AFTER)
     if claim is None:
         return "skipped"
-    lost = threading.Event()
-
     def beat() -> None:
         with session_scope(url) as s:
             eval_crud.scene_heartbeat(session=s, claim=claim)
 
     try:
-        with _heartbeat(beat, lost):
+        with _heartbeat(beat):
             outcome = _evaluate(claim, settings)
         with session_scope(url) as s:
             eval_crud.finish_scene(session=s, claim=claim, **outcome)
@@ -337,28 +323,20 @@ def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
 
 def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]:
     """Localize the scene and score it with the evaluation harness's own per-scene record."""
-    from service.models.gallery import GalleryTile
-    from worker.datasets import IMAGE_SUFFIXES, Scene
-    from worker.evaluate import scene_record
-
-    try:
-        from worker.pipeline import localize_scene
-    except ImportError as exc:
-        raise _Unavailable(f"pipeline not available: {exc}") from exc
     images_dir = Path(claim.images_dir)
-    images = tuple(sorted(p for p in images_dir.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES))
+    images = tuple(image_files(images_dir))
     scene = Scene(claim.scene_id, images, claim.true_tile_id, claim.truth)
     work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
     work_dir.mkdir(parents=True, exist_ok=True)
     result = localize_scene(
         images_dir, work_dir, scene_options(claim.options), lambda *_: None,
-        device=settings.resolved_device,
+        **_gallery_and_extractor(settings), device=settings.resolved_device,
     )
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:
         with session_scope(settings.resolved_database_url) as s:
-            row = s.query(GalleryTile.lat, GalleryTile.lon).filter_by(tile_id=tile_id).first()
-        return (row[0], row[1]) if row is not None and row[0] is not None else None
+            row = gallery_crud.tiles_by_id(session=s, tile_ids=[tile_id]).get(tile_id)
+            return None if row is None or row.lat is None else (row.lat, row.lon)
 
     rec = scene_record(scene, result, tile_geo)
     return {"rank": rec["rank"], "ap": rec["ap"], "error_m": rec["fix_error_m"],

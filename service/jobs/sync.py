@@ -26,18 +26,16 @@ import uuid
 from collections.abc import Iterator
 from pathlib import Path
 
-from sqlalchemy import select
-
 from service.config import Settings
 from service.crud import transfer
+from service.crud.gallery import snapshot_tiles
 from service.db import session_scope
 from worker.errors import ServiceError
+from worker.gallery.files import GALLERY_FILES, TILES_DIR, read_manifest
 
 log = logging.getLogger(__name__)
 
 VERSION_FILE = "snapshot.json"  # {"version": n, "sha256": ...} of the local gallery copy
-GALLERY_FILES = ("vectors.f32", "index.faiss", "manifest.json", "extractor_state.npz")
-TILES_DIR = "tiles"  # tile images, named <vector_row><suffix>
 
 
 class SnapshotError(ServiceError):
@@ -83,12 +81,10 @@ def local_version(settings: Settings) -> int | None:
 
 def publish_gallery(settings: Settings) -> int:
     """Publish this worker's gallery files as the next snapshot version; returns it."""
-    from service.models.gallery import GalleryTile
-
     gdir = settings.gallery_dir
     buf = io.BytesIO()
     with session_scope(settings.resolved_database_url) as s:
-        tiles = s.execute(select(GalleryTile.vector_row, GalleryTile.source_path)).all()
+        tiles = snapshot_tiles(session=s)
     with tarfile.open(fileobj=buf, mode="w") as tar:
         for name in GALLERY_FILES:
             if (gdir / name).is_file():
@@ -101,9 +97,7 @@ def publish_gallery(settings: Settings) -> int:
                 tar.add(path, arcname=f"{TILES_DIR}/{row}{src.suffix}")
     archive = buf.getvalue()
     digest = hashlib.sha256(archive).hexdigest()
-    manifest = {}
-    if (gdir / "manifest.json").is_file():
-        manifest = json.loads((gdir / "manifest.json").read_text())
+    manifest = read_manifest(gdir)
     with session_scope(settings.resolved_database_url) as s:
         version = transfer.publish_snapshot(session=s, archive=archive, sha256=digest,
                                             manifest=manifest)

@@ -215,8 +215,8 @@ def test_fetch_then_the_extractor_by_name_with_no_other_setting(
 ) -> None:
     """Done-when of issue 17: a fresh data folder + `geoloc weights fetch` (local server) makes
     GEOLOC_EXTRACTOR=dinov2_vits14 work with no other setting."""
+    from service.jobs.gallery import open_gallery
     from tests.gallery.conftest import make_university
-    from worker.gallery import Gallery
     from worker.gallery.indexing import read_rgb
 
     assert not Path(get_settings().data_dir).exists()  # a fresh data folder
@@ -230,7 +230,7 @@ def test_fetch_then_the_extractor_by_name_with_no_other_setting(
     assert code == 0, out
     assert "added 3" in out
 
-    gallery = Gallery.open(get_settings())
+    gallery = open_gallery(get_settings())
     assert gallery.extractor_name == "dinov2_vits14"
     ext = gallery.load_extractor()  # as localize/evaluate load it: found in the data folder
     assert ext.id.split(":")[1] == hashlib.sha256(vits14_ckpt).hexdigest()[:16]

@@ -10,8 +10,8 @@ from click.testing import CliRunner
 
 from service.cli import cli
 from service.config import get_settings
+from service.jobs.gallery import open_gallery
 from tests.gallery.conftest import make_university, textured_tile, write_rgb
-from worker.gallery import Gallery
 
 ROWS = ["tile_id,lat,lon,extent_m"] + [f"{i:04d},47.{i},8.5,240" for i in range(1, 7)]
 
@@ -41,7 +41,7 @@ def _index_twice_and_search(tmp_path: Path) -> None:
     assert code == 0 and "added 0, skipped 7" in out
 
     settings = get_settings()
-    g = Gallery.open(settings)
+    g = open_gallery(settings)
     assert len(g) == 7 and g.extractor_name == "offline"
     ext = g.load_extractor()
     from worker.gallery.indexing import read_rgb

@@ -15,9 +15,8 @@ from worker.pipeline import localize_scene
 
 @pytest.mark.slow
 def test_full_mode_beats_the_mean_baseline(tmp_path: Path) -> None:
+    from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
-    from worker.gallery.indexing import index_gallery
-    from worker.gallery.store import Gallery
     from worker.synth import SynthConfig, make_dataset
 
     make_dataset(
@@ -26,7 +25,7 @@ def test_full_mode_beats_the_mean_baseline(tmp_path: Path) -> None:
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
     index_gallery(tmp_path / "ds" / "test", "university1652", settings=settings)
-    gallery = Gallery.open(settings)
+    gallery = open_gallery(settings)
     extractor = gallery.load_extractor()
     ds = open_dataset(tmp_path / "ds", "university1652")
     ranks: dict[str, list[int | None]] = {"mean": [], "full": []}

@@ -37,12 +37,12 @@ def fitted(town: Path):  # type: ignore[no-untyped-def]
 
 @pytest.fixture()
 def gallery(fitted):  # type: ignore[no-untyped-def]
-    from worker.gallery.store import Gallery
+    from service.jobs.gallery import open_gallery
 
     tiles, vectors, extractor = fitted
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
-    g = Gallery.open(settings)
+    g = open_gallery(settings)
     g.add(tiles, vectors, extractor)
     return g, extractor
 
@@ -136,12 +136,12 @@ def test_bad_options_and_inputs_are_explained(town: Path, gallery, tmp_path: Pat
 
 
 def test_empty_gallery_is_refused(tmp_path: Path) -> None:
-    from worker.gallery.store import Gallery
+    from service.jobs.gallery import open_gallery
 
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
     with pytest.raises(PipelineError, match="gallery is empty"):
-        localize_scene(tmp_path, tmp_path / "job", {}, gallery=Gallery.open(settings))
+        localize_scene(tmp_path, tmp_path / "job", {}, gallery=open_gallery(settings))
 
 
 def test_options_round_trip_paper_preset_matches_paper() -> None:

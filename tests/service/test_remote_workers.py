@@ -18,11 +18,11 @@ from service.api.main import create_app
 from service.config import Settings
 from service.crud import jobs as crud
 from service.db import session_scope, upgrade_database
-from service.models.gallery import GallerySnapshot
-from service.models.jobs import KIND_INDEX_GALLERY
 from service.jobs import sync as job_io
 from service.jobs.celery_app import make_celery
 from service.jobs.runner import run_job
+from service.models.gallery import GallerySnapshot
+from service.models.jobs import KIND_INDEX_GALLERY
 
 pytestmark = pytest.mark.services
 JOB_OPTIONS = '{"views": 20, "iterations": 1, "splat_iterations": 60}'
@@ -61,9 +61,9 @@ def test_inputs_and_gallery_snapshot_travel_through_sql(tmp_path: Path, db_url: 
     for name in ("vectors.f32", "index.faiss", "manifest.json"):
         assert (worker.gallery_dir / name).read_bytes() == (
             hosts["indexer"].gallery_dir / name).read_bytes()
-    from worker.gallery.store import Gallery
+    from service.jobs.gallery import open_gallery
 
-    g = Gallery.open(worker)
+    g = open_gallery(worker)
     assert len(g) == 6 and all(g.image_path(t).is_file() for t in g.tile_ids())
     assert all(g.image_path(t).is_relative_to(worker.gallery_dir) for t in g.tile_ids())
     assert job_io.sync_gallery(worker) == 1  # up to date: nothing fetched

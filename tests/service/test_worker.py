@@ -19,9 +19,9 @@ from service.api.main import create_app
 from service.config import Settings
 from service.crud import jobs as crud
 from service.db import session_scope, upgrade_database
-from service.models.jobs import Job, JobEvent, JobResult
 from service.jobs.celery_app import make_celery
 from service.jobs.runner import STALE_AFTER, run_job
+from service.models.jobs import Job, JobEvent, JobResult
 
 pytestmark = pytest.mark.services
 PIPELINE = importlib.util.find_spec("worker.pipeline") is not None
@@ -42,7 +42,7 @@ JOB_OPTIONS = '{"views": 20, "iterations": 1, "splat_iterations": 60}'
 
 
 def _index(s: Settings, town: tuple[Path, bytes]) -> None:
-    from worker.gallery.indexing import index_gallery
+    from service.jobs.gallery import index_gallery
 
     index_gallery(town[0], "university1652", settings=s)
 
@@ -223,7 +223,7 @@ def test_sigkilled_worker_job_finishes_exactly_once(
             job_id = _post(c, town)
         else:
             try:
-                from worker.gallery import index_gallery  # noqa: F401
+                from service.jobs.gallery import index_gallery  # noqa: F401
             except ImportError:
                 pytest.skip("no long-running job kind exists yet (pipeline, gallery indexing)")
             folder = tmp_path / "tiles"

@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 def indexed_town(tmp_path: Path) -> tuple[Settings, Path]:
     """A one-scene synthetic town whose gallery is indexed into a fresh data folder: the
     settings of that folder and the drone scene's directory."""
-    from worker.gallery.indexing import index_gallery
+    from service.jobs.gallery import index_gallery
     from worker.synth import SynthConfig, make_dataset
 
     town = tmp_path / "town"

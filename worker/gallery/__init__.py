@@ -1,6 +1,7 @@
-"""The geo-tagged satellite tile gallery: ingest of dataset layouts, FAISS index, SQL metadata.
+"""The geo-tagged satellite tile gallery: ingest of dataset layouts, vectors and FAISS index on
+disk, tile metadata behind a repository (``tiles.TileRepository``; the service's is SQL).
 
-Importing the package is cheap; FAISS, OpenCV and SQLAlchemy load with the submodules.
+Importing the package is cheap; FAISS and OpenCV load with the submodules.
 """
 
 from __future__ import annotations
@@ -10,11 +11,14 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from worker.gallery.indexing import IndexSummary, index_gallery
     from worker.gallery.ingest import GalleryInputError, TileRecord, scan_gallery
-    from worker.gallery.store import Gallery, GalleryError, SearchHit
+    from worker.gallery.files import GalleryError
+    from worker.gallery.store import Gallery, SearchHit
+    from worker.gallery.tiles import TileRepository
 
 _EXPORTS = {
     "Gallery": "store",
-    "GalleryError": "store",
+    "GalleryError": "files",
+    "TileRepository": "tiles",
     "SearchHit": "store",
     "GalleryInputError": "ingest",
     "TileRecord": "ingest",
@@ -39,6 +43,7 @@ __all__ = [
     "IndexSummary",
     "SearchHit",
     "TileRecord",
+    "TileRepository",
     "index_gallery",
     "scan_gallery",
 ]

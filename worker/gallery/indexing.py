@@ -1,8 +1,9 @@
 """Stage function: scan a tile folder, extract vectors, add new tiles to the gallery.
 
 Plain function (hloc-style) so the ``geoloc index-gallery`` command and a Celery task call the
-same code. Already-indexed tiles are skipped, so a re-run is idempotent and an interrupted run
-resumes; every chunk is committed as it completes.
+same code (through ``service.jobs.gallery.index_gallery``, which fills in the settings).
+Already-indexed tiles are skipped, so a re-run is idempotent and an interrupted run resumes;
+every chunk is committed as it completes.
 """
 
 from __future__ import annotations
@@ -16,7 +17,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from service.config import Settings
 from worker.features import FeatureExtractor, get_extractor
 from worker.gallery.ingest import Issue, Layout, TileRecord, scan_gallery
 from worker.gallery.store import Gallery, GalleryError
@@ -75,30 +75,27 @@ def _read_chunk(tiles: list[TileRecord], issues: list[Issue]) -> tuple[list, lis
 
 
 def index_gallery(
+    gallery: Gallery,
     path: Path | str,
     layout: Layout | None = None,
     csv: Path | str | None = None,
     extractor: str | None = None,
-    settings: Settings | None = None,
+    *,
+    device: str = "cpu",
     weights: Path | str | None = None,
     progress: Callable[[int], Any] | None = None,
     extractor_options: dict[str, Any] | None = None,
 ) -> IndexSummary:
-    """Add the tiles under ``path`` to the gallery of ``settings``; returns what happened.
+    """Add the tiles under ``path`` to ``gallery``; returns what happened.
 
-    ``extractor`` defaults to the gallery's own (if it has tiles) or ``settings.extractor``;
+    ``extractor`` defaults to the gallery's own (it must match when the gallery has tiles);
     ``progress(n)`` is called after each chunk of n tiles. Raises ``GalleryInputError`` for
     unusable input, ``GalleryError`` / ``ExtractorError`` for a mismatched extractor.
     """
-    from service.config import get_settings
-
-    settings = settings or get_settings()
     scan = scan_gallery(path, layout, csv)
-    gallery = Gallery.open(settings)
-    name = extractor or gallery.extractor_name or settings.extractor
-    if weights is None and name.startswith("dinov2"):  # GEOLOC_WEIGHTS is DINOv2's
-        weights = settings.weights
-    device = settings.resolved_device
+    name = extractor or gallery.extractor_name
+    if name is None:
+        raise GalleryError("name the extractor: the gallery is empty and records none yet")
     log.info(
         "index %s (%s, csv=%s) with %s on %s", scan.root, scan.layout, scan.csv_path, name, device
     )
@@ -112,7 +109,7 @@ def index_gallery(
         ext = gallery.load_extractor(device=device, weights=weights, **(extractor_options or {}))
     else:
         ext = get_extractor(
-            name, weights, device, weights_dir=settings.weights_dir, **(extractor_options or {})
+            name, weights, device, weights_dir=gallery.weights_dir, **(extractor_options or {})
         )
 
     issues = list(scan.issues)

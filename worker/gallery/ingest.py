@@ -19,10 +19,10 @@ from pathlib import Path
 from typing import Literal
 
 from worker.errors import InputError
+from worker.images import IMAGE_SUFFIXES, TILE_SUFFIXES, is_image
 
 Layout = Literal["university1652", "sues200", "folder"]
 LAYOUTS: tuple[Layout, ...] = ("university1652", "sues200", "folder")
-IMAGE_SUFFIXES = {".jpg", ".jpeg", ".png", ".tif", ".tiff", ".bmp", ".webp"}
 _TILE_DIR = {"university1652": "gallery_satellite", "sues200": "satellite-view"}
 _DEFAULT_CSV = {
     "university1652": "gallery_satellite.csv",
@@ -86,7 +86,7 @@ def _layout_images(root: Path, layout: Layout) -> tuple[dict[str, Path], list[Is
     issues: list[Issue] = []
     if layout == "folder":
         for p in sorted(root.iterdir()):
-            if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES:
+            if p.is_file() and is_image(p, TILE_SUFFIXES):
                 if p.stem in images:
                     issues.append(Issue(p.name, f"duplicate tile id {p.stem!r}; skipped"))
                 else:
@@ -97,13 +97,13 @@ def _layout_images(root: Path, layout: Layout) -> tuple[dict[str, Path], list[Is
         raise GalleryInputError(f"{root} has no {_TILE_DIR[layout]}/ folder ({layout} layout)")
     for d in sorted(p for p in base.iterdir() if p.is_dir()):
         preferred = (
-            [d / f"{d.name}{s}" for s in (".jpg", ".jpeg", ".png")]
+            [d / f"{d.name}{s}" for s in IMAGE_SUFFIXES]
             if (layout == "university1652")
             else [d / "0.png", d / "0.jpg"]
         )
         found = next((p for p in preferred if p.is_file()), None)
         if found is None:
-            others = sorted(p for p in d.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
+            others = sorted(p for p in d.iterdir() if is_image(p, TILE_SUFFIXES))
             found = others[0] if len(others) == 1 else None
         if found is None:
             issues.append(Issue(f"{d.name}/", "no tile image in this folder; skipped"))

@@ -1,54 +1,45 @@
-"""The indexed gallery: vectors + FAISS index on disk, tile metadata in SQL.
+"""The indexed gallery: vectors and FAISS index on disk, tile metadata behind a repository.
 
-Files under ``settings.gallery_dir``:
+The pieces: the file format (:mod:`worker.gallery.files`), the writer lock
+(:mod:`worker.gallery.lock`), the FAISS index's lifecycle (:mod:`worker.gallery.live_index`) and
+the tile rows (:class:`worker.gallery.tiles.TileRepository`; the service keeps them in SQL,
+``service.jobs.gallery.open_gallery``). This module only orders them.
 
-* ``vectors.f32``  raw float32 rows, append-only (row r = bytes [r*D*4, (r+1)*D*4)); removed
-  tiles leave holes, so rows (= FAISS ids = ``GalleryTile.vector_row``) never change;
-* ``index.faiss``  the FAISS index over the live rows;
-* ``manifest.json`` extractor name/id, dimension, count, index kind and parameters;
-* ``extractor_state.npz`` fitted state of extractors that learn a vocabulary from the gallery.
-
-Write order makes a crash recoverable: vectors are appended and synced, then the SQL rows are
-committed, then index and manifest are atomically replaced. ``open`` compares the index with the
-SQL rows and rebuilds the index from ``vectors.f32`` if they disagree.
+Write order makes a crash recoverable: vectors are appended and synced, then the tile rows are
+committed, then index and manifest are atomically replaced. Opening compares the index with the
+tile rows and rebuilds the index from ``vectors.f32`` if they disagree.
 """
 
 from __future__ import annotations
 
-import fcntl
-import json
-import os
-from collections.abc import Callable, Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import faiss
 import numpy as np
-from sqlalchemy import delete, select
 
-from service.config import Settings
-from service.db import session_scope
-from service.models.gallery import GalleryTile
-from worker.errors import StateError
 from worker.features import FeatureExtractor, get_extractor
-from worker.gallery.index import (
-    IndexParams,
-    build_index,
-    choose_params,
-    outgrown,
-    remove_ids,
-    set_search_params,
+from worker.gallery.files import (
+    MANIFEST_VERSION,
+    TILES_DIR,
+    GalleryError,
+    VectorFile,
+    manifest_generation,
+    read_extractor_state,
+    read_manifest,
+    write_extractor_state,
+    write_manifest,
 )
+from worker.gallery.index import IndexParams, choose_params
 from worker.gallery.index import search as index_search
 from worker.gallery.ingest import TileRecord
+from worker.gallery.live_index import LiveIndex
+from worker.gallery.lock import writer_lock
+from worker.gallery.tiles import TileRepository
 
-MANIFEST_VERSION = 1
-
-
-class GalleryError(StateError):
-    """The gallery cannot do what was asked (mixed extractors, unknown tiles, corrupt files)."""
+__all__ = ["Gallery", "GalleryError", "SearchHit"]
 
 
 @dataclass(frozen=True)
@@ -58,56 +49,21 @@ class SearchHit:
     metadata: dict[str, Any]
 
 
-def _atomic_replace(path: Path, write: Callable[[Path], None], suffix: str = ".tmp") -> None:
-    """Have ``write`` fill a temporary file, fsync it, then rename it over ``path``: readers
-    see the old file or the new one, never a torn one."""
-    tmp = path.with_name(path.name + suffix)
-    write(tmp)
-    fd = os.open(tmp, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-    os.replace(tmp, path)
-
-
-def _atomic_write(path: Path, data: bytes) -> None:
-    _atomic_replace(path, lambda tmp: tmp.write_bytes(data))
-
-
-def _atomic_write_index(path: Path, index: faiss.Index) -> None:
-    # Streamed by faiss: no in-memory copy of a multi-GB index.
-    _atomic_replace(path, lambda tmp: faiss.write_index(index, str(tmp)))
-
-
 class Gallery:
     """Open with :meth:`open`; ``add``/``remove`` write through to disk and SQL immediately."""
 
-    def __init__(self, directory: Path, db_url: str) -> None:
+    def __init__(self, directory: Path, tiles: TileRepository,
+                 weights_dir: Path | None = None) -> None:
         self.dir = Path(directory)
-        self.db_url = db_url
-        # Fetched extractor weights (``geoloc weights fetch``); set by open().
-        self.weights_dir: Path | None = None
+        self.tiles = tiles
+        # Fetched extractor weights (``geoloc weights fetch``).
+        self.weights_dir = weights_dir
         self.manifest: dict[str, Any] = {}
-        self.index: faiss.Index | None = None
+        self._live = LiveIndex(self.dir)
+        self._vectors = VectorFile(self.dir)
         self._row_of: dict[str, int] = {}
         self._tile_of: dict[int, str] = {}
         self._load()
-
-    @classmethod
-    def open(cls, settings: Settings | Path | str, db_url: str | None = None) -> Gallery:
-        """The gallery of ``settings`` (its ``gallery_dir`` and database), or of a data
-        directory plus ``db_url``. The schema must exist (``service.db.upgrade_database``)."""
-        if isinstance(settings, Settings):
-            gallery = cls(settings.gallery_dir, db_url or settings.resolved_database_url)
-            gallery.weights_dir = settings.weights_dir
-            return gallery
-        data_dir = Path(settings)
-        if db_url is None:
-            db_url = f"sqlite:///{(data_dir / 'geoloc.sqlite3').resolve()}"
-        gallery = cls(data_dir / "gallery", db_url)
-        gallery.weights_dir = data_dir / "weights"
-        return gallery
 
     # -- properties ---------------------------------------------------------------------------
     @property
@@ -136,37 +92,21 @@ class Gallery:
     def tile_ids(self) -> list[str]:
         return sorted(self._row_of, key=self._row_of.__getitem__)
 
+    @property
+    def index(self) -> Any:
+        """The live FAISS index (None while the gallery is empty)."""
+        return self._live.index
+
     # -- loading ------------------------------------------------------------------------------
-    @property
-    def _manifest_path(self) -> Path:
-        return self.dir / "manifest.json"
-
-    @property
-    def _vectors_path(self) -> Path:
-        return self.dir / "vectors.f32"
-
-    @property
-    def _index_path(self) -> Path:
-        return self.dir / "index.faiss"
-
-    @property
-    def _state_path(self) -> Path:
-        return self.dir / "extractor_state.npz"
-
     def _load(self) -> None:
-        with session_scope(self.db_url) as s:
-            rows = s.execute(select(GalleryTile.tile_id, GalleryTile.vector_row)).all()
+        rows = self.tiles.rows()
         self._row_of = {t: r for t, r in rows}
         self._tile_of = {r: t for t, r in rows}
-        if self._manifest_path.is_file():
-            try:
-                self.manifest = json.loads(self._manifest_path.read_text())
-            except ValueError as exc:
-                raise GalleryError(f"corrupt manifest {self._manifest_path}: {exc}") from exc
-        elif rows:
+        self.manifest = read_manifest(self.dir)
+        if not self.manifest and rows:
             raise GalleryError(
-                f"the database lists {len(rows)} gallery tiles but {self._manifest_path} is "
-                "missing: the gallery directory does not belong to this database"
+                f"the database lists {len(rows)} gallery tiles but {self.dir / 'manifest.json'} "
+                "is missing: the gallery directory does not belong to this database"
             )
         if not self.manifest:
             return
@@ -175,29 +115,16 @@ class Gallery:
                 f"{self.dir} holds {self.manifest['count']} tiles but the database lists none: "
                 "is GEOLOC_DATABASE_URL the database this gallery was indexed into?"
             )
-        if self._index_path.is_file():
-            self.index = faiss.read_index(str(self._index_path))
-            set_search_params(self.index, self.params)  # type: ignore[arg-type]
-        if self.index is None or self.index.ntotal != len(rows):
-            self._rebuild()  # a crash between SQL commit and index write, or a lost index file
-
-    def _row_reader(self, rows: np.ndarray) -> _Rows:
-        d = self.dim or 0
-        if not len(rows):
-            return _Rows(np.zeros((0, d), np.float32), rows)
-        mm = np.memmap(self._vectors_path, dtype=np.float32, mode="r")
-        if int(rows.max()) >= mm.size // d:
-            raise GalleryError(f"{self._vectors_path} is shorter than the database's rows")
-        return _Rows(mm[: mm.size // d * d].reshape(-1, d), rows)
+        if not self._live.load(self.params, len(rows)):
+            self._rebuild()  # a crash between the row commit and the index write, or no file
 
     def _read_rows(self, rows: np.ndarray) -> np.ndarray:
-        return self._row_reader(rows)[:]
+        return self._vectors.rows(rows, self.dim or 0)[:]
 
     def _rebuild(self, params: IndexParams | None = None) -> None:
         rows = np.array(sorted(self._tile_of), dtype=np.int64)
         params = params or choose_params(len(rows), self.dim or 0)
-        # Read in chunks by build_index: a rebuild never holds all N x D vectors in memory.
-        self.index = build_index(self._row_reader(rows), rows, params)
+        self._live.rebuild(self._vectors.rows(rows, self.dim or 0), rows, params)
         self.manifest["index"] = params.to_json()
         self.manifest["trained_n"] = len(rows)
         self._write_index()
@@ -205,13 +132,12 @@ class Gallery:
     def _write_index(self, persist_index: bool = True) -> None:
         """Write the manifest (cheap) and, unless deferred, the index file (large: ~D*4 bytes
         per tile). A deferred or lost index file is rebuilt from ``vectors.f32`` on open."""
-        assert self.index is not None
         if persist_index:
-            _atomic_write_index(self._index_path, self.index)
+            self._live.save()
         self.manifest.update(count=len(self), version=MANIFEST_VERSION)
         self.manifest["index_kind"] = self.manifest["index"]["kind"]
         self.manifest["generation"] = self.manifest.get("generation", 0) + 1
-        _atomic_write(self._manifest_path, json.dumps(self.manifest, indent=2).encode())
+        write_manifest(self.dir, self.manifest)
 
     def flush(self) -> None:
         """Persist the index after ``add(..., persist_index=False)`` calls."""
@@ -219,27 +145,15 @@ class Gallery:
             if self.index is not None:
                 self._write_index()
 
-    def _disk_generation(self) -> int | None:
-        try:
-            return int(json.loads(self._manifest_path.read_text()).get("generation", 0))
-        except (OSError, ValueError):
-            return None
-
     @contextmanager
     def _locked(self) -> Iterator[None]:
-        """One writer at a time per gallery directory (CLI runs, Celery tasks)."""
-        self.dir.mkdir(parents=True, exist_ok=True)
-        with open(self.dir / ".lock", "w") as fh:
-            fcntl.flock(fh, fcntl.LOCK_EX)
-            try:
-                # Another writer may have changed things since we loaded: start from disk.
-                if self._disk_generation() != (
-                    self.manifest.get("generation", 0) if self.manifest else None
-                ):
-                    self._load()
-                yield
-            finally:
-                fcntl.flock(fh, fcntl.LOCK_UN)
+        with writer_lock(self.dir):
+            # Another writer may have changed things since we loaded: start from disk.
+            if manifest_generation(self.dir) != (
+                self.manifest.get("generation", 0) if self.manifest else None
+            ):
+                self._load()
+            yield
 
     # -- extractor ----------------------------------------------------------------------------
     def check_extractor(self, extractor: FeatureExtractor) -> None:
@@ -261,9 +175,9 @@ class Gallery:
         ext = get_extractor(
             self.extractor_name, weights, device, weights_dir=self.weights_dir, **opts
         )
-        if self._state_path.is_file():
-            with np.load(self._state_path) as z:
-                ext.load_state({k: z[k] for k in z.files})
+        state = read_extractor_state(self.dir)
+        if state is not None:
+            ext.load_state(state)
         self.check_extractor(ext)
         return ext
 
@@ -305,49 +219,21 @@ class Gallery:
                 }
                 state = extractor.state()
                 if state:
-                    _atomic_write_npz(self._state_path, state)
-            d = self.dim
-            assert d is not None
-            size = self._vectors_path.stat().st_size if self._vectors_path.exists() else 0
-            first = size // (4 * d)  # bytes past the last whole row are a torn append: drop
-            with open(self._vectors_path, "r+b" if size else "wb") as fh:
-                fh.seek(first * 4 * d)
-                fh.write(vectors.tobytes())
-                fh.flush()
-                os.fsync(fh.fileno())
-            rows = np.arange(first, first + len(tiles), dtype=np.int64)
-            with session_scope(self.db_url) as s:
-                s.add_all(
-                    GalleryTile(
-                        tile_id=t.tile_id,
-                        source_path=str(t.path),
-                        lat=t.lat,
-                        lon=t.lon,
-                        extent_m=t.extent_m,
-                        rotation=t.rotation,
-                        extractor_id=extractor.id,
-                        vector_row=int(r),
-                    )
-                    for t, r in zip(tiles, rows, strict=True)
-                )
+                    write_extractor_state(self.dir, state)
+            rows = self._vectors.append(vectors)
+            self.tiles.add(tiles, [int(r) for r in rows], extractor.id)
             for t, r in zip(ids, rows, strict=True):
                 self._row_of[t], self._tile_of[int(r)] = int(r), t
             self._update_index(vectors, rows, persist_index)
         return len(tiles)
 
     def _update_index(self, vectors: np.ndarray, rows: np.ndarray, persist: bool) -> None:
-        want = choose_params(len(self), self.dim or 0)
-        have = self.params
-        # Rebuild when the kind changes or a trained index (IVF, PQ) has outgrown its training.
-        if (
-            self.index is None
-            or have is None
-            or want.kind != have.kind
-            or outgrown(have, len(self), self.manifest.get("trained_n", 0))
-        ):
-            self._rebuild(want)
+        rebuild = self._live.rebuild_params(self.params, len(self), self.dim or 0,
+                                            self.manifest.get("trained_n", 0))
+        if rebuild is not None:
+            self._rebuild(rebuild)
             return
-        self.index.add_with_ids(vectors, rows)
+        self._live.add(vectors, rows)
         self._write_index(persist)
 
     def remove(self, tile_ids: Iterable[str]) -> int:
@@ -360,19 +246,13 @@ class Gallery:
             if not tile_ids:
                 return 0
             rows = np.array([self._row_of[t] for t in tile_ids], dtype=np.int64)
-            with session_scope(self.db_url) as s:
-                for i in range(0, len(tile_ids), 500):
-                    s.execute(
-                        delete(GalleryTile).where(GalleryTile.tile_id.in_(tile_ids[i : i + 500]))
-                    )
+            self.tiles.remove(tile_ids)
             for t, r in zip(tile_ids, rows, strict=True):
                 del self._row_of[t], self._tile_of[int(r)]
-            assert self.index is not None
-            if self.params is None or self.params.kind == "hnsw":
-                self._rebuild()  # HNSW cannot delete
-            else:
-                remove_ids(self.index, self.params, rows)
+            if self._live.remove(self.params, rows):
                 self._write_index()
+            else:
+                self._rebuild()  # HNSW cannot delete
         return len(tile_ids)
 
     # -- reading ------------------------------------------------------------------------------
@@ -401,11 +281,7 @@ class Gallery:
         ]
 
     def _metadata_by_row(self, rows: set[int]) -> dict[int, dict[str, Any]]:
-        if not rows:
-            return {}
-        with session_scope(self.db_url) as s:
-            tiles = s.scalars(select(GalleryTile).where(GalleryTile.vector_row.in_(rows))).all()
-        return {t.vector_row: t.to_json() for t in tiles}
+        return self.tiles.metadata_by_row(rows) if rows else {}
 
     def _rows(self, tile_ids: Sequence[str]) -> np.ndarray:
         unknown = [t for t in tile_ids if t not in self._row_of]
@@ -424,27 +300,6 @@ class Gallery:
         """The tile's image file (for local-feature verification of candidates): where it was
         indexed from, or the copy a fetched gallery snapshot holds (``tiles/<row><suffix>``)."""
         source = Path(self.metadata(tile_id)["source_path"])
-        copy = self.dir / "tiles" / f"{self._row_of[tile_id]}{source.suffix}"
+        copy = self.dir / TILES_DIR / f"{self._row_of[tile_id]}{source.suffix}"
         return source if source.is_file() or not copy.is_file() else copy
 
-
-class _Rows:
-    """Rows ``rows`` of a [R, D] memory map, read when indexed (``build_index`` reads a
-    training sample, then chunks)."""
-
-    def __init__(self, mm: np.ndarray, rows: np.ndarray) -> None:
-        self._mm, self._rows = mm, rows
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return len(self._rows), self._mm.shape[1]
-
-    def __len__(self) -> int:
-        return len(self._rows)
-
-    def __getitem__(self, key: Any) -> np.ndarray:
-        return np.asarray(self._mm[self._rows[key]], dtype=np.float32)
-
-
-def _atomic_write_npz(path: Path, state: dict[str, np.ndarray]) -> None:
-    _atomic_replace(path, lambda tmp: np.savez(tmp, **state), ".tmp.npz")

@@ -6,7 +6,9 @@ from fastapi import APIRouter
 
 from service.api import schemas
 from service.api.deps import SessionDep, SettingsDep
-from service.crud.gallery import gallery_summary
+from service.crud.gallery import tile_counts
+from service.crud.transfer import latest_manifest
+from worker.gallery.files import GalleryError, read_manifest
 
 router = APIRouter(prefix="/gallery", tags=["gallery"])
 
@@ -14,5 +16,14 @@ router = APIRouter(prefix="/gallery", tags=["gallery"])
 @router.get("", response_model=schemas.GalleryPublic)
 def read_gallery(session: SessionDep, settings: SettingsDep) -> schemas.GalleryPublic:
     """Tile count (and how many are geo-referenced), extractor and FAISS index type."""
-    return schemas.GalleryPublic(**gallery_summary(session=session,
-                                                   gallery_dir=settings.gallery_dir))
+    count, with_geo = tile_counts(session=session)
+    # The published snapshot's manifest (API hosts hold no gallery files), else the local one.
+    manifest = latest_manifest(session=session) or {}
+    if not manifest:
+        try:
+            manifest = read_manifest(settings.gallery_dir)
+        except GalleryError:
+            manifest = {}
+    return schemas.GalleryPublic(count=count, with_geo=with_geo,
+                                 extractor=manifest.get("extractor_name"),
+                                 index_type=(manifest.get("index") or {}).get("kind"))

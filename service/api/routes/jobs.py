@@ -14,7 +14,6 @@ from service.api.submit import (
     discard_job,
     parse_options_json,
     read_job_form,
-    remove_job_files,
     submit_job,
 )
 from service.crud import jobs as crud
@@ -190,6 +189,6 @@ def delete_job(job_id: JobId, session: SessionDep, settings: SettingsDep, queue:
         if job.task_id:
             queue.revoke(job.task_id)
         # Its files go now; a worker still running it removes what it writes when it stops.
-        remove_job_files(settings, job_id)
+        crud.remove_job_files(jobs_dir=settings.jobs_dir, job_id=job_id)
         return
     discard_job(session=session, settings=settings, job_id=job_id)
