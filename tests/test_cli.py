@@ -15,6 +15,8 @@ from click.testing import CliRunner
 
 from service.cli import cli
 
+GEOLOC = Path(sys.executable).parent / "geoloc"  # the installed console script
+
 
 def test_help_lists_commands() -> None:
     result = CliRunner().invoke(cli, ["--help"])
@@ -23,10 +25,11 @@ def test_help_lists_commands() -> None:
 
 
 def test_console_script_is_installed() -> None:
-    out = subprocess.run(
-        [sys.executable, "-m", "service.cli", "--help"], capture_output=True, text=True, check=True
-    )
-    assert "Usage:" in out.stdout
+    """The ``geoloc`` script that ``pip install`` put beside the interpreter (the project's
+    ``[project.scripts]`` entry), not ``python -m``."""
+    assert GEOLOC.is_file(), f"no console script at {GEOLOC}: is the project installed?"
+    out = subprocess.run([str(GEOLOC), "--help"], capture_output=True, text=True, check=True)
+    assert out.stdout.startswith("Usage: geoloc ") and "localize" in out.stdout
 
 
 def test_config_honours_env(monkeypatch) -> None:  # type: ignore[no-untyped-def]
@@ -47,7 +50,6 @@ def test_invalid_settings_exit_with_message(monkeypatch) -> None:  # type: ignor
 
 # --- a fresh data folder: every command works or says what to do, never a traceback ----------
 
-GEOLOC = Path(sys.executable).parent / "geoloc"  # the installed console script
 
 
 def _fresh_env(tmp_path: Path) -> dict[str, str]:

@@ -1,24 +1,45 @@
+"""The migrations make exactly the schema the models declare: Alembic's autogenerate
+comparison of the migrated database against ``Base.metadata`` finds nothing to change (a
+column, type, nullability, index or constraint that drifted fails here)."""
+
 from __future__ import annotations
 
 from pathlib import Path
 
-from sqlalchemy import inspect
+from alembic.autogenerate import compare_metadata
+from alembic.migration import MigrationContext
+from sqlalchemy import Column, Integer, MetaData, Table
 
 from service.db import get_engine, upgrade_database
 from service.models import Base
+
+
+def _drift(url: str, metadata: MetaData = Base.metadata) -> list:
+    with get_engine(url).connect() as conn:
+        ctx = MigrationContext.configure(conn, opts={"compare_type": True})
+        return compare_metadata(ctx, metadata)
 
 
 def test_upgrade_head_on_sqlite_matches_models(tmp_path: Path) -> None:
     url = f"sqlite:///{tmp_path / 'm.sqlite3'}"
     upgrade_database(url)
     upgrade_database(url)  # idempotent
-    tables = set(inspect(get_engine(url)).get_table_names())
-    assert "alembic_version" in tables
-    assert set(Base.metadata.tables) <= tables
+    assert _drift(url) == []
 
 
 def test_upgrade_head_on_postgresql(pg_url: str) -> None:
     upgrade_database(pg_url)
-    tables = set(inspect(get_engine(pg_url)).get_table_names())
-    assert "alembic_version" in tables
-    assert set(Base.metadata.tables) <= tables
+    assert _drift(pg_url) == []
+
+
+def test_the_comparison_sees_a_column_the_migrations_lack(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'm.sqlite3'}"
+    upgrade_database(url)
+    extra = MetaData()
+    for table in Base.metadata.tables.values():
+        table.to_metadata(extra)
+    jobs = extra.tables["jobs"]
+    Table("jobs", extra, Column("not_migrated", Integer), extend_existing=True)
+    assert "not_migrated" in jobs.c
+    drift = _drift(url, extra)
+    assert [d[0] for d in drift] == ["add_column"] and drift[0][3].name == "not_migrated"

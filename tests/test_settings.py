@@ -3,6 +3,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import pytest
+import torch
 from pydantic import ValidationError
 
 from service.config import Settings
@@ -15,7 +16,7 @@ def test_defaults_are_embedded(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) 
     assert s.resolved_database_url == f"sqlite:///{tmp_path.resolve()}/geoloc.sqlite3"
     assert s.resolved_broker_url.startswith("sqla+sqlite:///")
     assert s.device == "auto"
-    assert s.resolved_device == "cpu"  # no GPU on these machines
+    assert s.resolved_device == ("cuda" if torch.cuda.is_available() else "cpu")
     assert s.extractor == "offline"
     assert s.weights is None
 

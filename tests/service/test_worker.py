@@ -3,7 +3,6 @@ the crash-safety of the claim: duplicate deliveries, dead workers, re-runs."""
 
 from __future__ import annotations
 
-import importlib.util
 import time
 from collections.abc import Iterator
 from datetime import timedelta
@@ -24,7 +23,6 @@ from service.jobs.runner import STALE_AFTER, run_job
 from service.models.jobs import Job, JobEvent, JobResult
 
 pytestmark = pytest.mark.services
-PIPELINE = importlib.util.find_spec("worker.pipeline") is not None
 
 
 def _client(s: Settings, queue: str) -> TestClient:
@@ -59,12 +57,8 @@ def _post(c: TestClient, town: tuple[Path, bytes] | None = None) -> str:
 
 
 def _assert_finished_honestly(job: dict) -> None:
-    if PIPELINE:
-        assert job["state"] == "succeeded", job
-        assert job["result"]["ranking"]
-    else:  # until the pipeline lands the job must fail, saying why, with no result
-        assert job["state"] == "failed" and job["result"] is None
-        assert job["error"].startswith("pipeline not available: ")
+    assert job["state"] == "succeeded", job
+    assert job["result"]["ranking"]
     assert job["attempts"] == 1
 
 
@@ -83,8 +77,7 @@ def test_job_through_a_worker_on_redis_and_postgresql(
     start_worker(redis_pg_settings, queue_name)
     with _client(redis_pg_settings, queue_name) as c:
         assert c.get("/healthz").json()["status"] == "ok"
-        job = wait_for(c, _post(c, town), ("succeeded", "failed"),
-                       timeout=600 if PIPELINE else 60)
+        job = wait_for(c, _post(c, town), ("succeeded", "failed"), timeout=600)
         _assert_finished_honestly(job)
 
 
@@ -101,7 +94,7 @@ def test_job_through_a_worker_on_the_embedded_default(
         ids = [_post(c, town) for _ in range(2)]
         for job_id in ids:
             _assert_finished_honestly(
-                wait_for(c, job_id, ("succeeded", "failed"), timeout=600 if PIPELINE else 60))
+                wait_for(c, job_id, ("succeeded", "failed"), timeout=600))
 
 
 # --- the claim, on SQLite and PostgreSQL (plain functions, as the tasks call them) ----------
@@ -195,14 +188,15 @@ def test_cancel_stops_a_running_attempt_at_its_next_stage(settings: Settings,
     assert lost.value.state == "cancelled"
 
 
-def test_runner_without_pipeline_fails_with_reason(settings: Settings, queued_job: str) -> None:
-    if PIPELINE:
-        pytest.skip("the pipeline is installed: covered by the worker tests")
+def test_runner_fails_a_job_with_the_stage_reason(settings: Settings, queued_job: str) -> None:
+    """A localize job on the given settings' gallery (empty here) fails with the pipeline's own
+    sentence and where it was raised, not a traceback and not another data folder's gallery."""
     assert run_job(queued_job, settings) == "failed"
     with session_scope(settings.resolved_database_url) as s:
         job = s.get(Job, "j1")
         assert job is not None and job.error is not None
-        assert job.error.startswith("pipeline not available:")
+        assert job.error.startswith("PipelineError: the satellite gallery is empty"), job.error
+        assert "(at pipeline.py:" in job.error
 
 
 # --- fault: SIGKILL the worker mid-job, a new worker finishes it exactly once ---------------
@@ -210,30 +204,14 @@ def test_runner_without_pipeline_fails_with_reason(settings: Settings, queued_jo
 
 @pytest.mark.slow
 def test_sigkilled_worker_job_finishes_exactly_once(
-    redis_pg_settings: Settings, queue_name: str, start_worker, tmp_path: Path, town
+    redis_pg_settings: Settings, queue_name: str, start_worker, town
 ) -> None:  # type: ignore[no-untyped-def]
-    """Needs a job that runs a while: the real localization once the pipeline is in, else the
-    gallery-index job on a generated folder once ``worker.gallery.index_gallery`` exists."""
+    """Needs a job that runs a while: the real localization."""
     s = redis_pg_settings
-    if PIPELINE:
-        _index(s, town)
+    _index(s, town)
     w1 = start_worker(s, queue_name)
     with _client(s, queue_name) as c:
-        if PIPELINE:
-            job_id = _post(c, town)
-        else:
-            try:
-                from service.jobs.gallery import index_gallery  # noqa: F401
-            except ImportError:
-                pytest.skip("no long-running job kind exists yet (pipeline, gallery indexing)")
-            folder = tmp_path / "tiles"
-            folder.mkdir()
-            for i in range(400):
-                (folder / f"t{i:04d}.png").write_bytes(image_bytes(".png", seed=i, size=256))
-            r = c.post("/admin/gallery/reindex", json={"path": str(folder), "layout": "folder"},
-                       headers={"Authorization": "Bearer s3cret"})
-            assert r.status_code == 202, r.text
-            job_id = r.json()["id"]
+        job_id = _post(c, town)
         running = wait_for(c, job_id, ("reconstructing", "training", "retrieving", "indexing",
                                        "succeeded", "failed"), timeout=60)
         assert running["state"] not in ("succeeded", "failed"), "job too short to kill mid-way"
@@ -241,7 +219,7 @@ def test_sigkilled_worker_job_finishes_exactly_once(
         w1.proc.wait(timeout=10)
         start_worker(s, queue_name)  # its reaper re-sends the job once the heartbeat is stale
         job = wait_for(c, job_id, ("succeeded", "failed"),
-                       timeout=STALE_AFTER.total_seconds() + (600 if PIPELINE else 120))
+                       timeout=STALE_AFTER.total_seconds() + 600)
         assert job["state"] == "succeeded", job
         assert job["attempts"] == 2
         time.sleep(2)

@@ -9,9 +9,9 @@ from __future__ import annotations
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
+    from worker.gallery.files import GalleryError
     from worker.gallery.indexing import IndexSummary, index_gallery
     from worker.gallery.ingest import GalleryInputError, TileRecord, scan_gallery
-    from worker.gallery.files import GalleryError
     from worker.gallery.store import Gallery, SearchHit
     from worker.gallery.tiles import TileRepository
 

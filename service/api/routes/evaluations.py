@@ -9,6 +9,7 @@ from fastapi import APIRouter, HTTPException, Path, Request, Response
 
 from service.api import schemas
 from service.api.deps import AdminDep, QueueDep, SessionDep, SettingsDep
+from service.api.evaluation_summary import summarize
 from service.config import Settings
 from service.crud import evaluations as crud
 from service.jobs import TASK_PLAN_EVALUATION
@@ -76,5 +77,5 @@ def _public(session: SessionDep, evaluation_id: str) -> schemas.EvaluationPublic
     return schemas.EvaluationPublic(
         id=ev.id, dataset_path=ev.dataset_path, layout=ev.layout, options=ev.options,
         state=ev.state, error=ev.error, created_at=ev.created_at, finished_at=ev.finished_at,
-        **crud.summarize(ev),
+        **summarize(ev),
         scene_results=[schemas.EvaluationSceneResult.model_validate(s) for s in ev.scenes])

@@ -16,13 +16,13 @@ from fastapi import APIRouter, HTTPException, Request
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.templating import Jinja2Templates
-from sqlalchemy import select
 
 from service.api.deps import SessionDep, SettingsDep
+from service.api.evaluation_summary import summarize
 from service.api.routes.artefacts import catalogue
 from service.crud import evaluations as eval_crud
+from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
-from service.models.gallery import GalleryTile
 from service.models.jobs import KIND_LOCALIZE, SUCCEEDED, TERMINAL_STATES
 
 HERE = Path(__file__).resolve().parent.parent
@@ -85,8 +85,7 @@ def job_page(request: Request, job_id: Annotated[str, PathParam(max_length=64)],
         rendered = set(crud.render_iterations(session=session, job_id=job_id))
         its = _iterations(job_id, result, rendered, _min_inliers(job.options))
         wanted = {c["tile_id"] for it in its for c in it["candidates"]}
-        known = set(session.scalars(
-            select(GalleryTile.tile_id).where(GalleryTile.tile_id.in_(sorted(wanted)))))
+        known = gallery_crud.known_tile_ids(session=session, tile_ids=wanted)
         for it in its:
             for c in it["candidates"]:
                 c["in_gallery"] = c["tile_id"] in known
@@ -101,10 +100,10 @@ def job_page(request: Request, job_id: Annotated[str, PathParam(max_length=64)],
 
 
 def _min_inliers(options: dict[str, Any]) -> int | None:
-    from worker.pipeline import PipelineConfig
+    from worker.options import resolve
 
     try:
-        return PipelineConfig.from_options(options).min_inliers
+        return resolve(options)["min_inliers"]
     except ValueError:
         return None
 
@@ -207,7 +206,7 @@ def evaluation_page(request: Request,
                                   with_scenes=True) if ID.match(evaluation_id) else None
     if ev is None:
         return _not_found(request, f"evaluation {evaluation_id}")
-    summary = eval_crud.summarize(ev)
+    summary = summarize(ev)
     done = [s for s in ev.scenes if s.state == "succeeded"]
     return _page(request, "evaluation.html", ev=ev, summary=summary,
                  terminal=ev.state in ("succeeded", "failed", "finished"),

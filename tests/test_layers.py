@@ -1,0 +1,160 @@
+"""Imports flow one way: API / CLI -> jobs -> stages, and jobs -> shared ground.
+
+Every import of every module under ``service/``, ``worker/`` and ``migrations/`` counts, the
+lazy ones inside functions too (they run on request paths just the same). The layers:
+
+* stages, ``worker.*``: the pipeline; they take paths, configs and a gallery, never
+  ``Settings`` or SQL, so they import nothing of ``service``;
+* shared ground, ``service.config / db / models / crud`` (and the Alembic scripts): settings,
+  the database session, models and queries; they import no stage and no layer above;
+* jobs, ``service.jobs.*``: the Celery app, tasks and runner, wiring stages to the database;
+* the API (``service.api``, ``service.uploads``): sends tasks by name and reads SQL; of the
+  stages it may import only the vocabulary modules below (formats, option table, errors),
+  never stage code;
+* the CLI (``service.cli``, ``service.commands``): on top, runs stages locally.
+"""
+
+from __future__ import annotations
+
+import ast
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+# Pure modules both sides share: data formats and tables, no stage code, no heavy imports.
+VOCABULARY = frozenset({
+    "worker", "worker.errors", "worker.options", "worker.result", "worker.geo",
+    "worker.geojson", "worker.archive", "worker.images", "worker.gallery",
+    "worker.gallery.files", "worker.localize", "worker.localize.metrics",
+})
+GROUND = ("service.config", "service.db", "service.models", "service.crud", "service.migrations")
+API = ("service.api", "service.uploads")
+CLI = ("service.cli", "service.commands")
+JOBS_SENDING = frozenset({"service.jobs", "service.jobs.celery_app"})  # the API sends through
+
+
+def _within(module: str, prefixes: tuple[str, ...] | str) -> bool:
+    return any(module == p or module.startswith(p + ".") for p in
+               ((prefixes,) if isinstance(prefixes, str) else prefixes))
+
+
+def layer(module: str) -> str:
+    if _within(module, "service.jobs"):
+        return "jobs"
+    if _within(module, GROUND):
+        return "ground"
+    if _within(module, API):
+        return "api"
+    if _within(module, CLI):
+        return "cli"
+    if _within(module, "worker"):
+        return "vocabulary" if module in VOCABULARY else "stage"
+    return "service" if module == "service" else "external"
+
+
+# What each layer may import of the project (its own layer always).
+ALLOWED = {
+    "vocabulary": {"vocabulary"},
+    "stage": {"vocabulary", "stage"},
+    "ground": {"ground", "service"},
+    "jobs": {"ground", "service", "vocabulary", "stage"},
+    "api": {"ground", "service", "vocabulary", "api"},  # and JOBS_SENDING
+    "cli": {"ground", "service", "vocabulary", "stage", "jobs", "api", "cli"},
+    "service": set(),
+}
+
+
+def module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[0] == "migrations":  # installed as service.migrations (setup.py)
+        parts = ["service", "migrations", *parts[1:]]
+    if parts[-1] == "__init__":
+        parts = parts[:-1]
+    return ".".join(parts)
+
+
+def imported(tree: ast.AST, module: str, is_package: bool) -> list[tuple[int, str]]:
+    """(line, module) of every import in ``tree`` that can run (not those under ``if
+    TYPE_CHECKING:``); ``from a import b`` names ``a.b`` when that is a module of the project."""
+    typing_only = {id(n) for block in ast.walk(tree) if isinstance(block, ast.If)
+                   and isinstance(block.test, ast.Name) and block.test.id == "TYPE_CHECKING"
+                   for stmt in block.body for n in ast.walk(stmt)}
+    out = []
+    for node in ast.walk(tree):
+        if id(node) in typing_only:
+            continue
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                pkg = module.split(".") if is_package else module.split(".")[:-1]
+                pkg = pkg[: len(pkg) - node.level + 1]
+                base = ".".join([*pkg, base] if base else pkg)
+            for a in node.names:
+                sub = f"{base}.{a.name}"
+                out.append((node.lineno, sub if _is_project_module(sub) else base))
+    return list(dict.fromkeys(out))
+
+
+def _is_project_module(name: str) -> bool:
+    parts = name.split(".")
+    if parts[:2] == ["service", "migrations"]:
+        parts = ["migrations", *parts[2:]]
+    base = ROOT.joinpath(*parts)
+    return base.with_suffix(".py").is_file() or (base / "__init__.py").is_file()
+
+
+def violations(source: str, module: str, is_package: bool = False) -> list[str]:
+    """Imports of ``source`` (the text of ``module``) that reach a layer it may not use."""
+    own = layer(module)
+    bad = []
+    for line, target in imported(ast.parse(source), module, is_package):
+        theirs = layer(target)
+        if theirs in ("external", own):
+            continue
+        if own == "api" and target in JOBS_SENDING:
+            continue
+        if theirs not in ALLOWED[own]:
+            bad.append(f"{module}:{line} ({own}) imports {target} ({theirs})")
+    return bad
+
+
+def project_modules() -> list[Path]:
+    return sorted(p for top in ("service", "worker", "migrations")
+                  for p in (ROOT / top).rglob("*.py"))
+
+
+def test_every_import_flows_down() -> None:
+    bad = []
+    for path in project_modules():
+        bad += violations(path.read_text(), module_name(path), path.name == "__init__.py")
+    assert not bad, "imports reaching up or sideways:\n" + "\n".join(bad)
+
+
+def test_the_check_catches_each_kind_of_reach() -> None:
+    """The rules themselves: a stage reading settings, the ground importing a stage, the API
+    importing the pipeline or the runner, a lazy import inside a function."""
+    assert violations("from service.config import Settings\n", "worker.gallery.store")
+    assert violations("from worker.localize import metrics\n", "service.crud.evaluations")
+    assert violations("def f():\n    from worker.pipeline import localize_scene\n",
+                      "service.api.routes.ui")
+    assert violations("from service.jobs.runner import run_job\n", "service.api.main")
+    assert violations("from service.api.deps import SessionDep\n", "service.jobs.runner")
+    assert violations("from worker.pipeline import PipelineConfig\n", "worker.options")
+    assert violations("from ..jobs.runner import run_job\n", "service.api.main")
+    assert not violations("if TYPE_CHECKING:\n    from worker.gallery.store import Gallery\n",
+                          "worker.gallery", is_package=True)
+    assert not violations("from service.jobs.celery_app import make_celery\n",
+                          "service.api.main")
+    assert not violations("from service.crud import jobs\nimport numpy\n", "service.jobs.runner")
+    assert not violations("from worker.result import LocalizationResult\n",
+                          "service.api.routes.artefacts")
+
+
+def test_every_module_has_a_layer() -> None:
+    """A new top-level module must be placed in a layer here, not slip past the check."""
+    unplaced = [module_name(p) for p in project_modules()
+                if layer(module_name(p)) in ("external",)]
+    assert not unplaced
