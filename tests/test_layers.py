@@ -158,3 +158,12 @@ def test_every_module_has_a_layer() -> None:
     unplaced = [module_name(p) for p in project_modules()
                 if layer(module_name(p)) in ("external",)]
     assert not unplaced
+
+
+def test_only_the_rasterizer_reaches_the_torch_twin() -> None:
+    """``_torch_impl`` is the executable specification the tests compare against; pipeline code
+    (the trainer) uses the shared pieces, not the reference."""
+    users = [module_name(p) for p in project_modules()
+             if any(t == "worker.splat._torch_impl" for _, t in
+                    imported(ast.parse(p.read_text()), module_name(p), p.name == "__init__.py"))]
+    assert users == ["worker.splat.rasterization"]

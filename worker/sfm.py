@@ -88,10 +88,6 @@ class SfMResult:
     elapsed_s: float
     reconstruction: object = field(repr=False)  # pycolmap.Reconstruction
 
-    @property
-    def registration_rate(self) -> float:
-        return self.registered / max(1, self.total)
-
     def points(self) -> tuple[np.ndarray, np.ndarray]:
         return export_points(self.reconstruction)
 
@@ -236,12 +232,6 @@ def _run_sfm(
     )
     log.info("sfm done: %s (model %s of %d)", res.summary(), best_id, len(models))
     return res
-
-
-def load_model(model_dir: Path) -> object:
-    import pycolmap
-
-    return pycolmap.Reconstruction(str(model_dir))
 
 
 def export_points(rec: object) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,6 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 
 from service.models.base import Base, TimestampMixin
 
-LAYOUTS = ("university1652", "sues200")
 # Evaluation states: planning (scenes being enumerated by a worker), running, finished, failed.
 SCENE_PENDING, SCENE_RUNNING, SCENE_SUCCEEDED, SCENE_FAILED = (
     "pending", "running", "succeeded", "failed",

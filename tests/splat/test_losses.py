@@ -23,12 +23,12 @@ def _torch_ssim(x: torch.Tensor, y: torch.Tensor, ssim: SSIM) -> torch.Tensor:
 
 
 def test_blur_matches_conv2d():
-    from worker.splat._jit import kernels
+    from worker.splat._jit import train_kernels
 
     x = np.random.default_rng(0).random((4, 23, 37), dtype=np.float32)
     g = SSIM()._g.numpy()
     out = np.empty_like(x)
-    kernels().blur_separable(x, g, out)
+    train_kernels().blur_separable(x, g, out)
     t = torch.from_numpy(x)[None]
     ref = F.conv2d(F.conv2d(t, torch.from_numpy(g).reshape(1, 1, 1, 11).expand(4, 1, 1, -1),
                             padding=(0, 5), groups=4),

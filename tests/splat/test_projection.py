@@ -8,8 +8,7 @@ import pytest
 import torch
 
 from worker.splat import rasterize
-
-TILE = 16
+from worker.splat.constants import TILE
 
 
 def _one(mean, scale, opacity, color):

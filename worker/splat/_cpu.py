@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch.autograd.function import FunctionCtx, once_differentiable
 
-TILE = 16
+from worker.splat.constants import TILE
 
 
 def _np(t: torch.Tensor) -> np.ndarray:

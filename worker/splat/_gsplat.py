@@ -6,6 +6,8 @@ from typing import Any
 
 import torch
 
+from worker.splat.constants import EPS2D, TILE
+
 # The version this backend is written against (pyproject.toml's [gpu] extra pins the same).
 GSPLAT_REQUIREMENT = "gsplat==1.5.3"
 
@@ -42,8 +44,8 @@ def rasterize_gsplat(
         width,
         height,
         near_plane=near_plane,
-        eps2d=0.3,
-        tile_size=16,
+        eps2d=EPS2D,
+        tile_size=TILE,
         packed=False,  # keeps means2d/radii per Gaussian, as the other backends report them
         rasterize_mode="classic",
         render_mode="RGB",

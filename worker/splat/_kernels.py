@@ -18,12 +18,7 @@ import math
 import numpy as np
 from numba import njit, prange
 
-TILE = 16
-ALPHA_MAX = 0.99
-ALPHA_MIN = 1.0 / 255.0
-T_EPS = 1e-4
-EPS2D = 0.3  # low-pass dilation of the 2D covariance, pixels^2 (3DGS)
-FOV_CLAMP = 0.3  # pinhole Jacobian is evaluated no further than 30% of the FOV outside the image
+from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_EPS, TILE
 
 # float32 literals: a bare Python float would promote every expression it touches to float64.
 _F0 = np.float32(0.0)
@@ -735,35 +730,3 @@ def project_bwd(
         g_quats[i, 1] = (dx - qx * dot) * qn
         g_quats[i, 2] = (dy - qy * dot) * qn
         g_quats[i, 3] = (dz - qz * dot) * qn
-
-
-@njit(parallel=True, fastmath=_FM, cache=True)
-def blur_separable(x, g, out):
-    """Zero-padded separable correlation of x [C, H, W] with the odd symmetric 1D kernel g.
-
-    Being symmetric, the operation is self-adjoint: its backward is the same call on the grad.
-    Taps are the outer loop and the buffers flat with unsigned indices, so the inner loops run
-    over contiguous pixels and vectorise (8x faster than 3D indexing here).
-    """
-    c, h, w = x.shape
-    r = g.shape[0] // 2
-    xf = x.reshape(c * h * w)
-    tf = np.zeros(c * h * w, np.float32)
-    of = out.reshape(c * h * w)
-    for cy in prange(c * h):
-        base = cy * w
-        for k in range(2 * r + 1):
-            gk = g[k]
-            off = k - r
-            for xo in range(max(0, -off), min(w, w - off)):
-                tf[np.uint64(base + xo)] += gk * xf[np.uint64(base + xo + off)]
-    for cy in prange(c * h):
-        y = cy % h
-        base = cy * w
-        for xo in range(w):
-            of[np.uint64(base + xo)] = 0.0
-        for k in range(max(0, r - y), min(2 * r + 1, h + r - y)):
-            gk = g[k]
-            src = base + (k - r) * w
-            for xo in range(w):
-                of[np.uint64(base + xo)] += gk * tf[np.uint64(src + xo)]

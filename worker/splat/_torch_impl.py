@@ -13,25 +13,8 @@ from typing import Any
 
 import torch
 
-TILE = 16
-ALPHA_MAX = 0.99
-ALPHA_MIN = 1.0 / 255.0
-T_EPS = 1e-4
-EPS2D = 0.3
-FOV_CLAMP = 0.3
-
-
-def quat_to_rotmat(quats: torch.Tensor) -> torch.Tensor:  # [N, 4] (w, x, y, z) -> [N, 3, 3]
-    q = quats / quats.norm(dim=-1, keepdim=True)
-    w, x, y, z = q.unbind(-1)
-    return torch.stack(
-        [
-            1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y),
-            2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x),
-            2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y),
-        ],
-        dim=-1,
-    ).reshape(-1, 3, 3)  # fmt: skip
+from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_EPS, TILE
+from worker.splat.rotations import quat_to_rotmat
 
 
 def project(

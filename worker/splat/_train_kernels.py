@@ -1,4 +1,5 @@
-"""numba kernels of the CPU trainer: fused Adam, SH colours and the L1 + D-SSIM loss terms.
+"""numba kernels of the CPU trainer: fused Adam, SH colours, the L1 + D-SSIM loss terms and
+the separable Gaussian blur they are built on.
 
 Each replaces a chain of small torch/numpy ops (and, for SH, their autograd backward) whose
 per-op overhead and memory passes dominated a CPU training step once the rasterizer was
@@ -200,3 +201,35 @@ def ssim_grad(blurred_g, image, target, w_ssim, w_l1, out):
                     + y * blurred_g[2 * c + d, py, px]
                 )
                 out[py, px, d] = w_ssim * gs + w_l1 * sgn
+
+
+@njit(parallel=True, fastmath=True, cache=True)
+def blur_separable(x, g, out):
+    """Zero-padded separable correlation of x [C, H, W] with the odd symmetric 1D kernel g.
+
+    Being symmetric, the operation is self-adjoint: its backward is the same call on the grad.
+    Taps are the outer loop and the buffers flat with unsigned indices, so the inner loops run
+    over contiguous pixels and vectorise (8x faster than 3D indexing here).
+    """
+    c, h, w = x.shape
+    r = g.shape[0] // 2
+    xf = x.reshape(c * h * w)
+    tf = np.zeros(c * h * w, np.float32)
+    of = out.reshape(c * h * w)
+    for cy in prange(c * h):
+        base = cy * w
+        for k in range(2 * r + 1):
+            gk = g[k]
+            off = k - r
+            for xo in range(max(0, -off), min(w, w - off)):
+                tf[np.uint64(base + xo)] += gk * xf[np.uint64(base + xo + off)]
+    for cy in prange(c * h):
+        y = cy % h
+        base = cy * w
+        for xo in range(w):
+            of[np.uint64(base + xo)] = 0.0
+        for k in range(max(0, r - y), min(2 * r + 1, h + r - y)):
+            gk = g[k]
+            src = base + (k - r) * w
+            for xo in range(w):
+                of[np.uint64(base + xo)] += gk * tf[np.uint64(src + xo)]

@@ -29,11 +29,11 @@ class _BlurCPU(torch.autograd.Function):
 
 
 def _blur_np(x: torch.Tensor, g: torch.Tensor) -> torch.Tensor:
-    from worker.splat._jit import kernels
+    from worker.splat._jit import train_kernels
 
     xn = x.detach().to(torch.float32).contiguous().numpy()
     out = np.empty_like(xn)
-    kernels().blur_separable(xn, g.numpy(), out)
+    train_kernels().blur_separable(xn, g.numpy(), out)
     return torch.from_numpy(out).to(x.dtype)
 
 
@@ -117,9 +117,9 @@ class _L1DSSIMCPU(torch.autograd.Function):
         lam: float,
         g: torch.Tensor,  # [K]
     ) -> torch.Tensor:
-        from worker.splat._jit import kernels, train_kernels
+        from worker.splat._jit import train_kernels
 
-        kn, tk = kernels(), train_kernels()
+        tk = train_kernels()
         x = image.detach().to(torch.float32).contiguous().numpy()
         y = target.to(torch.float32).contiguous().numpy()
         h, w, c = x.shape
@@ -127,7 +127,7 @@ class _L1DSSIMCPU(torch.autograd.Function):
         tk.ssim_inputs(x, y, stacked)
         blurred = np.empty_like(stacked)
         gk = g.to(torch.float32).numpy()
-        kn.blur_separable(stacked, gk, blurred)
+        tk.blur_separable(stacked, gk, blurred)
         g_maps = stacked  # reused: the inputs are no longer needed
         my = mu_y[0].to(torch.float32).contiguous().numpy()
         vy = var_y[0].to(torch.float32).contiguous().numpy()
@@ -142,12 +142,12 @@ class _L1DSSIMCPU(torch.autograd.Function):
     @staticmethod
     @once_differentiable
     def backward(ctx: Any, grad: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
-        from worker.splat._jit import kernels, train_kernels
+        from worker.splat._jit import train_kernels
 
         x, y, g_maps, buf, gk = ctx.saved
         lam, go = ctx.lam, float(grad)
         n = x.size
-        kernels().blur_separable(g_maps, gk, buf)
+        train_kernels().blur_separable(g_maps, gk, buf)
         out = np.empty_like(x)
         train_kernels().ssim_grad(buf, x, y, np.float32(-lam * go / n),
                                   np.float32((1.0 - lam) * go / n), out)  # fmt: skip

@@ -15,11 +15,11 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from worker.splat._torch_impl import quat_to_rotmat
 from worker.splat.cameras import camera_centre
 from worker.splat.losses import SSIM, l1_dssim
 from worker.splat.model import GaussianModel
 from worker.splat.rasterization import Backend, CameraModel, rasterize
+from worker.splat.rotations import quat_to_rotmat
 from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]

@@ -1,0 +1,18 @@
+"""The rasterizer's constants, one definition for every backend: the numba kernels
+(``_kernels``, ``_cpu``), the pure-torch twin (``_torch_impl``) and gsplat (``_gsplat``, which
+takes ``EPS2D`` and ``TILE`` as arguments; its CUDA kernels hard-code the same alpha and
+transmittance thresholds, the values of 3DGS).
+
+numba freezes these into the machine code it caches on disk (``cache=True``), and that cache
+is keyed on ``_kernels.py``'s own timestamp: after changing a value here, touch
+``worker/splat/_kernels.py`` so the kernels recompile.
+"""
+
+from __future__ import annotations
+
+TILE = 16  # pixels per side of a compositing tile
+ALPHA_MAX = 0.99  # a Gaussian's alpha is clamped to this
+ALPHA_MIN = 1.0 / 255.0  # below this a Gaussian is skipped for the pixel
+T_EPS = 1e-4  # a pixel stops before the Gaussian that would take its transmittance below this
+EPS2D = 0.3  # low-pass dilation of the 2D covariance, pixels^2 (3DGS)
+FOV_CLAMP = 0.3  # pinhole Jacobian is evaluated no further than 30% of the FOV outside the image
