@@ -15,15 +15,18 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from worker.options import PAPER
+
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    min_inliers: int = 50  # N_m of the paper
+    min_inliers: int = PAPER["min_inliers"]  # N_m of the paper (worker.options.PAPER)
     max_features: int = 4000
     ratio: float = 0.8
     ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
     ransac_iters: int = 5000
-    clahe: bool = False  # local contrast equalisation before SIFT (sun, season, soft renders)
+    # Local contrast equalisation before SIFT (sun, season, soft renders); off in the paper.
+    clahe: bool = PAPER["match_clahe"]
 
 
 @dataclass(frozen=True)

@@ -32,6 +32,7 @@ from worker.localize.matching_verification import (
     match_features,
 )
 from worker.localize.pose_verification import verify_pose
+from worker.options import PAPER
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -67,23 +68,24 @@ class TileGallery(Protocol):
 
 @dataclass(frozen=True)
 class RefinementConfig:
-    iterations: int = 2  # T
-    top_k: int = 10  # K candidates verified per iteration
-    interpolation: float = 0.8  # a of Eq. 9
-    lambda_s: float = 0.5  # λ_s of Eq. 11
-    fusion: FusionMode = "both"
+    # Defaults: the paper's §IV-B values, defined once in worker.options.PAPER.
+    iterations: int = PAPER["iterations"]  # T
+    top_k: int = PAPER["top_k"]  # K candidates verified per iteration
+    interpolation: float = PAPER["interpolation"]  # a of Eq. 9
+    lambda_s: float = PAPER["lambda_s"]  # λ_s of Eq. 11
+    fusion: FusionMode = PAPER["fusion"]
     max_offset: float = 0.75  # Δd threshold, in previous footprints
     max_angle_deg: float = 10.0  # Δθ threshold
     matching: MatchingConfig = field(default_factory=MatchingConfig)
-    render_size: int = 384
+    render_size: int = PAPER["render_size"]
     ranking_size: int = 100  # tiles kept in each reported ranking
     # Our additions (the paper's behaviour at their defaults). SfM has no metric scale, so the
     # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
     # multiples of its extent, each tile keeping the one it matches best.
-    extent_factors: tuple[float, ...] = (1.0,)
+    extent_factors: tuple[float, ...] = PAPER["extent_factors"]
     # A tile verifies when it has >= N_m inliers and >= margin x the most inliers of any other
     # candidate (0: the paper's fixed count alone).
-    margin: float = 0.0
+    margin: float = PAPER["margin"]
     # Gallery tiles are cut around their target (University-1652, SUES-200): a verified tile
     # must show the scene centre within this half-width of its middle (fraction of the tile; 0.5
     # = anywhere inside it). None: not checked (the paper).
