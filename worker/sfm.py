@@ -14,7 +14,7 @@ import shutil
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 import numpy as np
 
@@ -141,6 +141,30 @@ def _run_sfm(
             f"{len(names)} image(s): multi-view reconstruction needs >= {cfg.min_images}",
             total=len(names),
         )
+    db, sparse = _fresh_workspace(work_dir)
+    _extract(pycolmap, db, image_dir, names, cfg)
+    matcher = _match(pycolmap, db, len(names), cfg)
+    models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
+    best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+    _check_model(rec, len(names), cfg)
+    model_dir = _keep_model(rec, work_dir, sparse)
+    res = SfMResult(
+        model_dir=model_dir,
+        image_dir=image_dir,
+        registered=rec.num_reg_images(),
+        total=len(names),
+        num_points=rec.num_points3D(),
+        mean_reproj_error=float(rec.compute_mean_reprojection_error()),
+        matcher=matcher,
+        elapsed_s=time.perf_counter() - t0,
+        reconstruction=rec,
+    )
+    log.info("sfm done: %s (model %s of %d)", res.summary(), best_id, len(models))
+    return res
+
+
+def _fresh_workspace(work_dir: Path) -> tuple[Path, Path]:
+    """An empty COLMAP database path and ``sparse/`` folder under ``work_dir``."""
     work_dir.mkdir(parents=True, exist_ok=True)
     db = work_dir / "database.db"
     db.unlink(missing_ok=True)
@@ -148,7 +172,11 @@ def _run_sfm(
     if sparse.exists():
         shutil.rmtree(sparse)
     sparse.mkdir()
+    return db, sparse
 
+
+def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: SfMConfig) -> None:
+    """SIFT features of every image into the database."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -164,9 +192,13 @@ def _run_sfm(
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
+
+
+def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig) -> str:
+    """Feature matches (exhaustive, or sequential in the given image order); the matcher."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
-    matcher = choose_matcher(len(names), cfg)
+    matcher = choose_matcher(n_images, cfg)
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
     else:
@@ -176,7 +208,12 @@ def _run_sfm(
         pycolmap.match_sequential(
             db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
+    return matcher
 
+
+def _map(pycolmap: Any, db: Path, image_dir: Path, sparse: Path, n_images: int,
+         cfg: SfMConfig) -> dict[int, Any]:
+    """Incremental mapping into ``sparse/``: the models it made (at least one)."""
     opts = pycolmap.IncrementalPipelineOptions()
     opts.num_threads = cfg.num_threads
     opts.random_seed = cfg.seed
@@ -185,24 +222,29 @@ def _run_sfm(
     try:
         models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
     except Exception as exc:  # COLMAP raises plain runtime errors on degenerate input
-        raise SfMFailure(f"incremental mapping failed: {exc}", total=len(names)) from exc
+        raise SfMFailure(f"incremental mapping failed: {exc}", total=n_images) from exc
     if not models:
         raise SfMFailure(
             "no initial image pair could be reconstructed (too little overlap or texture, "
             "or pure rotation)",
-            total=len(names),
+            total=n_images,
         )
-    best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+    return models
+
+
+def _check_model(rec: Any, n_images: int, cfg: SfMConfig) -> None:
+    """Refuse a largest model that registered too few images, has too few points or an
+    implausible focal length (degenerate geometry)."""
     registered = rec.num_reg_images()
     n_pts = rec.num_points3D()
-    if registered < max(cfg.min_registered, cfg.min_registered_ratio * len(names)):
+    if registered < max(cfg.min_registered, cfg.min_registered_ratio * n_images):
         raise SfMFailure(
             "too few images registered in the largest model",
             registered=registered,
-            total=len(names),
+            total=n_images,
         )
     if n_pts < cfg.min_points:
-        raise SfMFailure("degenerate model: too few 3D points", points=n_pts, total=len(names))
+        raise SfMFailure("degenerate model: too few 3D points", points=n_pts, total=n_images)
     for cam in rec.cameras.values():
         fx, fy = float(cam.focal_length_x), float(cam.focal_length_y)
         rel = max(fx, fy) / max(cam.width, cam.height)
@@ -210,28 +252,19 @@ def _run_sfm(
         if not lo <= rel <= hi or max(fx, fy) / min(fx, fy) > cfg.max_focal_anisotropy:
             raise SfMFailure(
                 "degenerate geometry: implausible focal length in the largest model",
-                fx=round(fx, 1), fy=round(fy, 1), registered=registered, total=len(names),
+                fx=round(fx, 1), fy=round(fy, 1), registered=registered, total=n_images,
             )
-    # Keep only the chosen model, at a fixed path.
+
+
+def _keep_model(rec: Any, work_dir: Path, sparse: Path) -> Path:
+    """Keep only the chosen model, at a fixed path (``work_dir/model``)."""
     model_dir = work_dir / "model"
     if model_dir.exists():
         shutil.rmtree(model_dir)
     model_dir.mkdir()
     rec.write(model_dir)
     shutil.rmtree(sparse, ignore_errors=True)
-    res = SfMResult(
-        model_dir=model_dir,
-        image_dir=image_dir,
-        registered=registered,
-        total=len(names),
-        num_points=n_pts,
-        mean_reproj_error=float(rec.compute_mean_reprojection_error()),
-        matcher=matcher,
-        elapsed_s=time.perf_counter() - t0,
-        reconstruction=rec,
-    )
-    log.info("sfm done: %s (model %s of %d)", res.summary(), best_id, len(models))
-    return res
+    return model_dir
 
 
 def export_points(rec: object) -> tuple[np.ndarray, np.ndarray]:

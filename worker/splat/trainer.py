@@ -11,6 +11,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import torch
@@ -258,6 +259,45 @@ def _train(
     views: list[TrainView], init: GaussianModel, cfg: TrainConfig, progress: ProgressFn | None
 ) -> GaussianModel:
     sched = cfg.resolved()
+    dev = _check_training(views, init, cfg)
+    gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: same draws on every device
+    extent = cfg.scene_extent or scene_extent(views)
+    max_gaussians = resolve_max_gaussians(cfg, views)
+    ssim = SSIM().to(dev)
+    data = _Targets(views, cfg, ssim, dev)
+    lr_means0, lr_means1 = cfg.lr_means * extent, cfg.lr_means_final * extent
+    adam = _optimizer(init, cfg, lr_means0, dev)
+    stats = _DensifyStats(adam.params["means"].shape[0], dev)
+    degree = min(init.sh_degree, cfg.sh_degree)
+    order = _ViewOrder(len(views), gen)
+
+    for it in range(1, cfg.iterations + 1):
+        frac = (it - 1) / max(1, cfg.iterations - 1)
+        adam.lrs["means"] = math.exp((1 - frac) * math.log(lr_means0) + frac * math.log(lr_means1))
+        if it % sched["sh_degree_interval"] == 0 and degree < cfg.sh_degree:
+            degree += 1
+        vi = order.next()
+        loss, info = _render_loss(adam.params, data, vi, degree, cfg, ssim, gen)
+        with torch.no_grad():
+            densifying = it < sched["densify_until"]
+            if densifying:
+                stats.add(info, views[vi])
+            adam.step()
+            if densifying:
+                if it > sched["densify_from"] and it % sched["densify_interval"] == 0:
+                    prune_big = it > sched["opacity_reset_interval"]
+                    _densify_and_prune(adam, cfg, extent, stats.grad_accum, stats.denom,
+                                       stats.max_radii, prune_big, gen, max_gaussians)  # fmt: skip
+                    stats.reset(adam.params["means"].shape[0])
+                if it % sched["opacity_reset_interval"] == 0:
+                    _reset_opacity(adam)
+        if progress is not None and (it % cfg.log_every == 0 or it == cfg.iterations):
+            progress(it, float(loss.detach()), int(adam.params["means"].shape[0]))
+    return _to_model(adam.params, init, degree)
+
+
+def _check_training(views: list[TrainView], init: GaussianModel, cfg: TrainConfig) -> torch.device:
+    """The device to train on, once views, model and backend are known to fit together."""
     if not views:
         raise ValueError("need at least one training view")
     if init.max_sh_degree < cfg.sh_degree:
@@ -278,30 +318,39 @@ def _train(
                 f"'{GSPLAT_REQUIREMENT}' (pip install -e '.[gpu]'), or train on the CPU "
                 "(device='cpu', GEOLOC_DEVICE=cpu)"
             )
-    gen = torch.Generator().manual_seed(cfg.seed)  # on the CPU: same draws on every device
-    extent = cfg.scene_extent or scene_extent(views)
-    max_gaussians = resolve_max_gaussians(cfg, views)
-    ssim = SSIM().to(dev)
-    targets = [_to(_as_image(v.image, "view.image", v.height, v.width, 3), dev) for v in views]
-    masks = [
-        None if v.alpha is None else _to(_as_image(v.alpha, "view.alpha", v.height, v.width, 1), dev)
-        for v in views
-    ]
-    cams = [(_to(v.viewmat, dev), _to(v.K, dev)) for v in views]
-    # Fixed targets: their SSIM window statistics are computed once.
-    stats = [None if cfg.random_background and m is not None else ssim.target_stats(t)
-             for t, m in zip(targets, masks, strict=False)]  # fmt: skip
-    fixed_bg = torch.tensor(cfg.background, dtype=torch.float32, device=dev)
+    return dev
 
+
+class _Targets:
+    """The training images on the device, their coverage masks, cameras and, for fixed
+    targets, their SSIM window statistics (computed once)."""
+
+    def __init__(self, views: list[TrainView], cfg: TrainConfig, ssim: SSIM,
+                 dev: torch.device) -> None:
+        self.views = views
+        self.images = [_to(_as_image(v.image, "view.image", v.height, v.width, 3), dev)
+                       for v in views]
+        self.masks = [
+            None if v.alpha is None
+            else _to(_as_image(v.alpha, "view.alpha", v.height, v.width, 1), dev)
+            for v in views
+        ]
+        self.cams = [(_to(v.viewmat, dev), _to(v.K, dev)) for v in views]
+        self.stats = [None if cfg.random_background and m is not None else ssim.target_stats(t)
+                      for t, m in zip(self.images, self.masks, strict=False)]  # fmt: skip
+        self.background = torch.tensor(cfg.background, dtype=torch.float32, device=dev)
+
+
+def _optimizer(init: GaussianModel, cfg: TrainConfig, lr_means: float,
+               dev: torch.device) -> _Adam:
+    """Adam over a copy of the model's parameters (SH cut to the config's degree)."""
     k_max = num_sh_bases(cfg.sh_degree)
     params = {k: _to(p.detach().clone().float(), dev) for k, p in init.params().items()}
     params["sh_rest"] = params["sh_rest"][:, : k_max - 1]
-    lr_means0 = cfg.lr_means * extent
-    lr_means1 = cfg.lr_means_final * extent
     adam = _Adam(
         params,
         {
-            "means": lr_means0,
+            "means": lr_means,
             "quats": cfg.lr_quats,
             "log_scales": cfg.lr_scales,
             "logit_opacities": cfg.lr_opacity,
@@ -310,83 +359,89 @@ def _train(
         },
     )
     adam.edit(None, None)  # makes every tensor a fresh leaf that requires grad
-    p = adam.params
-    n0 = p["means"].shape[0]
-    grad_accum = torch.zeros(n0, device=dev)
-    denom = torch.zeros(n0, device=dev)
-    max_radii = torch.zeros(n0, device=dev)
-    degree = min(init.sh_degree, cfg.sh_degree)
-    order = torch.randperm(len(views), generator=gen)
-    pos = 0
+    return adam
 
-    for it in range(1, cfg.iterations + 1):
-        frac = (it - 1) / max(1, cfg.iterations - 1)
-        adam.lrs["means"] = math.exp((1 - frac) * math.log(lr_means0) + frac * math.log(lr_means1))
-        if it % sched["sh_degree_interval"] == 0 and degree < cfg.sh_degree:
-            degree += 1
-        if pos == len(views):
-            order = torch.randperm(len(views), generator=gen)
-            pos = 0
-        vi = int(order[pos])
-        pos += 1
-        view = views[vi]
-        viewmat, K = cams[vi]
-        gt = targets[vi]
-        bg = torch.rand(3, generator=gen).to(dev) if cfg.random_background else fixed_bg
-        if cfg.random_background and masks[vi] is not None:
-            gt = gt * masks[vi] + (1.0 - masks[vi]) * bg
 
-        colors = sh_colors(p["sh_dc"], p["sh_rest"], p["means"], viewmat, degree,
-                           view.camera_model)  # fmt: skip
-        image, _, info = rasterize(
-            p["means"],
-            p["quats"],
-            torch.exp(p["log_scales"]),
-            torch.sigmoid(p["logit_opacities"]),
-            colors,
-            viewmat,
-            K,
-            view.width,
-            view.height,
-            camera_model=view.camera_model,
-            background=bg,
-            backend=cfg.backend,
-        )
+class _ViewOrder:
+    """The training views in a fresh random order each epoch."""
+
+    def __init__(self, n: int, gen: torch.Generator) -> None:
+        self.n, self.gen = n, gen
+        self.order = torch.randperm(n, generator=gen)
+        self.pos = 0
+
+    def next(self) -> int:
+        if self.pos == self.n:
+            self.order = torch.randperm(self.n, generator=self.gen)
+            self.pos = 0
+        self.pos += 1
+        return int(self.order[self.pos - 1])
+
+
+def _render_loss(p: dict[str, torch.Tensor], data: _Targets, vi: int, degree: int,
+                 cfg: TrainConfig, ssim: SSIM,
+                 gen: torch.Generator) -> tuple[torch.Tensor, dict[str, Any]]:
+    """Render view ``vi``, and backpropagate its L1 + D-SSIM loss; the loss and the render's
+    info (screen-space means with their gradient retained, radii)."""
+    view, (viewmat, K), gt = data.views[vi], data.cams[vi], data.images[vi]
+    bg = torch.rand(3, generator=gen).to(gt.device) if cfg.random_background else data.background
+    mask = data.masks[vi]
+    if cfg.random_background and mask is not None:
+        gt = gt * mask + (1.0 - mask) * bg
+    colors = sh_colors(p["sh_dc"], p["sh_rest"], p["means"], viewmat, degree,
+                       view.camera_model)  # fmt: skip
+    image, _, info = rasterize(
+        p["means"],
+        p["quats"],
+        torch.exp(p["log_scales"]),
+        torch.sigmoid(p["logit_opacities"]),
+        colors,
+        viewmat,
+        K,
+        view.width,
+        view.height,
+        camera_model=view.camera_model,
+        background=bg,
+        backend=cfg.backend,
+    )
+    if info["means2d"].requires_grad:
+        info["means2d"].retain_grad()
+    loss = l1_dssim(image, gt, cfg.lambda_dssim, ssim, data.stats[vi])
+    loss.backward()
+    return loss, info
+
+
+class _DensifyStats:
+    """Per-Gaussian view-space gradient norms, visibility counts and largest screen radii
+    since the last densification."""
+
+    def __init__(self, n: int, dev: torch.device) -> None:
+        self.dev = dev
+        self.reset(n)
+
+    def reset(self, n: int) -> None:
+        self.grad_accum = torch.zeros(n, device=self.dev)
+        self.denom = torch.zeros(n, device=self.dev)
+        self.max_radii = torch.zeros(n, device=self.dev)
+
+    def add(self, info: dict[str, Any], view: TrainView) -> None:
         means2d = info["means2d"]
-        if means2d.requires_grad:
-            means2d.retain_grad()
-        loss = l1_dssim(image, gt, cfg.lambda_dssim, ssim, stats[vi])
-        loss.backward()
+        if means2d.grad is None:
+            return
+        radii = info["radii"].reshape(-1).to(torch.float32)
+        vis = radii > 0
+        # Pixel -> NDC gradient (x W/2, H/2), the units of the paper's threshold.
+        g2 = means2d.grad.reshape(-1, 2)
+        scale = torch.tensor([view.width * 0.5, view.height * 0.5], device=self.dev)
+        gnorm = (g2 * scale).norm(dim=1)
+        self.grad_accum += torch.where(vis, gnorm, 0.0)
+        self.denom += vis.to(torch.float32)
+        self.max_radii = torch.maximum(self.max_radii, radii / max(view.width, view.height))
 
-        with torch.no_grad():
-            densifying = it < sched["densify_until"]
-            if densifying and means2d.grad is not None:
-                radii = info["radii"].reshape(-1).to(torch.float32)
-                vis = radii > 0
-                # Pixel -> NDC gradient (x W/2, H/2), the units of the paper's threshold.
-                g2 = means2d.grad.reshape(-1, 2)
-                scale = torch.tensor([view.width * 0.5, view.height * 0.5], device=dev)
-                gnorm = (g2 * scale).norm(dim=1)
-                grad_accum += torch.where(vis, gnorm, 0.0)
-                denom += vis.to(torch.float32)
-                max_radii = torch.maximum(max_radii, radii / max(view.width, view.height))
-            adam.step()
-            if densifying:
-                if it > sched["densify_from"] and it % sched["densify_interval"] == 0:
-                    prune_big = it > sched["opacity_reset_interval"]
-                    _densify_and_prune(adam, cfg, extent, grad_accum, denom, max_radii,
-                                       prune_big, gen, max_gaussians)  # fmt: skip
-                    n = adam.params["means"].shape[0]
-                    grad_accum = torch.zeros(n, device=dev)
-                    denom = torch.zeros(n, device=dev)
-                    max_radii = torch.zeros(n, device=dev)
-                if it % sched["opacity_reset_interval"] == 0:
-                    _reset_opacity(adam)
-            p = adam.params
-        if progress is not None and (it % cfg.log_every == 0 or it == cfg.iterations):
-            progress(it, float(loss.detach()), int(p["means"].shape[0]))
 
-    p = {k: t.detach().cpu() for k, t in p.items()}  # a no-op on the CPU
+def _to_model(params: dict[str, torch.Tensor], init: GaussianModel,
+              degree: int) -> GaussianModel:
+    p = {k: t.detach().cpu() for k, t in params.items()}  # a no-op on the CPU
     sh_rest = p["sh_rest"]
     if sh_rest.shape[1] < init.sh_rest.shape[1]:  # keep the caller's SH layout
         pad = torch.zeros(sh_rest.shape[0], init.sh_rest.shape[1] - sh_rest.shape[1], 3)
