@@ -24,6 +24,12 @@ def _ts(name: str, nullable: bool = True) -> sa.Column:
 
 
 def upgrade() -> None:
+    _jobs()
+    _evaluations()
+
+
+def _jobs() -> None:
+    """Jobs and what they produce: stage events, the result, per-iteration renders."""
     op.create_table(
         "jobs",
         sa.Column("id", sa.String(32), nullable=False),
@@ -96,6 +102,9 @@ def upgrade() -> None:
     )
     op.create_index("ix_job_renders_job_id", "job_renders", ["job_id"])
 
+
+def _evaluations() -> None:
+    """Batch evaluations and one row per scene."""
     op.create_table(
         "evaluations",
         sa.Column("id", sa.String(32), nullable=False),

@@ -80,6 +80,29 @@ def rasterize(
     Raises:
         ValueError: on malformed arguments (shapes, dtypes, devices, sizes, option names).
     """
+    means, quats, scales, opacities, colors, viewmat, K, background = _validate(
+        means, quats, scales, opacities, colors, viewmat, K, width, height, camera_model,
+        background, backend, near_plane,
+    )
+    impl = _backend(backend, means.device)
+    ortho = camera_model == "ortho"
+    image, alpha, info = impl(
+        means, quats, scales, opacities, colors, viewmat, K, width, height, ortho, float(near_plane)
+    )
+    info["n_visible"] = int((info["radii"] > 0).sum())
+    info["width"] = width
+    info["height"] = height
+    if background is not None:
+        image = image + (1.0 - alpha) * background.to(image.dtype)
+    return image, alpha, info
+
+
+def _validate(
+    means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
+    colors: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
+    camera_model: str, background: torch.Tensor | None, backend: str, near_plane: float,
+) -> tuple[torch.Tensor, ...]:
+    """The one validation point of ``rasterize``: its tensors, contiguous, or a ValueError."""
     means = _check("means", means, (None, 3))
     n = means.shape[0]
     dev = means.device
@@ -105,25 +128,24 @@ def rasterize(
     fx, fy = float(K[0, 0]), float(K[1, 1])
     if not (fx > 0 and fy > 0):
         raise ValueError(f"K must have positive fx, fy, got {fx}, {fy}")
-    ortho = camera_model == "ortho"
+    return means, quats, scales, opacities, colors, viewmat, K, background
 
+
+def _backend(backend: str, dev: torch.device) -> Any:
+    """The backend's implementation, imported on first use (``auto``: gsplat for CUDA
+    tensors, the compiled CPU kernels otherwise)."""
     if backend == "auto":
         backend = "gsplat" if dev.type == "cuda" else "cpu"
     if backend == "cpu":
         if dev.type != "cpu":
             raise ValueError(f"backend 'cpu' needs CPU tensors, got {dev}")
-        from worker.splat._cpu import rasterize_cpu as impl
-    elif backend == "torch":
-        from worker.splat._torch_impl import rasterize_torch as impl
-    else:
-        from worker.splat._gsplat import rasterize_gsplat as impl
+        from worker.splat._cpu import rasterize_cpu
 
-    image, alpha, info = impl(
-        means, quats, scales, opacities, colors, viewmat, K, width, height, ortho, float(near_plane)
-    )
-    info["n_visible"] = int((info["radii"] > 0).sum())
-    info["width"] = width
-    info["height"] = height
-    if background is not None:
-        image = image + (1.0 - alpha) * background.to(image.dtype)
-    return image, alpha, info
+        return rasterize_cpu
+    if backend == "torch":
+        from worker.splat._torch_impl import rasterize_torch
+
+        return rasterize_torch
+    from worker.splat._gsplat import rasterize_gsplat
+
+    return rasterize_gsplat
