@@ -256,7 +256,7 @@ def _work_key(opts: dict) -> str:
     return f"it{cfg.splat_iterations}_g{cfg.splat_max_gaussians}_v{cfg.views}"
 
 
-def main() -> None:
+def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--suite", action="store_true",
@@ -292,7 +292,28 @@ def main() -> None:
         default=[50],
         help="N_m values for the full mode (the paper's is 50)",
     )
-    args = ap.parse_args()
+    return ap
+
+
+def _mode_runs(args: argparse.Namespace) -> list[tuple[str, dict]]:
+    """(name, options) of each run of the mode table: the modes, and the full mode at every
+    K and N_m, with and without the inlier re-ranking."""
+    runs: list[tuple[str, dict]] = []
+    for mode in args.modes:
+        if mode == "full":
+            for nm in args.min_inliers:
+                for k in args.ks:
+                    base = f"full_K{k}" + ("" if nm == 50 else f"_Nm{nm}")
+                    opts = {"mode": "full", "top_k": k, "min_inliers": nm}
+                    runs.append((base, opts))
+                    runs.append((f"{base}_rerank", {**opts, "rerank": "inliers"}))
+        else:
+            runs.append((mode, {"mode": mode}))
+    return runs
+
+
+def main() -> None:
+    args = _parser().parse_args()
     if args.suite:
         run_suite(args)
         return
@@ -319,19 +340,8 @@ def main() -> None:
         m = gallery.metadata(tid)
         return None if m.get("lat") is None else (m["lat"], m["lon"])
 
-    runs: list[tuple[str, dict]] = []
-    for mode in args.modes:
-        if mode == "full":
-            for nm in args.min_inliers:
-                for k in args.ks:
-                    base = f"full_K{k}" + ("" if nm == 50 else f"_Nm{nm}")
-                    opts = {"mode": "full", "top_k": k, "min_inliers": nm}
-                    runs.append((base, opts))
-                    runs.append((f"{base}_rerank", {**opts, "rerank": "inliers"}))
-        else:
-            runs.append((mode, {"mode": mode}))
     records, secs = {}, {}
-    for name, opts in runs:
+    for name, opts in _mode_runs(args):
         opts = {**opts, "views": args.views, "splat_iterations": args.splat_iterations,
                 "splat_max_gaussians": args.splat_max_gaussians}  # fmt: skip
         t = time.perf_counter()
