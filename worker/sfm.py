@@ -42,8 +42,8 @@ class SfMConfig:
     max_image_size: int = 1600  # SIFT working size
     max_num_features: int = 8192
     matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
-    # "auto": exhaustive up to here. Measured (bench/reconstruct.py, 256 px, 2 cores): at 54
-    # views sequential took 30 s vs 56 s exhaustive, both 54/54 registered; at 30, 14 s.
+    # "auto": exhaustive up to here, sequential (as good, faster) above: bench/reconstruct.py,
+    # bench/README.md "SfM".
     exhaustive_max_images: int = 40
     sequential_overlap: int = 12
     min_images: int = 3  # below this SfM is not attempted

@@ -5,11 +5,8 @@ orientation (renders come at any yaw, tiles are north-up), PCA-reduced and VLAD-
 a k-means vocabulary learnt unsupervised from the gallery's own descriptors (as AnyLoc builds its
 vocabulary), optionally pooled over concentric rings (rotation-invariant spatial layout) and
 concatenated with rotation-invariant texture statistics. The default configuration was chosen by
-``bench/descriptors.py`` among the alternatives this module implements (R@1 on ideal renders,
-+-15 m / any yaw / other lighting; and on a hard variant, +-40 m, 60 overlapping tiles, blurred
-noisy renders): upright 14 % / 8 %, radial orientation 100 % / 47 %, dominant k32 88-94 % /
-52 %, dominant k64 + 2 rings (default) 100 % / 60 % (R@5 97 %); alone, LBP riu2 6 % / 5 %,
-radial-gradient rings 36 % / 10 %, polar Fourier 32 % / 7 %; adding LBP + rings changes nothing.
+``bench/descriptors.py`` among the alternatives this module implements (bench/README.md,
+"Descriptors").
 """
 
 from __future__ import annotations

@@ -1,62 +1,31 @@
 """FAISS inner-product index over unit vectors (cosine), with ids = vector rows.
 
-Exact search (``IndexFlatIP``) while a query scans at most ``EXACT_MAX_FLOATS`` floats (a few
-ms on one core). Above that (``APPROX_KIND = "pq"``) a compressed exhaustive scan whose
-candidates are re-ranked exactly:
+Exact search (``IndexFlatIP``) while a query scans at most ``EXACT_MAX_FLOATS`` floats. Above
+that (``APPROX_KIND = "pq"``) a compressed exhaustive scan whose candidates are re-ranked
+exactly:
 
 1. PCA to ``pca_dim`` = 128 dimensions plus a random rotation (spreads the variance evenly
    over the sub-quantizers: recall as with OPQ, at no training cost);
 2. 4-bit product quantization, ``pq_m`` = 64 sub-quantizers of 2 dimensions (32 bytes per
    vector), scanned exhaustively with faiss' SIMD fast-scan kernels (``IndexPQFastScan``),
-   ranking candidates by L2 distance between the (centred) projections;
-3. exact inner-product re-ranking of ``k * k_factor`` candidates (``k_factor`` = 100: 1000
-   for k = 10; at most ``max(RERANK_MAX, k)``) with the full vectors (``IndexRefineFlat``).
+   ranking candidates by L2 distance between the (centred) projections: descriptors share a
+   mean direction, and there inner products of projections rank badly, while L2 between
+   centred projections is translation invariant and, for unit vectors, orders as the inner
+   product does up to the energy the projection leaves out;
+3. exact inner-product re-ranking of ``k * k_factor`` candidates (at most
+   ``max(RERANK_MAX, k)``) with the full vectors (``IndexRefineFlat``).
 
-``bench/gallery.py search --sizes 10000 100000 1000000 --dim 768`` (its default data: 64-d
-intrinsic dimension plus noise, queries = noisy gallery vectors; recall@10 against exact
-search on the same 200 queries; ms/query = median single query on 1 faiss thread; build on 2
-shared cores):
+Vectors wider than ``REFINE_MAX_DIM`` are first projected inside the index by an uncentred PCA
+(top eigenvectors of E[x xᵀ], so projections keep inner products; randomized subspace iteration
+above ``EIGH_MAX_DIM``), so it never holds N x D floats of wide descriptors; re-ranking then
+scores the projections. ``build_index`` reads its input in chunks of ``ADD_CHUNK`` rows (the
+gallery passes ``vectors.f32`` memory-mapped). Vectors are added incrementally without
+retraining (the gallery retrains once it has grown ``RETRAIN_GROWTH`` times past its training);
+removal is in place and re-encodes the codes of the vectors left.
 
-    N      index                                 build s  ms/query  recall@10
-    10k    flat (exact, chosen)                      0.0      1.06     1.000
-    10k    PCAR128,PQ64x4fs,RFlat L2 kf=100          0.8      0.28     1.000
-    100k   PCAR128,PQ64x4fs,RFlat L2 kf=100 (ch.)    1.8      0.67     0.999
-    1M     PCAR128,PQ64x4fs,RFlat L2 kf=100 (ch.)   14.0      2.16     0.995
-    1M     ... kf=40 / kf=150                       14.0  1.80 / 2.70  0.970 / 0.998
-    1M     flat (exact)                              8.5    226        1.000
-
-Chosen over, in the same run at 1M: IVF-Flat (``kind="ivf"``, 1024 lists: recall@10 0.81 at
-32 ms, 0.99 only at 127 ms); an inverted file in front of the same PQ scan (IVF1024: 0.93 at
-nprobe 256, 1.67 ms: the 10 neighbours of a query sit at cosine ~0.35, spread over too many
-lists); HNSW over PCA-128 vectors (``kind="hnsw"``, the previous default: 0.97 at 100k; 0.78
-at 1M with a 620 s build, measured before; a graph good enough for 0.95 at 1M costs several
-times that build). The same scan ranking candidates by inner product (faiss'
-``PCAR128,PQ64x4fs,RFlat``) scores 1.000 at 1M on this data, but descriptors share a mean
-direction, and there inner products of projections (centred: a per-vector bias term;
-uncentred: PQ error scaled by the mean) rank badly. ``--data shared-mean`` (90% of the energy
-in one shared direction, magnitude +-30%), kf=100: 100k: L2 0.985, inner product 0.056, the
-old HNSW 0.002; 1M: L2 0.907 (0.942 at kf=150), inner product 0.010 (a stress test: below
-the target, but not broken). L2 between centred projections is translation invariant and,
-for unit vectors, orders as the inner product does up to the energy the projection leaves
-out: hence the deeper re-ranking (kf 100, not 40) on the default data. The scan is linear in
-N (~1.6 ms per 1M vectors on one core, plus ~0.6 ms re-ranking): the 5 ms budget holds to
-~2M vectors; beyond that an inverted file costs recall (above).
-
-Memory and disk per vector: 32 bytes of codes plus the re-ranking copy of ``refine_dim`` * 4
-bytes (1M x 768: 3 GB in RAM and in ``index.faiss``, as large as ``vectors.f32``; a float16
-copy, ``Refine(SQfp16)``, gave the same recall at half that and ~0.3 ms more per query in a
-separate test, not adopted). Vectors wider than ``REFINE_MAX_DIM`` (the offline extractor's
-8192) are first projected to 768 dimensions inside the index, by an uncentred PCA (top
-eigenvectors of E[x xᵀ], so projections keep inner products; randomized subspace iteration
-above ``EIGH_MAX_DIM``: 20 s at 8192-d, not 2 min), so it never holds N x 8192 floats (1M
-offline tiles: 3 GB, not 32 GB; re-ranking then scores the 768-d projections: exact only up to
-the energy left out). ``build_index`` reads its input in chunks of ``ADD_CHUNK`` rows, and
-``store.py`` passes it the rows of ``vectors.f32`` memory-mapped, so a rebuild holds no
-N x D copy. Build: PCA and PQ trained on <= ``PCA_TRAIN_MAX`` vectors (fewer above 768-d: the
-second-moment matrix costs n d²), then encoding: 14 s at 1M x 768 on 2 cores (24 s on 1).
-Vectors are added incrementally without retraining (``store.py`` retrains once a gallery has
-grown ``RETRAIN_GROWTH`` times past its training); removal is in place and re-encodes the
-codes of the vectors left (~5 s at 1M).
+Recall, latency, build time and memory per size, and the alternatives this was chosen over
+(IVF-Flat, IVF + PQ, HNSW, inner-product PQ), are measured by ``bench/gallery.py search``:
+bench/README.md, "Gallery search".
 
 The other kinds stay available (``choose_params(n, d, kind)``) and readable from older
 manifests: ``"ivf"`` (IVF-Flat) and ``"hnsw"`` (HNSW cannot delete, so ``remove`` rebuilds
@@ -75,7 +44,9 @@ import numpy as np
 
 IndexKind = Literal["flat", "ivf", "hnsw", "pq"]
 
-EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query (~5 ms, 1 core)
+# What these values cost and buy (latency, recall, build time) is in bench/README.md.
+
+EXACT_MAX_FLOATS = 1 << 24  # n * d; 16M floats = 64 MB scanned per query
 APPROX_KIND: IndexKind = "pq"
 ADD_CHUNK = 65_536  # rows converted and added at a time (a memory map is read in pieces)
 RETRAIN_GROWTH = 4  # store.py rebuilds a trained kind (ivf, pq) once it holds 4x its training
@@ -83,14 +54,14 @@ RETRAIN_GROWTH = 4  # store.py rebuilds a trained kind (ivf, pq) once it holds 4
 PQ_PCA_DIM = 128  # dimensions the PQ codes are computed in
 PQ_M = 64  # 4-bit sub-quantizers: 2 dims each, 32 bytes per vector
 PQ_K_FACTOR = 100  # k * this candidates re-ranked exactly (1000 for k = 10)
-RERANK_MAX = 2000  # ... but at most this many (k = 100: recall@100 0.97 at 1M, 3.4 ms)
+RERANK_MAX = 2000  # ... but at most this many
 REFINE_MAX_DIM = 768  # wider vectors are re-ranked in a PCA projection to this many dims
-PCA_TRAIN_FLOPS = 1.1e12  # n_train * d * d for the second-moment matrix (~10 s on one core)
-EIGH_MAX_DIM = 2048  # eigendecomposition up to this, randomized above (8192: 20 s, not 2 min)
+PCA_TRAIN_FLOPS = 1.1e12  # n_train * d * d for the second-moment matrix
+EIGH_MAX_DIM = 2048  # eigendecomposition up to this, randomized above
 
 IVF_TRAIN_PER_LIST = 64  # training sample = nlist * this (faiss warns below 39)
 IVF_PROBE_FRACTION = 1 / 32
-HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 256  # bench: recall@10 0.97 at 100k
+HNSW_M, HNSW_EF_CONSTRUCTION, HNSW_EF_SEARCH = 32, 40, 256
 HNSW_PCA_DIM = 128  # graph built in this many PCA dimensions (0: full vectors)
 REFINE_K_FACTOR = 8  # HNSW: exact re-ranking of k * this graph candidates
 PCA_TRAIN_MAX = 100_000

@@ -25,15 +25,11 @@ from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]
 
-# Chosen by measurement (bench/train.py, 30 views at 256 px): the held-out PSNR is 31.5 dB after
-# 300 iterations and 38.7 dB after 2000, by when densification (first half of the run) has long
-# finished; 2000 iterations take 84 s on 2 idle cores with the default Gaussian budget (~42 ms
-# each at 26k Gaussians), so the paper's 7000 would cost ~3.5x more for little visible gain.
+# Both chosen by measurement with bench/train.py (bench/README.md, "Splat training"): past
+# 2000 steps densification has long finished and the paper's 7000 cost ~3.5x for little gain.
 DEFAULT_ITERATIONS = 2000
-# Default Gaussian budget per training-image pixel. Rendering cost grows with the Gaussian
-# count, and densification on 256 px views settles near 0.7 per pixel (47k) if unbounded.
-# bench/train.py (30 views, 256 px, 2000 iterations, 2 idle cores): with this budget (26k) the
-# held-out PSNR is 38.7 dB in 84 s; unbounded (47k) 39.9 dB in 114 s.
+# Gaussian budget per training-image pixel: rendering cost grows with the count, and
+# densification settles well above this if unbounded for a small gain in held-out PSNR.
 GAUSSIANS_PER_PIXEL = 0.4
 
 
