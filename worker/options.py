@@ -205,6 +205,7 @@ PAPER: dict[str, Any] = {
     "centre_window": 0,
     "drone_candidates": False,
     "match_clahe": False,
+    "ground_mosaic": False,
     "fallback": "fused",
 }
 
@@ -270,6 +271,9 @@ OPTIONS: tuple[Option, ...] = (
                 "middle."),
     Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
+    Option("ground_mosaic", "bool", False,
+           help="Also verify on top-down views warped from the drone photos onto the ground "
+                "plane (sharp where the splats are blurred)."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
     Option("fallback", "choice", "rrf", choices=("fused", "rrf"),

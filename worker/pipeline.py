@@ -16,13 +16,14 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import field, make_dataclass, replace
+from dataclasses import asdict, field, make_dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.localize.geofix import TileGeoRef, convergence_point, locate
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
@@ -44,6 +45,7 @@ from worker.localize.refinement import (
 )
 from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
+from worker.sfm import SfMConfig
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -312,9 +314,16 @@ def localize_scene(
         tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
     )
     full = cfg.mode == "full"  # only refinement and its re-rank verify the T=0 state
+    factors = cfg.refinement().extent_factors
+    companions = [_ground_mosaic(record, cfg.render_size)] if full and cfg.ground_mosaic else []
+    views = wider_views(record.camera, renderer, factors) if full else []
+    for mosaic in companions:
+        m0 = mosaic.render(record.camera)
+        _save_png(work_dir / "renders" / "T0_mosaic.png", m0.image)
+        views += [(record.camera, m0), *wider_views(record.camera, mosaic, factors)]
     state0 = IterationState(
         0, record.camera, render0, e0, ranking0,
-        views=wider_views(record.camera, renderer, cfg.refinement().extent_factors) if full else [],
+        views=views,
         extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
         centre_xy=record.camera.world_to_plane(_scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
@@ -340,7 +349,9 @@ def localize_scene(
             )
             report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
 
-        states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
+        states = refine(
+            state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration, companions
+        )
     timings["retrieve_s"] = time.perf_counter() - t0
     final = states[-1]
     checks: list[Verification] = []
@@ -377,6 +388,9 @@ def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[s
         "work_size": cfg.work_size,
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
+        # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
+        "sfm": json.loads(json.dumps({k: v for k, v in asdict(SfMConfig()).items()
+                                      if k != "num_threads"})),
         **({} if device == "cpu" else {"device": device}),  # GPU splats differ numerically
     }
 
@@ -439,6 +453,12 @@ def _train_splats(
     timings["train_s"] = time.perf_counter() - t0
     report("training", 1.0, {"gaussians": model.num_gaussians})
     return model
+
+
+def _ground_mosaic(record: Any, size: int) -> GroundMosaic:
+    return GroundMosaic(
+        [MosaicView(_read_rgb(v.path), v.viewmat, v.K) for v in record.views], size
+    )
 
 
 def _scene_centre(record: Any) -> tuple[np.ndarray, float]:

@@ -51,6 +51,16 @@ class SfMConfig:
     # (e.g. 48 px for a 256 px image with a 55 deg lens) or a strongly anisotropic one.
     focal_range_rel: tuple[float, float] = (0.3, 5.0)  # focal / max(width, height)
     max_focal_anisotropy: float = 1.25  # max(fx, fy) / min(fx, fy)
+    # Small, sparse or shallow flights: COLMAP's defaults (SIFT peak 0.0067, an initial pair of
+    # >= 100 inliers at >= 16 deg, 30 inliers per new image) register 2-8 of 16-30 views in
+    # `bench/modes.py --suite` sparse-small and tall-oblique scenes; these values registered
+    # every view there and in base and low-texture (bench/README.md, "SfM").
+    sift_peak_threshold: float = 0.003
+    guided_matching: bool = True
+    init_min_num_inliers: int = 50
+    init_min_tri_angle_deg: float = 8.0
+    abs_pose_min_num_inliers: int = 15
+    min_num_matches: int = 10
     num_threads: int = 2
     seed: int = 0
     colmap_log_level: int = 1  # glog minloglevel while running: 0 info, 1 warnings, 2 errors
@@ -158,6 +168,7 @@ def _run_sfm(
     extraction.max_image_size = cfg.max_image_size
     extraction.num_threads = cfg.num_threads
     extraction.sift.max_num_features = cfg.max_num_features
+    extraction.sift.peak_threshold = cfg.sift_peak_threshold
     pycolmap.extract_features(
         db,
         image_dir,
@@ -169,6 +180,7 @@ def _run_sfm(
     )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
+    matching.guided_matching = cfg.guided_matching
     matcher = choose_matcher(len(names), cfg)
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
@@ -184,6 +196,10 @@ def _run_sfm(
     opts.num_threads = cfg.num_threads
     opts.random_seed = cfg.seed
     opts.min_model_size = cfg.min_registered
+    opts.min_num_matches = cfg.min_num_matches
+    opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
+    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
+    opts.mapper.abs_pose_min_num_inliers = cfg.abs_pose_min_num_inliers
     opts.multiple_models = True
     try:
         models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)

@@ -231,8 +231,13 @@ def refine(
     config: RefinementConfig,
     cache: TileFeatureCache | None = None,
     on_iteration: Callable[[IterationState], Any] | None = None,
+    companions: Sequence[SceneRenderer] = (),
 ) -> list[IterationState]:
-    """Run T iterations from ``initial`` (the T=0 state); returns all states, T=0 first."""
+    """Run T iterations from ``initial`` (the T=0 state); returns all states, T=0 first.
+
+    ``companions``: other renderers of the scene (e.g. the ground mosaic) whose view at each new
+    camera is verified beside the render.
+    """
     cache = cache or TileFeatureCache()
     states = [initial]
     prev = initial
@@ -266,6 +271,7 @@ def refine(
                 ranking,
                 inliers,
                 [v.tile_id for v in survivors],
+                views=[(cams[fused.best], c.render(cams[fused.best])) for c in companions],
                 extra=prev.extra,
                 centre_xy=prev.centre_xy,
             )
