@@ -106,6 +106,7 @@ SUITE_RUNS = {
     "mean": {"mode": "mean"},
     "render": {"mode": "render"},
     "full": {"mode": "full"},
+    "full_no_mosaic": {"mode": "full", "ground_mosaic": False},
     # The paper's values on the same 400-step splats as the default (its own 2000-step training
     # would triple the suite's time without changing what it verifies; --run to override).
     "full_paper": {"mode": "full", "preset": "paper", "splat_iterations": 400,

@@ -206,6 +206,7 @@ PAPER: dict[str, Any] = {
     "drone_candidates": False,
     "match_clahe": False,
     "ground_mosaic": False,
+    "match_mutual": False,
     "fallback": "fused",
 }
 
@@ -271,7 +272,9 @@ OPTIONS: tuple[Option, ...] = (
                 "middle."),
     Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
-    Option("ground_mosaic", "bool", False,
+    Option("match_mutual", "bool", False,
+           help="Keep only mutual nearest-neighbour matches in matching verification."),
+    Option("ground_mosaic", "bool", True,
            help="Also verify on top-down views warped from the drone photos onto the ground "
                 "plane (sharp where the splats are blurred)."),
     Option("drone_candidates", "bool", True,

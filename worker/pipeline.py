@@ -78,7 +78,9 @@ class _PipelineConfigMethods:
             interpolation=self.interpolation,
             lambda_s=self.lambda_s,
             fusion=self.fusion,
-            matching=MatchingConfig(min_inliers=self.min_inliers, clahe=self.match_clahe),
+            matching=MatchingConfig(
+                min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual
+            ),
             render_size=self.render_size,
             ranking_size=self.ranking_size,
             extent_factors=tuple(self.extent_factors),

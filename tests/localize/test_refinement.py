@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -201,3 +202,35 @@ def test_a_collapsed_similarity_is_rejected_not_raised(world, monkeypatch) -> No
     cfg = RefinementConfig(render_size=SIZE)
     checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
     assert checks and all(not v.verified and "degenerate" in v.reason for v in checks)
+
+
+class BlurredRenderer(IdealRenderer):
+    """What soft CPU splats give: the scene, blurred past what SIFT can match."""
+
+    def render(self, camera: VirtualCamera) -> Render:
+        import cv2
+
+        r = super().render(camera)
+        return Render(cv2.GaussianBlur(r.image, (0, 0), 5.0), r.mask)
+
+
+def test_companion_views_verify_what_a_blurred_render_cannot(world) -> None:  # type: ignore[no-untyped-def]
+    town, true_xy, gallery, extractor = world
+    blurred, sharp = BlurredRenderer(town), IdealRenderer(town)
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 20, true_xy[1] - 10), 0.4, EXTENT, EXTENT, 100.0)
+    cfg = RefinementConfig(iterations=1, render_size=SIZE)
+    render = blurred.render(cam)
+    feat = extractor.extract([render.image])[0]
+    state = IterationState(0, cam, render, feat, gallery.search(feat[None], 10)[0])
+    assert not any(v.verified for v in verify_candidates(state, gallery, TileFeatureCache(), cfg))
+    state.views = [(cam, sharp.render(cam))]  # e.g. the ground mosaic at the same camera
+    states = refine(state, blurred, extractor, gallery, cfg, companions=[sharp])
+    assert states[1].accepted == ["true"]
+    # The moved camera brings its own companion view, so the final re-rank still verifies.
+    assert [c for c, _ in states[1].views] == [states[1].camera]
+    ranking, inliers, checks = rerank_by_inliers(states[1], gallery, TileFeatureCache(), cfg)
+    assert ranking[0].tile_id == "true" and inliers["true"] >= cfg.matching.min_inliers
+    # ...which the blurred render alone would not.
+    bare = replace(states[1], views=[], checks=None)
+    assert "true" not in [v.tile_id for v in checks if not v.verified]
+    assert not any(v.verified for v in verify_candidates(bare, gallery, TileFeatureCache(), cfg))

@@ -24,6 +24,9 @@ class MatchingConfig:
     ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
     ransac_iters: int = 5000
     clahe: bool = False  # local contrast equalisation before SIFT (sun, season, soft renders)
+    # Keep only mutual nearest neighbours: without it many render keypoints can match one tile
+    # keypoint, and a similarity that shrinks the render onto it counts each as an inlier.
+    mutual: bool = False
 
 
 @dataclass(frozen=True)
@@ -93,6 +96,10 @@ def match_features(
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    if config.mutual and good:
+        back = matcher.match(b.descriptors, a.descriptors)
+        nearest = {m.queryIdx: m.trainIdx for m in back}
+        good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
     if len(good) < 3:
         return MatchResult(0, len(good), None, float("inf"))
     src = a.keypoints[[m.queryIdx for m in good]]
