@@ -207,6 +207,8 @@ PAPER: dict[str, Any] = {
     "centre_window": 0,
     "drone_candidates": False,
     "match_clahe": False,
+    "ground_mosaic": False,
+    "match_mutual": False,
     "fallback": "fused",
 }
 
@@ -272,6 +274,11 @@ OPTIONS: tuple[Option, ...] = (
                 "middle."),
     Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
+    Option("match_mutual", "bool", False,
+           help="Keep only mutual nearest-neighbour matches in matching verification."),
+    Option("ground_mosaic", "bool", True,
+           help="Also verify on top-down views warped from the drone photos onto the ground "
+                "plane (sharp where the splats are blurred)."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
     Option("fallback", "choice", "rrf", choices=("fused", "rrf"),

@@ -16,7 +16,7 @@ import json
 import logging
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, make_dataclass, replace
+from dataclasses import asdict, dataclass, field, make_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +25,7 @@ import numpy as np
 
 from worker.errors import ReconstructionError, StageError
 from worker.geo import distance_m
+from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.ingest import IngestConfig, IngestError, ingest_images
 from worker.localize.geofix import TileGeoRef, convergence_point, locate
 from worker.localize.initial_feature import initial_scene_feature
@@ -48,7 +49,7 @@ from worker.localize.refinement import (
 from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
 from worker.scene import SPLATS_RELPATH, SceneRecord, reconstruct_scene
-from worker.sfm import SfMFailure
+from worker.sfm import SfMConfig, SfMFailure
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -81,7 +82,9 @@ class _PipelineConfigMethods:
             interpolation=self.interpolation,
             lambda_s=self.lambda_s,
             fusion=self.fusion,
-            matching=MatchingConfig(min_inliers=self.min_inliers, clahe=self.match_clahe),
+            matching=MatchingConfig(
+                min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual
+            ),
             render_size=self.render_size,
             ranking_size=self.ranking_size,
             extent_factors=tuple(self.extent_factors),
@@ -240,10 +243,10 @@ def localize_scene(
     renderer = SplatRenderer(model, cfg.render_size)
     run.report("retrieving", 0.0, {"iteration": 0})
     t0 = time.perf_counter()
-    state0, drone_ranking = _initial_state(run, record, renderer, extractor, tiles, query,
-                                           drone_mean)
+    state0, drone_ranking, companions = _initial_state(run, record, renderer, extractor, tiles,
+                                                       query, drone_mean)
     cache = TileFeatureCache()
-    final = _refine(run, state0, renderer, extractor, tiles, cache)
+    final = _refine(run, state0, renderer, extractor, tiles, cache, companions)
     run.timings["retrieve_s"] = time.perf_counter() - t0
     final, checks = _final_ranking(run, final, tiles, cache, drone_ranking)
     location = _geofix(record, final, tiles, cfg, checks)
@@ -348,9 +351,10 @@ def _retrieve_from_drone_images(run: _Run, tiles: GalleryTiles, query: np.ndarra
 
 def _initial_state(run: _Run, record: Any, renderer: SplatRenderer, extractor: Any,
                    tiles: GalleryTiles, query: np.ndarray,
-                   drone_mean: np.ndarray | None) -> tuple[IterationState, list[Hit]]:
+                   drone_mean: np.ndarray | None) -> tuple[IterationState, list[Hit], list[Any]]:
     """Render at T_0, e_0 (Eq. 8) and its ranking: the refinement's state 0; also the drone
-    images' own ranking (candidates and fusion)."""
+    images' own ranking (candidates and fusion) and the companion renderers (the ground
+    mosaic) whose views are verified beside the splats'."""
     cfg = run.cfg
     render0 = renderer.render(record.camera)
     _save_png(run.work_dir / "renders" / "T0.png", render0.image)
@@ -361,20 +365,28 @@ def _initial_state(run: _Run, record: Any, renderer: SplatRenderer, extractor: A
         tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
     )
     full = cfg.mode == "full"  # only refinement and its re-rank verify the T=0 state
+    factors = cfg.refinement().extent_factors
+    companions = [_ground_mosaic(record, cfg.render_size)] if full and cfg.ground_mosaic else []
+    views = wider_views(record.camera, renderer, factors) if full else []
+    for mosaic in companions:
+        m0 = mosaic.render(record.camera)
+        _save_png(run.work_dir / "renders" / "T0_mosaic.png", m0.image)
+        views += [(record.camera, m0), *wider_views(record.camera, mosaic, factors)]
     state0 = IterationState(
         0, record.camera, render0, e0, ranking0,
-        views=wider_views(record.camera, renderer, cfg.refinement().extent_factors) if full else [],
+        views=views,
         extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
         centre_xy=record.camera.world_to_plane(_scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
     run.iterations.append(
         IterationRecord(0, _scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
     )
-    return state0, drone_ranking
+    return state0, drone_ranking, companions
 
 
 def _refine(run: _Run, state0: IterationState, renderer: SplatRenderer, extractor: Any,
-            tiles: GalleryTiles, cache: TileFeatureCache) -> IterationState:
+            tiles: GalleryTiles, cache: TileFeatureCache,
+            companions: Sequence[Any] = ()) -> IterationState:
     """Iterative refinement (Eq. 9–11) in ``full`` mode; each iteration's render is saved and
     recorded. Returns the last state."""
     cfg = run.cfg
@@ -390,7 +402,8 @@ def _refine(run: _Run, state0: IterationState, renderer: SplatRenderer, extracto
         ))
         run.report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
 
-    states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration)
+    states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration,
+                    companions)
     return states[-1]
 
 
@@ -430,6 +443,9 @@ def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[s
         "work_size": cfg.work_size,
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
+        # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
+        "sfm": json.loads(json.dumps({k: v for k, v in asdict(SfMConfig()).items()
+                                      if k != "num_threads"})),
         **({} if device == "cpu" else {"device": device}),  # GPU splats differ numerically
     }
 
@@ -490,6 +506,12 @@ def _train_splats(
     timings["train_s"] = time.perf_counter() - t0
     report("training", 1.0, {"gaussians": model.num_gaussians})
     return model
+
+
+def _ground_mosaic(record: Any, size: int) -> GroundMosaic:
+    return GroundMosaic(
+        [MosaicView(_read_rgb(v.path), v.viewmat, v.K) for v in record.views], size
+    )
 
 
 def _scene_centre(record: Any) -> tuple[np.ndarray, float]:

@@ -54,6 +54,15 @@ class SfMConfig:
     # (e.g. 48 px for a 256 px image with a 55 deg lens) or a strongly anisotropic one.
     focal_range_rel: tuple[float, float] = (0.3, 5.0)  # focal / max(width, height)
     max_focal_anisotropy: float = 1.25  # max(fx, fy) / min(fx, fy)
+    # Small, sparse or shallow flights: COLMAP's defaults (SIFT peak 0.0067, an initial pair of
+    # >= 100 inliers at >= 16 deg, 30 inliers per new image) register too few of their views;
+    # these values register them all (bench/modes.py --suite: bench/README.md, "SfM").
+    sift_peak_threshold: float = 0.003
+    guided_matching: bool = True
+    init_min_num_inliers: int = 50
+    init_min_tri_angle_deg: float = 8.0
+    abs_pose_min_num_inliers: int = 15
+    min_num_matches: int = 10
     num_threads: int = 2
     seed: int = 0
     colmap_log_level: int = 1  # glog minloglevel while running: 0 info, 1 warnings, 2 errors
@@ -183,6 +192,7 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
     extraction.max_image_size = cfg.max_image_size
     extraction.num_threads = cfg.num_threads
     extraction.sift.max_num_features = cfg.max_num_features
+    extraction.sift.peak_threshold = cfg.sift_peak_threshold
     pycolmap.extract_features(
         db,
         image_dir,
@@ -198,6 +208,7 @@ def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig) -> str:
     """Feature matches (exhaustive, or sequential in the given image order); the matcher."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
+    matching.guided_matching = cfg.guided_matching
     matcher = choose_matcher(n_images, cfg)
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
@@ -218,6 +229,10 @@ def _map(pycolmap: Any, db: Path, image_dir: Path, sparse: Path, n_images: int,
     opts.num_threads = cfg.num_threads
     opts.random_seed = cfg.seed
     opts.min_model_size = cfg.min_registered
+    opts.min_num_matches = cfg.min_num_matches
+    opts.mapper.init_min_num_inliers = cfg.init_min_num_inliers
+    opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
+    opts.mapper.abs_pose_min_num_inliers = cfg.abs_pose_min_num_inliers
     opts.multiple_models = True
     try:
         models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)

@@ -27,6 +27,9 @@ class MatchingConfig:
     ransac_iters: int = 5000
     # Local contrast equalisation before SIFT (sun, season, soft renders); off in the paper.
     clahe: bool = PAPER["match_clahe"]
+    # Keep only mutual nearest neighbours: without it many render keypoints can match one tile
+    # keypoint, and a similarity that shrinks the render onto it counts each as an inlier.
+    mutual: bool = PAPER["match_mutual"]
 
 
 @dataclass(frozen=True)
@@ -96,6 +99,10 @@ def match_features(
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    if config.mutual and good:
+        back = matcher.match(b.descriptors, a.descriptors)
+        nearest = {m.queryIdx: m.trainIdx for m in back}
+        good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
     if len(good) < 3:
         return MatchResult(0, len(good), None, float("inf"))
     src = a.keypoints[[m.queryIdx for m in good]]
