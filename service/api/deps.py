@@ -36,7 +36,7 @@ SessionDep = Annotated[Session, Depends(get_session)]
 
 
 class TaskQueue:
-    """Sends tasks by name: the API never imports worker code."""
+    """Sends tasks by name: the API never imports the runner or stage code."""
 
     def __init__(self, app: Celery) -> None:
         self.app = app

@@ -229,17 +229,21 @@ def test_openapi_documents_the_routes(client: TestClient) -> None:
 
 
 def test_api_never_imports_worker_tasks(tmp_path) -> None:  # type: ignore[no-untyped-def]
-    """Checked in a fresh interpreter: other tests in this process import the pipeline. The
-    zip validator (worker.archive, no pipeline imports) is shared with the CLI ingest."""
+    """Checked in a fresh interpreter: other tests in this process import the pipeline. Once the
+    app is built, the only ``worker`` modules loaded are the vocabulary the layer check allows
+    the API (formats, the option table, errors), and of the jobs layer only the Celery app."""
     import subprocess
     import sys
+
+    from tests.test_layers import VOCABULARY
 
     code = (
         "import sys\n"
         "from service.api.main import create_app\n"
         "create_app()\n"
-        "bad = sorted(m for m in sys.modules if m.startswith('worker.')"
-        " and m not in ('service.jobs.celery_app', 'worker.archive', 'worker.options'))\n"
+        f"allowed = {sorted(VOCABULARY)!r}\n"
+        "bad = sorted(m for m in sys.modules if (m.startswith('worker.') and m not in allowed)"
+        " or (m.startswith('service.jobs.') and m != 'service.jobs.celery_app'))\n"
         "print(bad)\n"
         "sys.exit(1 if bad else 0)\n"
     )
