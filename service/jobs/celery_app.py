@@ -146,7 +146,6 @@ def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event
     from service.crud.jobs import release_stale_jobs
     from service.db import session_scope
     from service.jobs.runner import STALE_AFTER
-    from service.models.jobs import TASK_FOR_KIND
 
     stop = threading.Event()
 
