@@ -52,54 +52,60 @@ class GroundMosaic:
 
     def render(self, camera: VirtualCamera) -> Render:
         s = self.size
-        uv = (np.stack(np.meshgrid(np.arange(s), np.arange(s)), axis=-1).reshape(-1, 2) + 0.5)
-        xy = camera.pixel_to_plane(uv, s, s)
-        scene = np.concatenate([xy, np.zeros((len(xy), 1)), np.ones((len(xy), 1))], axis=1)
-        world = scene @ np.linalg.inv(np.asarray(camera.frame, float)).T
+        frame = np.asarray(camera.frame, float)
+        # Mosaic pixel (i, j) (centre at +0.5) -> homogeneous world point on the plane z = 0.
+        origin = camera.pixel_to_plane(np.array([[0.5, 0.5]]), s, s)[0]
+        du = camera.pixel_to_plane(np.array([[1.5, 0.5]]), s, s)[0] - origin
+        dv = camera.pixel_to_plane(np.array([[0.5, 1.5]]), s, s)[0] - origin
+        plane = np.array([[du[0], dv[0], origin[0]], [du[1], dv[1], origin[1]], [0, 0, 0],
+                          [0, 0, 1.0]])  # fmt: skip
+        world_from_pixel = np.linalg.inv(frame) @ plane  # 4x3
+        ii, jj = np.meshgrid(np.arange(s, dtype=np.float32), np.arange(s, dtype=np.float32))
         ground_px = camera.extent_w / s  # scene units per mosaic pixel
-        acc = np.zeros((s * s, 3))
-        wsum = np.zeros(s * s)
+        acc = np.zeros((s, s, 3), np.float32)
+        wsum = np.zeros((s, s), np.float32)
         for view, pyramid in zip(self.views, self._pyramids, strict=True):
-            cam = world @ np.asarray(view.viewmat, float).T
-            z = cam[:, 2]
+            K = np.asarray(view.K, float)
+            cam = np.asarray(view.viewmat, float)[:3] @ world_from_pixel  # camera xyz of (i,j,1)
+            H = K @ cam  # a homography: mosaic pixel -> image pixel
+            z = cam[2, 0] * ii + cam[2, 1] * jj + cam[2, 2]  # depth along the optical axis
             front = z > 1e-9
             if not front.any():
                 continue
-            zf = np.where(front, z, 1.0)
-            K = np.asarray(view.K, float)
-            u = K[0, 0] * cam[:, 0] / zf + K[0, 2]
-            v = K[1, 1] * cam[:, 1] / zf + K[1, 2]
+            # Image pixels per ground unit: focal / depth, times how squarely the ray meets the
+            # plane (camera height over the plane / ray length).
+            centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
+            c_scene = frame[:3, :3] @ centre + frame[:3, 3]
+            x = plane[0, 0] * ii + plane[0, 1] * jj + plane[0, 2] - c_scene[0]
+            y = plane[1, 0] * ii + plane[1, 1] * jj + plane[1, 2] - c_scene[1]
+            ray = np.sqrt(x * x + y * y + c_scene[2] ** 2)
+            res = np.where(front, K[0, 0] * c_scene[2] / (np.where(front, z, 1) * ray), 0)
             h, w = view.image.shape[:2]
-            inside = front & (u >= 0) & (u < w - 1) & (v >= 0) & (v < h - 1)
+            inside = cv2.warpPerspective(
+                np.ones((h, w), np.uint8), H, (s, s),
+                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
+            ).astype(bool) & front & (res > 0)  # fmt: skip
             if not inside.any():
                 continue
-            # Image pixels per ground unit: focal / depth, times how squarely the ray meets the
-            # plane (the plane normal is scene z; the ray's cosine is the depth of the camera
-            # above the plane over the ray length).
-            centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
-            centre_scene = np.asarray(camera.frame, float)[:3, :3] @ centre + np.asarray(
-                camera.frame, float
-            )[:3, 3]
-            ray = np.linalg.norm(world[:, :3] - centre, axis=1)
-            cos = np.clip(centre_scene[2] / np.maximum(ray, 1e-12), 0.0, 1.0)
-            res = K[0, 0] / zf * cos  # image px per scene unit
-            # Pick the pyramid level whose pixel is about one mosaic pixel here.
+            # The pyramid level whose pixel is about one mosaic pixel here (no aliasing).
             level_px = float(np.median(res[inside])) * ground_px
             level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(pyramid) - 1))
             scale = 0.5**level
-            img = pyramid[level]
-            mu = ((u + 0.5) * scale - 0.5).astype(np.float32).reshape(s, s)
-            mv = ((v + 0.5) * scale - 0.5).astype(np.float32).reshape(s, s)
-            colour = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+            to_level = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5],
+                                 [0, 0, 1]])  # fmt: skip
+            colour = cv2.warpPerspective(
+                pyramid[level], to_level @ H, (s, s),
+                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
+            )  # fmt: skip
             # In image px per mosaic px (order 1), so the power neither overflows nor vanishes.
-            wgt = np.where(inside, res * ground_px, 0.0) ** self.sharpness
-            acc += colour.reshape(-1, 3).astype(np.float64) * wgt[:, None]
+            wgt = np.where(inside, np.clip(res * ground_px, 1e-3, 1e3), 0.0).astype(np.float32)
+            wgt **= self.sharpness
+            acc += colour.astype(np.float32) * wgt[..., None]
             wsum += wgt
         mask = wsum > 0
-        out = np.zeros((s * s, 3))
+        out = np.zeros((s, s, 3), np.float32)
         out[mask] = acc[mask] / wsum[mask, None]
-        image = np.clip(out + 0.5, 0, 255).astype(np.uint8).reshape(s, s, 3)
-        return Render(image, mask.reshape(s, s))
+        return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask)
 
 
 def _pyramid(image: np.ndarray, levels: int = 5) -> list[np.ndarray]:
