@@ -60,11 +60,17 @@ def upgrade_database(url: str, revision: str = "head") -> None:
     command.upgrade(alembic_config(url), revision)
 
 
+@lru_cache(maxsize=8)
+def _session_factory(engine: Engine) -> sessionmaker[Session]:
+    # Keyed by the engine, so it follows get_engine's cache; a new sessionmaker per request
+    # showed up in the status-poll profile.
+    return sessionmaker(engine, expire_on_commit=False)
+
+
 @contextmanager
 def session_scope(url: str) -> Iterator[Session]:
     """A transaction: commits on success, rolls back on error."""
-    factory = sessionmaker(get_engine(url), expire_on_commit=False)
-    session = factory()
+    session = _session_factory(get_engine(url))()
     try:
         yield session
         session.commit()

@@ -12,6 +12,7 @@ from celery import Celery
 from fastapi import Depends, HTTPException, Request, Security
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from sqlalchemy.orm import Session
+from starlette.concurrency import run_in_threadpool
 
 from service.config import Settings
 from service.crud.clients import client_for_key
@@ -20,7 +21,9 @@ from service.db import session_scope
 log = logging.getLogger(__name__)
 
 
-def get_settings(request: Request) -> Settings:
+# Dependencies that do no I/O are ``async def``: FastAPI runs a plain ``def`` one in the thread
+# pool, a hop that cost more than the status read itself (bench/service.py).
+async def get_settings(request: Request) -> Settings:
     return request.app.state.settings
 
 
@@ -70,7 +73,7 @@ class TaskQueue:
             return int(count or 0)
 
 
-def get_queue(request: Request) -> TaskQueue:
+async def get_queue(request: Request) -> TaskQueue:
     return request.app.state.queue
 
 
@@ -90,7 +93,7 @@ def _is_admin_token(settings: Settings, token: str) -> bool:
         token.encode(), (settings.admin_token or "").encode())
 
 
-def require_admin(settings: SettingsDep, credentials: BearerDep) -> None:
+async def require_admin(settings: SettingsDep, credentials: BearerDep) -> None:
     if not settings.admin_token:
         raise HTTPException(403, "admin routes are disabled: GEOLOC_ADMIN_TOKEN is not set")
     if credentials is None or not credentials.credentials:
@@ -119,16 +122,25 @@ class Caller:
         return self.sees_all or job_client_id == self.client_id
 
 
-def get_caller(settings: SettingsDep, session: SessionDep, credentials: BearerDep) -> Caller:
+def _client_id_for_key(url: str, key: str) -> int | None:
+    with session_scope(url) as session:
+        client = client_for_key(session=session, key=key)
+        return None if client is None else client.id
+
+
+async def get_caller(settings: SettingsDep, credentials: BearerDep) -> Caller:
+    # No session of its own unless a key must be looked up: the open mode and the admin token
+    # cost no database round trip (and no thread-pool hop) per request.
     token = credentials.credentials if credentials is not None else ""
     if token:
         if _is_admin_token(settings, token):
             return Caller(admin=True)
-        client = client_for_key(session=session, key=token)
-        if client is None:
+        client_id = await run_in_threadpool(_client_id_for_key,
+                                            settings.resolved_database_url, token)
+        if client_id is None:
             raise HTTPException(401, "unknown or revoked API key",
                                 headers={"WWW-Authenticate": "Bearer"})
-        return Caller(client_id=client.id)
+        return Caller(client_id=client_id)
     if settings.api_keys_required:
         raise HTTPException(401, "send 'Authorization: Bearer <API key>' (see `geoloc api-key "
                                  "create`)", headers={"WWW-Authenticate": "Bearer"})

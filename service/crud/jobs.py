@@ -110,11 +110,48 @@ def render_iterations(*, session: Session, job_id: str) -> list[int]:
     ))
 
 
-def stage_timings(job: Job) -> dict[str, float]:
-    """Seconds per stage of the latest attempt, from its events (the running one counts so far)."""
+# What a status read needs: plain columns (Core rows, no ORM identity map or relationship
+# loading), because GET /jobs/{id} is polled at hundreds of requests a second (bench/service.py).
+_STATUS_COLUMNS = (Job.id, Job.kind, Job.state, Job.progress, Job.iteration, Job.error,
+                   Job.created_at, Job.finished_at, Job.options, Job.images, Job.ignored,
+                   Job.attempts, Job.started_at, Job.client_id)
+_SUMMARY_COLUMNS = _STATUS_COLUMNS[:8] + (Job.client_id,)
+_EVENT_COLUMNS = (JobEvent.attempt, JobEvent.stage, JobEvent.started_at, JobEvent.finished_at,
+                  JobEvent.fraction, JobEvent.message)
+
+
+@dataclass(frozen=True)
+class JobStatus:
+    """A job's row (attribute access, like the model) and its stage events in order."""
+
+    job: Any
+    events: list[Any]
+
+
+def job_summary(*, session: Session, job_id: str) -> Any | None:
+    """The columns of JobSummary (and client_id) of one job: one indexed row read."""
+    return session.execute(select(*_SUMMARY_COLUMNS).where(Job.id == job_id)).one_or_none()
+
+
+def job_status(*, session: Session, job_id: str) -> JobStatus | None:
+    row = session.execute(select(*_STATUS_COLUMNS).where(Job.id == job_id)).one_or_none()
+    if row is None:
+        return None
+    events = session.execute(select(*_EVENT_COLUMNS).where(JobEvent.job_id == job_id)
+                             .order_by(JobEvent.id)).all()
+    return JobStatus(row, list(events))
+
+
+def get_result(*, session: Session, job_id: str) -> JobResult | None:
+    return session.scalars(select(JobResult).where(JobResult.job_id == job_id)).one_or_none()
+
+
+def stage_timings(job: Any, events: list[Any] | None = None) -> dict[str, float]:
+    """Seconds per stage of the latest attempt, from its events (the running one counts so far).
+    ``events`` defaults to ``job.events`` (a loaded model)."""
     now = utcnow()
     out: dict[str, float] = {}
-    for ev in job.events:
+    for ev in job.events if events is None else events:
         if ev.attempt != job.attempts:
             continue
         seconds = (naive_utc(ev.finished_at or now) - naive_utc(ev.started_at)).total_seconds()

@@ -9,7 +9,7 @@ from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 
 from service.api import schemas
-from service.api.deps import CallerDep, QueueDep, SessionDep, SettingsDep, base_url
+from service.api.deps import Caller, CallerDep, QueueDep, SessionDep, SettingsDep, base_url
 from service.api.submit import (
     discard_job,
     parse_options_json,
@@ -18,7 +18,8 @@ from service.api.submit import (
     submit_job,
 )
 from service.crud import jobs as crud
-from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job
+from service.db import session_scope
+from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job, JobResult
 from service.uploads import UploadError, UploadLimits, UploadReport, ZipSink
 
 router = APIRouter(prefix="/jobs", tags=["jobs"], responses={
@@ -112,33 +113,53 @@ def _job_or_404(session: SessionDep, caller: CallerDep, job_id: str,
     return job
 
 
-@router.get("/{job_id}", response_model=schemas.JobPublic, responses={404: {}})
-def read_job(
-    job_id: JobId, request: Request, session: SessionDep, settings: SettingsDep,
-    caller: CallerDep,
-) -> schemas.JobPublic:
-    """State, progress, stage timings, error reason, and the result once it succeeded."""
-    job = _job_or_404(session, caller, job_id, with_details=True)
-    result = None
-    if job.result is not None:
-        root = f"{base_url(request, settings)}/jobs/{job_id}/renders"
-        result = _result_public(job, root, set(crud.render_iterations(session=session,
-                                                                       job_id=job_id)))
-    return schemas.JobPublic.model_validate({
+def _read_job(url: str, caller: Caller, job_id: str, render_root: str) -> schemas.JobPublic:
+    with session_scope(url) as session:
+        status = crud.job_status(session=session, job_id=job_id)
+        if status is None or not caller.owns(status.job.client_id):
+            raise HTTPException(404, f"no job {job_id}")
+        job, result = status.job, None
+        # Only a finished job has a result row: a running one is two indexed reads.
+        if job.state in TERMINAL_STATES:
+            row = crud.get_result(session=session, job_id=job_id)
+            if row is not None:
+                rendered = set(crud.render_iterations(session=session, job_id=job_id))
+                result = _result_public(job.kind, row, render_root, rendered)
+    return schemas.JobPublic(
         **schemas.JobSummary.model_validate(job).model_dump(),
-        "options": job.options, "images": job.images, "ignored": job.ignored,
-        "attempts": job.attempts, "started_at": job.started_at,
-        "stage_timings": crud.stage_timings(job),
-        "events": [schemas.StageEvent.model_validate(e) for e in job.events],
-        "result": result,
-    })
+        options=job.options, images=job.images, ignored=job.ignored, attempts=job.attempts,
+        started_at=job.started_at, stage_timings=crud.stage_timings(job, status.events),
+        events=[schemas.StageEvent.model_validate(e) for e in status.events], result=result)
 
 
-def _result_public(job: Job, render_root: str, rendered: set[int]) -> schemas.JobResultPublic:
-    r = job.result
-    assert r is not None
+@router.get("/{job_id}", response_model=schemas.JobPublic, responses={404: {}})
+async def read_job(job_id: JobId, request: Request, settings: SettingsDep,
+                   caller: CallerDep) -> schemas.JobPublic:
+    """State, progress, stage timings, error reason, and the result once it succeeded."""
+    # async with one thread-pool hop for all its SQL: this is the route clients poll.
+    return await run_in_threadpool(_read_job, settings.resolved_database_url, caller, job_id,
+                                   f"{base_url(request, settings)}/jobs/{job_id}/renders")
+
+
+def _read_state(url: str, caller: Caller, job_id: str) -> schemas.JobSummary:
+    with session_scope(url) as session:
+        row = crud.job_summary(session=session, job_id=job_id)
+    if row is None or not caller.owns(row.client_id):
+        raise HTTPException(404, f"no job {job_id}")
+    return schemas.JobSummary.model_validate(row)
+
+
+@router.get("/{job_id}/state", response_model=schemas.JobSummary, responses={404: {}})
+async def read_job_state(job_id: JobId, settings: SettingsDep,
+                         caller: CallerDep) -> schemas.JobSummary:
+    """State, progress and iteration only (one row read): what a progress display polls."""
+    return await run_in_threadpool(_read_state, settings.resolved_database_url, caller, job_id)
+
+
+def _result_public(kind: str, r: JobResult, render_root: str,
+                   rendered: set[int]) -> schemas.JobResultPublic:
     p = r.payload or {}
-    is_localization = job.kind == KIND_LOCALIZE
+    is_localization = kind == KIND_LOCALIZE
     location = None
     if r.lat is not None and r.lon is not None:
         location = schemas.GeoFixPublic(lat=r.lat, lon=r.lon, uncertainty_m=r.uncertainty_m)

@@ -70,8 +70,11 @@
     const id = el.dataset.job;
     const terminal = ["succeeded", "failed", "cancelled"];
     const tick = async () => {
+      // A hidden tab does not poll; it catches up when shown again.
+      if (document.hidden) { document.addEventListener("visibilitychange", tick, { once: true }); return; }
       try {
-        const r = await fetch(`/jobs/${id}`, { headers: { Accept: "application/json" } });
+        // /state is one row read: the page shows nothing of the events or the result here.
+        const r = await fetch(`/jobs/${id}/state`, { headers: { Accept: "application/json" } });
         if (r.ok) {
           const job = await r.json();
           document.getElementById("state").textContent = job.state;
