@@ -32,6 +32,11 @@ import zipfile
 from pathlib import Path
 from typing import Any
 
+# Run as a script, this file's folder comes first on sys.path and its name shadows the
+# ``service`` package it measures.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    del sys.path[0]
+
 TARGET_P99_MS = 20.0
 TARGET_RATE = 200.0
 RUNNING = ("reconstructing", "training", "retrieving")
@@ -94,7 +99,7 @@ async def _poll(port: int, path: str, rate: float, duration: float) -> dict[str,
         try:
             status, _ = await asyncio.wait_for(_get(pool, port, path), 10)
             ok = status == 200
-        except (OSError, asyncio.TimeoutError, asyncio.IncompleteReadError):
+        except (TimeoutError, OSError, asyncio.IncompleteReadError):
             ok = False
         if ok:
             lat.append(time.perf_counter() - t0)
@@ -150,6 +155,8 @@ def main() -> None:
                     help="what is polled; {id} is the job (the viewer polls /jobs/{id}/state)")
     ap.add_argument("--database-url", default=None, help="default: embedded SQLite")
     ap.add_argument("--broker-url", default=None, help="default: embedded SQLite broker")
+    ap.add_argument("--worker-nice", type=int, default=10,
+                    help="`geoloc worker --nice`: API and worker share this machine")
     args = ap.parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="geoloc-bench-"))
@@ -170,18 +177,16 @@ def main() -> None:
     base = f"http://127.0.0.1:{args.port}"
     procs: list[subprocess.Popen[bytes]] = []
     try:
-        for cmd in (["serve", "--port", str(args.port)], ["worker"]):
+        # One after the other: both run the migrations on start, and two racing on a fresh
+        # database collide ("table already exists").
+        nice = ["--nice", str(args.worker_nice)] if args.worker_nice else []
+        for cmd in (["serve", "--port", str(args.port)], ["worker", *nice]):
             log = open(tmp / f"{cmd[0]}.log", "wb")  # noqa: SIM115 - lives as long as the process
             procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", *cmd], env=env,
                                           stdout=log, stderr=subprocess.STDOUT,
                                           start_new_session=True))
-        for _ in range(360):
-            try:
-                if _request("GET", f"{base}/healthz")[0] == 200:
-                    break
-            except OSError:
-                pass
-            time.sleep(0.25)
+            if cmd[0] == "serve":
+                _wait_healthy(base, procs[0])
         auth = {"Authorization": f"Bearer {token}", "Content-Type": "application/json"}
         status, body = _request("POST", f"{base}/admin/gallery/reindex", json.dumps(
             {"path": str(ds.gallery_dir.parent), "layout": "university1652"}).encode(), auth)
@@ -208,7 +213,7 @@ def main() -> None:
         print(f"  p50 {1000 * statistics.median(lat):.1f} ms   p99 {p99:.1f} ms   "
               f"max {1000 * max(lat):.1f} ms")
         print(f"  database: {args.database_url or 'embedded SQLite'}; broker: "
-              f"{args.broker_url or 'embedded SQLite'}")
+              f"{args.broker_url or 'embedded SQLite'}; worker nice {args.worker_nice}")
         ran = state0 in RUNNING and state1 in RUNNING
         print(f"  job {state0} -> {state1} over the window"
               f"{'' if ran else ' (NOT running the whole window: the load was lighter)'}")
@@ -230,6 +235,21 @@ def main() -> None:
                     os.killpg(p.pid, signal.SIGKILL)
         if drop_db is not None:
             drop_db()
+
+
+def _wait_healthy(base: str, proc: subprocess.Popen[bytes]) -> None:
+    from service.commands.demo import _request
+
+    for _ in range(360):
+        if proc.poll() is not None:
+            raise SystemExit("the API exited on start (see serve.log in the bench's temp dir)")
+        try:
+            if _request("GET", f"{base}/healthz")[0] == 200:
+                return
+        except OSError:
+            pass
+        time.sleep(0.25)
+    raise SystemExit("the API did not become healthy")
 
 
 def _wait(base: str, job_id: str, done: Any, timeout_s: float) -> dict[str, Any]:

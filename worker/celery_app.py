@@ -8,12 +8,13 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import threading
 from collections.abc import Iterator
 from typing import Any
 
 from celery import Celery
-from celery.signals import task_postrun, task_prerun
+from celery.signals import task_postrun, task_prerun, worker_process_init
 
 from service.config import Settings, get_settings
 
@@ -67,6 +68,46 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
     install_job_log_context()
     app.autodiscover_tasks(["worker"], related_name="tasks", force=False)
     return app
+
+
+# --- threads: the cores of a host shared among the worker processes on it --------------------
+
+# Read when each library starts its pool; set before any of them is imported in a job process.
+THREAD_ENV = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS")
+
+
+def threads_per_worker(workers_on_host: int, cores: int | None = None) -> int:
+    """Threads each of ``workers_on_host`` worker processes may use: cores // workers, >= 1.
+    Two workers on 2 cores with 2 threads each would oversubscribe the machine (bench/
+    evaluate_throughput.py measures it)."""
+    if workers_on_host < 1:
+        raise ValueError(f"workers_on_host must be >= 1, got {workers_on_host}")
+    return max(1, (cores or os.cpu_count() or 1) // workers_on_host)
+
+
+def set_worker_threads(threads: int) -> None:
+    """Give the job processes this worker forks ``threads`` threads each: the environment their
+    thread pools read on start, and torch, numba and OpenCV set once each job process starts
+    (worker_process_init). Not applied here: numba starts its pool when told a count, and a
+    pool started before the fork is not safe in the child."""
+    for var in THREAD_ENV:
+        os.environ[var] = str(threads)
+    os.environ["GEOLOC_WORKER_THREADS"] = str(threads)
+
+
+@worker_process_init.connect
+def _apply_threads(**_: Any) -> None:
+    raw = os.environ.get("GEOLOC_WORKER_THREADS")
+    if not raw:
+        return
+    threads = int(raw)
+    import cv2
+    import numba
+    import torch
+
+    torch.set_num_threads(threads)
+    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
+    cv2.setNumThreads(threads)
 
 
 # --- logs: every line logged while a task runs names its job --------------------------------

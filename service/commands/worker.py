@@ -15,9 +15,23 @@ from service.config import Settings
 @click.option("--queues", default="geoloc", show_default=True,
               help="Comma-separated queues to consume; the first also receives re-sent jobs.")
 @click.option("--loglevel", default="INFO", show_default=True)
+@click.option("--workers-on-host", default=1, show_default=True, type=click.IntRange(1),
+              help="Worker processes started on this machine: each uses cores // this many "
+                   "threads (torch, numba, OpenMP, OpenCV).")
+@click.option("--nice", "niceness", default=0, show_default=True, type=click.IntRange(0, 19),
+              help="Lower the worker's CPU priority by this much, e.g. 10 when the API shares "
+                   "the machine and status polls must stay fast (bench/service.py).")
 @click.pass_obj
-def command(settings: Settings, concurrency: int, queues: str, loglevel: str) -> None:
+def command(settings: Settings, concurrency: int, queues: str, loglevel: str,
+            workers_on_host: int, niceness: int) -> None:
     """Run jobs from the queue (runs `alembic upgrade head` first)."""
+    from worker.celery_app import set_worker_threads, threads_per_worker
+
+    # Before torch, numba or OpenCV is imported here: their pools read the environment once.
+    set_worker_threads(threads_per_worker(workers_on_host * concurrency))
+    if niceness:
+        os.nice(niceness)
+
     from celery.signals import worker_ready
 
     from service.db import upgrade_database

@@ -12,7 +12,7 @@ from dataclasses import dataclass
 from datetime import UTC, datetime, timedelta
 from typing import Any
 
-from sqlalchemy import delete, func, select, update
+from sqlalchemy import Connection, bindparam, delete, func, select, update
 from sqlalchemy.orm import Session, selectinload
 
 from service.models.base import utcnow
@@ -128,18 +128,24 @@ class JobStatus:
     events: list[Any]
 
 
-def job_summary(*, session: Session, job_id: str) -> Any | None:
+# Built once: constructing a select and its cache key per request cost about as much as
+# running it.
+_SUMMARY = select(*_SUMMARY_COLUMNS).where(Job.id == bindparam("job_id"))
+_STATUS = select(*_STATUS_COLUMNS).where(Job.id == bindparam("job_id"))
+_EVENTS = select(*_EVENT_COLUMNS).where(JobEvent.job_id == bindparam("job_id")) \
+    .order_by(JobEvent.id)
+
+
+def job_summary(*, session: Session | Connection, job_id: str) -> Any | None:
     """The columns of JobSummary (and client_id) of one job: one indexed row read."""
-    return session.execute(select(*_SUMMARY_COLUMNS).where(Job.id == job_id)).one_or_none()
+    return session.execute(_SUMMARY, {"job_id": job_id}).one_or_none()
 
 
-def job_status(*, session: Session, job_id: str) -> JobStatus | None:
-    row = session.execute(select(*_STATUS_COLUMNS).where(Job.id == job_id)).one_or_none()
+def job_status(*, session: Session | Connection, job_id: str) -> JobStatus | None:
+    row = session.execute(_STATUS, {"job_id": job_id}).one_or_none()
     if row is None:
         return None
-    events = session.execute(select(*_EVENT_COLUMNS).where(JobEvent.job_id == job_id)
-                             .order_by(JobEvent.id)).all()
-    return JobStatus(row, list(events))
+    return JobStatus(row, list(session.execute(_EVENTS, {"job_id": job_id}).all()))
 
 
 def get_result(*, session: Session, job_id: str) -> JobResult | None:

@@ -6,6 +6,7 @@ from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
 from pydantic import ValidationError
+from sqlalchemy.orm import Session
 from starlette.concurrency import run_in_threadpool
 
 from service.api import schemas
@@ -18,7 +19,7 @@ from service.api.submit import (
     submit_job,
 )
 from service.crud import jobs as crud
-from service.db import session_scope
+from service.db import get_engine
 from service.models.jobs import KIND_LOCALIZE, TERMINAL_STATES, Job, JobResult
 from service.uploads import UploadError, UploadLimits, UploadReport, ZipSink
 
@@ -114,17 +115,19 @@ def _job_or_404(session: SessionDep, caller: CallerDep, job_id: str,
 
 
 def _read_job(url: str, caller: Caller, job_id: str, render_root: str) -> schemas.JobPublic:
-    with session_scope(url) as session:
-        status = crud.job_status(session=session, job_id=job_id)
+    # A plain connection, no ORM session: the running job's poll is two Core reads.
+    with get_engine(url).connect() as conn:
+        status = crud.job_status(session=conn, job_id=job_id)
         if status is None or not caller.owns(status.job.client_id):
             raise HTTPException(404, f"no job {job_id}")
         job, result = status.job, None
         # Only a finished job has a result row: a running one is two indexed reads.
         if job.state in TERMINAL_STATES:
-            row = crud.get_result(session=session, job_id=job_id)
-            if row is not None:
-                rendered = set(crud.render_iterations(session=session, job_id=job_id))
-                result = _result_public(job.kind, row, render_root, rendered)
+            with Session(bind=conn) as session:
+                row = crud.get_result(session=session, job_id=job_id)
+                if row is not None:
+                    rendered = set(crud.render_iterations(session=session, job_id=job_id))
+                    result = _result_public(job.kind, row, render_root, rendered)
     return schemas.JobPublic(
         **schemas.JobSummary.model_validate(job).model_dump(),
         options=job.options, images=job.images, ignored=job.ignored, attempts=job.attempts,
@@ -142,8 +145,8 @@ async def read_job(job_id: JobId, request: Request, settings: SettingsDep,
 
 
 def _read_state(url: str, caller: Caller, job_id: str) -> schemas.JobSummary:
-    with session_scope(url) as session:
-        row = crud.job_summary(session=session, job_id=job_id)
+    with get_engine(url).connect() as conn:
+        row = crud.job_summary(session=conn, job_id=job_id)
     if row is None or not caller.owns(row.client_id):
         raise HTTPException(404, f"no job {job_id}")
     return schemas.JobSummary.model_validate(row)
