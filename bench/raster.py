@@ -1,12 +1,21 @@
 """Benchmark: rasterize forward+backward, compiled CPU backend vs the naive pure-PyTorch reference.
 
-Scene: N random anisotropic Gaussians in a 2.4 x 2.4 x 2 box 3..5 units in front of the camera
-(scales 0.01..0.05, opacities 0.1..1, random rotations and colours), which fills the image.
+Scene ("box", the main table): N random anisotropic Gaussians in a 2.4 x 2.4 x 2 box 3..5 units
+in front of the camera (scales 0.01..0.05, opacities 0.1..1, random rotations and colours).
 Pinhole: 53 deg FOV; ortho: the box's 2.4 units span the image. Both backends get the same
 float32 inputs; the loss is a random weighting of image and alpha. Times are medians (wall
 clock) after a warm-up call that compiles the kernels; the reference is timed on fewer runs.
 
+``--layouts`` adds adversarial scenes at one size and count, each timed against the reference
+in the same run: uniform (random over the whole view, scales spread 0.005..0.2), large (the
+box plus 16 Gaussians each covering most of the image), tiny (sub-pixel Gaussians), stacked
+(all on the optical axis, behind one another, translucent: every pixel of the centre sees all).
+``--stages`` times each stage of the compiled backend (projection, binning + depth sort,
+forward compositing, backward compositing, per-Gaussian reduction, projection backward, and the
+torch glue around them). Where the time goes is written down in bench/README.md.
+
     python bench/raster.py [--reps 15] [--ref-reps 2] [--sizes 128 256] [--threads 1 2]
+    python bench/raster.py --layouts --stages --sizes 256 --counts 20000 --threads 2
 """
 
 from __future__ import annotations
@@ -34,6 +43,43 @@ def scene(n: int, seed: int = 0) -> list[torch.Tensor]:
     return [means, quats, scales, opacities, colors]
 
 
+def layout(name: str, n: int, model: str = "pinhole", seed: int = 0) -> list[torch.Tensor]:
+    """The adversarial scenes of ``--layouts`` (see the module docstring), N Gaussians each."""
+    g = torch.Generator().manual_seed(seed)
+    means, quats, scales, opacities, colors = scene(n, seed)
+    if name == "box":
+        pass
+    elif name == "uniform":
+        # Anywhere in the view (pinhole: x, y within the frustum at depths 2..10).
+        # Over the whole image for either camera: inside the pinhole frustum (x/z within
+        # +-0.5), or the ortho view's 2.4 units, at depths 2..10.
+        z = torch.rand(n, generator=g) * 8.0 + 2.0
+        u = torch.rand(n, 2, generator=g) - 0.5
+        xy = u * z[:, None] if model == "pinhole" else u * 2.4
+        means = torch.cat([xy, z[:, None]], 1)
+        scales = torch.exp(torch.rand(n, 3, generator=g) * math.log(40.0)) * 0.005
+    elif name == "large":
+        k = 16
+        means[:k] = torch.rand(k, 3, generator=g) * torch.tensor([0.4, 0.4, 1.0]) + torch.tensor(
+            [-0.2, -0.2, 3.0])
+        scales[:k] = torch.rand(k, 3, generator=g) * 1.0 + 1.0
+        opacities[:k] = 0.05
+    elif name == "tiny":
+        scales = torch.exp(torch.rand(n, 3, generator=g) * math.log(3.0)) * 0.001
+    elif name == "stacked":
+        means = torch.zeros(n, 3)
+        means[:, 2] = torch.linspace(3.0, 8.0, n)
+        means[:, :2] = (torch.rand(n, 2, generator=g) - 0.5) * 0.02
+        scales = torch.full((n, 3), 0.3)
+        opacities = torch.full((n,), 0.002)
+    else:
+        raise ValueError(f"unknown layout {name!r}")
+    return [means, quats, scales, opacities, colors]
+
+
+LAYOUTS = ("box", "uniform", "large", "tiny", "stacked")
+
+
 def camera(size: int, model: str) -> torch.Tensor:
     f = float(size) if model == "pinhole" else size / 2.4
     return torch.tensor([[f, 0.0, size / 2], [0.0, f, size / 2], [0.0, 0.0, 1.0]])
@@ -57,6 +103,64 @@ def time_fwd_bwd(params: list[torch.Tensor], K: torch.Tensor, size: int, model: 
     return statistics.median(times), n_isect
 
 
+def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: str,
+                reps: int) -> dict[str, float]:
+    """Median ms of each stage of the compiled backend, called as rasterize_cpu calls them."""
+    import numpy as np
+
+    from worker.splat import _cpu
+
+    kn = _cpu._kernels()
+    means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
+    n, ortho = means.shape[0], model == "ortho"
+    fx, fy, cx, cy = _cpu._intrinsics(K)
+    vm = np.eye(4, dtype=np.float32)
+    tiles = (size + _cpu.TILE - 1) // _cpu.TILE
+    w = np.random.default_rng(1).random((size, size, 3), dtype=np.float32)
+    m, q, sc, op, col = (_cpu._np(t) for t in (means, quats, scales, opacities, colors))
+    out: dict[str, list[float]] = {}
+
+    def tick(name: str, t0: float) -> float:
+        t1 = time.perf_counter()
+        out.setdefault(name, []).append(1e3 * (t1 - t0))
+        return t1
+
+    for _ in range(reps):
+        m2, cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
+        dep, rad, rects = np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros((n, 4), np.int32)
+        t = time.perf_counter()
+        kn.project_fwd(m, q, sc, vm, fx, fy, cx, cy, size, size, 0.01, ortho, m2, cn, dep, rad,
+                       rects)  # fmt: skip
+        t = tick("project", t)
+        offsets, ids = kn.bin_tiles(rects, dep, rad, tiles * tiles, tiles)
+        t = tick("bin+sort", t)
+        color = np.zeros((size, size, 3), np.float32)
+        final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
+        row_used = np.zeros(ids.shape[0], np.uint16)
+        t = time.perf_counter()
+        kn.raster_fwd(m2, cn, op, col, offsets, ids, size, size, color, final_t, last, row_used)
+        t = tick("forward", t)
+        g_isect = np.empty((ids.shape[0], 9), np.float32)
+        kn.raster_bwd(m2, cn, op, col, offsets, ids, size, size, final_t, last, row_used, w,
+                      np.ones((size, size), np.float32), g_isect)  # fmt: skip
+        t = tick("backward", t)
+        g_all = np.zeros((n, 9), np.float32)
+        kn.reduce_isect(ids, g_isect, g_all)
+        t = tick("reduce", t)
+        gm, gq, gs = np.zeros((n, 3), np.float32), np.zeros((n, 4), np.float32), np.zeros(
+            (n, 3), np.float32)
+        kn.project_bwd(m, q, sc, vm, fx, fy, cx, cy, size, size, ortho, rad,
+                       np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5]),
+                       gm, gq, gs)  # fmt: skip
+        tick("project bwd", t)
+    med = {k: statistics.median(v) for k, v in out.items()}
+    total, _ = time_fwd_bwd(params, K, size, model, "cpu", reps)
+    med["glue"] = max(0.0, 1e3 * total - sum(med.values()))
+    med["total"] = 1e3 * total
+    med["pairs"] = float(ids.shape[0])
+    return med
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--reps", type=int, default=15)
@@ -65,6 +169,13 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[5000, 20000, 50000])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                     help="numba thread counts to time the compiled backend with")
+    ap.add_argument("--layouts", action="store_true",
+                    help="also time the adversarial layouts at the first size and the "
+                         "--layout-count, each as a ratio to the reference")
+    ap.add_argument("--layout-count", type=int, default=20000)
+    ap.add_argument("--stages", action="store_true",
+                    help="time each stage of the compiled backend per layout and camera")
+    ap.add_argument("--skip-table", action="store_true", help="only --layouts / --stages")
     args = ap.parse_args()
     import numba
 
@@ -82,7 +193,7 @@ def main() -> None:
     ratio = "".join(f" speed-up {t}T |" for t in args.threads)
     print(f"| camera | size | Gaussians | tile pairs |{head} torch ref (ms) |{ratio}")
     print("|---|---:|---:|---:|" + "---:|" * (2 * len(args.threads) + 1))
-    for model in ("pinhole", "ortho"):
+    for model in ("pinhole", "ortho") if not args.skip_table else ():
         for size in args.sizes:
             K = camera(size, model)
             for n in args.counts:
@@ -97,6 +208,33 @@ def main() -> None:
                 ratios = "".join(f" {t_ref / t:.0f}x |" for t in t_cpu)
                 print(f"| {model} | {size} | {n} | {n_isect} |{cells} {1e3 * t_ref:.0f} |{ratios}",
                       flush=True)  # fmt: skip
+    size, n = args.sizes[-1], args.layout_count
+    numba.set_num_threads(args.threads[-1])
+    if args.layouts:
+        print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, numba threads "
+              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
+        print("| layout | camera | tile pairs | cpu (ms) | torch ref (ms) | ref / cpu |")
+        print("|---|---|---:|---:|---:|---:|")
+        for name in LAYOUTS:
+            for model in ("pinhole", "ortho"):
+                params, K = layout(name, n, model), camera(size, model)
+                dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
+                t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
+                print(f"| {name} | {model} | {n_isect} | {1e3 * dt:.1f} | {1e3 * t_ref:.0f} | "
+                      f"{t_ref / dt:.0f}x |", flush=True)
+    if args.stages:
+        names = ("project", "bin+sort", "forward", "backward", "reduce", "project bwd", "glue")
+        print(f"\nstages (median ms), {size}x{size}, {n} Gaussians, numba threads "
+              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
+        print("| layout | camera | tile pairs | " + " | ".join(names) + " | total |")
+        print("|---|---|---:|" + "---:|" * (len(names) + 1))
+        for name in LAYOUTS if args.layouts else ("box",):
+            for model in ("pinhole", "ortho"):
+                st = time_stages(layout(name, n, model), camera(size, model), size, model,
+                                 args.reps)
+                print(f"| {name} | {model} | {st['pairs']:.0f} | "
+                      + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
+                      flush=True)
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 

@@ -87,9 +87,8 @@ def threads_per_worker(workers_on_host: int, cores: int | None = None) -> int:
 
 def set_worker_threads(threads: int) -> None:
     """Give the job processes this worker forks ``threads`` threads each: the environment their
-    thread pools read on start, and torch, numba and OpenCV set once each job process starts
-    (worker_process_init). Not applied here: numba starts its pool when told a count, and a
-    pool started before the fork is not safe in the child."""
+    thread pools read on start (numba, OpenMP: pycolmap, torch), and torch and OpenCV set again
+    once each job process starts (worker_process_init). Call it before those are imported."""
     for var in THREAD_ENV:
         os.environ[var] = str(threads)
     os.environ["GEOLOC_WORKER_THREADS"] = str(threads)
@@ -102,11 +101,11 @@ def _apply_threads(**_: Any) -> None:
         return
     threads = int(raw)
     import cv2
-    import numba
     import torch
 
+    # numba takes NUMBA_NUM_THREADS from the environment; numba.set_num_threads here would
+    # start its threading layer before worker.splat._jit picks the one that coexists with torch.
     torch.set_num_threads(threads)
-    numba.set_num_threads(min(threads, numba.config.NUMBA_NUM_THREADS))
     cv2.setNumThreads(threads)
 
 

@@ -118,6 +118,11 @@ def test_result_and_render_routes_serve_what_sql_holds(client: TestClient,
             live = client.get(f"/jobs/{job_id}").json()
             assert live["state"] == "retrieving" and live["iteration"] == 1
             assert live["progress"] == 0.8
+            # What the viewer polls: the summary fields of the full read, nothing more.
+            state = client.get(f"/jobs/{job_id}/state").json()
+            assert state == {k: live[k] for k in state}
+            assert set(state) == {"id", "kind", "state", "progress", "iteration", "error",
+                                  "created_at", "finished_at"}
     png = image_bytes(".png")
     payload = {"mode": "full", "ranking": [{"tile_id": "t7", "score": 0.9}],
                "location": {"lat": 1.0, "lon": 2.0, "uncertainty_m": 5.0},
@@ -140,6 +145,7 @@ def test_result_and_render_routes_serve_what_sql_holds(client: TestClient,
     assert r.status_code == 200 and r.headers["content-type"] == "image/png"
     assert r.content == png
     assert client.get(f"/jobs/{job_id}/renders/5").status_code == 404
+    assert client.get("/jobs/nosuchjob/state").status_code == 404
 
 
 def test_gallery_summary_when_empty(client: TestClient) -> None:

@@ -89,6 +89,8 @@ def test_clients_see_and_delete_only_their_own_jobs(keyed: Settings, queue_name:
         assert c.get("/jobs", headers=a).json()["total"] == 1
         assert c.get(f"/jobs/{job_b}", headers=a).status_code == 404
         assert c.get(f"/jobs/{job_b}/renders/0", headers=a).status_code == 404
+        assert c.get(f"/jobs/{job_b}/state", headers=a).status_code == 404
+        assert c.get(f"/jobs/{job_b}/state", headers=b).json()["state"] == "queued"
         assert c.delete(f"/jobs/{job_b}", headers=a).status_code == 404
         assert c.get(f"/jobs/{job_b}", headers=b).json()["state"] == "queued"
         assert c.get("/jobs", headers=ADMIN).json()["total"] == 2  # the admin sees all

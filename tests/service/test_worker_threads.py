@@ -1,0 +1,39 @@
+"""Worker processes share a host's cores: threads per job process = cores // workers."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from worker.celery_app import threads_per_worker
+
+
+def test_threads_per_worker_divides_the_cores() -> None:
+    assert threads_per_worker(1, cores=2) == 2
+    assert threads_per_worker(2, cores=2) == 1
+    assert threads_per_worker(3, cores=2) == 1  # never 0
+    assert threads_per_worker(2, cores=16) == 8
+    with pytest.raises(ValueError, match="workers_on_host"):
+        threads_per_worker(0, cores=2)
+
+
+def test_a_job_process_gets_the_thread_counts() -> None:
+    """What `geoloc worker --workers-on-host N` sets up, then what Celery's job process runs
+    on start (worker_process_init), seen by torch, numba and OpenCV in a fresh process."""
+    code = (
+        "from worker.celery_app import set_worker_threads, _apply_threads\n"
+        "set_worker_threads(1)\n"
+        "import cv2, numba, torch, json\n"
+        "_apply_threads()\n"
+        "print(json.dumps([torch.get_num_threads(), numba.get_num_threads(),"
+        " cv2.getNumThreads()]))\n"
+    )
+    env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
+    env.pop("GEOLOC_WORKER_THREADS", None)
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=120)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [1, 1, 1]
