@@ -24,6 +24,11 @@ import uuid
 from pathlib import Path
 from typing import Any
 
+# Run as a script, this file's folder comes first on sys.path, where bench/service.py shadows
+# the ``service`` package.
+if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
+    del sys.path[0]
+
 TARGET_SPEEDUP = 1.6
 REDIS = "redis://127.0.0.1:6379/0"
 # Small scenes, so both runs fit in about 15 minutes on 2 cores; the pipeline is the real one
@@ -71,7 +76,7 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
         log = open(tmp / f"worker-{n_workers}-{i}.log", "wb")  # noqa: SIM115 - process lifetime
         procs.append(subprocess.Popen(
             [sys.executable, "-m", "service.cli", "worker", "--queues", queue,
-             "--workers-on-host", str(n_workers), "--loglevel", "WARNING"],
+             "--workers-on-host", str(n_workers), "--loglevel", "INFO"],
             env=env, stdout=log, stderr=subprocess.STDOUT, start_new_session=True))
     try:
         _wait_ready(procs, tmp, n_workers)
@@ -114,12 +119,12 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
 
 
 def _wait_ready(procs: list[subprocess.Popen[bytes]], tmp: Path, n: int) -> None:
-    """A worker is ready once its log says so (Celery prints 'ready.' at WARNING too)."""
+    """A worker is ready once its log says so (Celery logs "ready." at INFO)."""
     deadline = time.monotonic() + 180
     while time.monotonic() < deadline:
         logs = [(tmp / f"worker-{n}-{i}.log").read_text(errors="replace")
                 for i in range(len(procs))]
-        if all("ready" in text for text in logs):
+        if all(" ready." in text for text in logs):
             return
         if any(p.poll() is not None for p in procs):
             raise SystemExit(f"a worker exited on start; see {tmp}/worker-{n}-*.log")

@@ -78,6 +78,9 @@ def layout(name: str, n: int, model: str = "pinhole", seed: int = 0) -> list[tor
 
 
 LAYOUTS = ("box", "uniform", "large", "tiny", "stacked")
+# Stacked runs a tenth of --layout-count: every pixel of the centre sees every Gaussian, and
+# the reference needed ~100 s at 2k Gaussians (ortho) already.
+COUNT_DIVISOR = {"stacked": 10}
 
 
 def camera(size: int, model: str) -> torch.Tensor:
@@ -213,26 +216,29 @@ def main() -> None:
     if args.layouts:
         print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, numba threads "
               f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
-        print("| layout | camera | tile pairs | cpu (ms) | torch ref (ms) | ref / cpu |")
-        print("|---|---|---:|---:|---:|---:|")
+        print("| layout | camera | Gaussians | tile pairs | cpu (ms) | torch ref (ms) "
+              "| ref / cpu |")
+        print("|---|---|---:|---:|---:|---:|---:|")
         for name in LAYOUTS:
+            nl = n // COUNT_DIVISOR.get(name, 1)
             for model in ("pinhole", "ortho"):
-                params, K = layout(name, n, model), camera(size, model)
+                params, K = layout(name, nl, model), camera(size, model)
                 dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
                 t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
-                print(f"| {name} | {model} | {n_isect} | {1e3 * dt:.1f} | {1e3 * t_ref:.0f} | "
-                      f"{t_ref / dt:.0f}x |", flush=True)
+                print(f"| {name} | {model} | {nl} | {n_isect} | {1e3 * dt:.1f} | "
+                      f"{1e3 * t_ref:.0f} | {t_ref / dt:.0f}x |", flush=True)
     if args.stages:
         names = ("project", "bin+sort", "forward", "backward", "reduce", "project bwd", "glue")
         print(f"\nstages (median ms), {size}x{size}, {n} Gaussians, numba threads "
               f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
-        print("| layout | camera | tile pairs | " + " | ".join(names) + " | total |")
-        print("|---|---|---:|" + "---:|" * (len(names) + 1))
+        print("| layout | camera | Gaussians | tile pairs | " + " | ".join(names) + " | total |")
+        print("|---|---|---:|---:|" + "---:|" * (len(names) + 1))
         for name in LAYOUTS if args.layouts else ("box",):
+            nl = n // COUNT_DIVISOR.get(name, 1)
             for model in ("pinhole", "ortho"):
-                st = time_stages(layout(name, n, model), camera(size, model), size, model,
+                st = time_stages(layout(name, nl, model), camera(size, model), size, model,
                                  args.reps)
-                print(f"| {name} | {model} | {st['pairs']:.0f} | "
+                print(f"| {name} | {model} | {nl} | {st['pairs']:.0f} | "
                       + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
                       flush=True)
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
