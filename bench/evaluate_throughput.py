@@ -149,7 +149,10 @@ def main() -> None:
 
     tmp = Path(tempfile.mkdtemp(prefix="geoloc-throughput-"))
     dataset = tmp / "datasets" / "synth"
-    make_dataset(dataset, SynthConfig(scenes=args.scenes, views=args.views, size=args.size))
+    # 12 targets do not fit the default 240 m tiles in the town (4 do): smaller tiles, a wider
+    # target region. Throughput, not accuracy, is measured here.
+    make_dataset(dataset, SynthConfig(scenes=args.scenes, views=args.views, size=args.size,
+                                      tile_extent_m=120.0, target_region=0.8))
     template = tmp / "template"
     env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
     env["GEOLOC_DATA_DIR"] = str(template)

@@ -1,5 +1,8 @@
 """numba kernels of the CPU rasterizer: projection, tile binning, compositing and their backward.
 
+Where the time goes, stage by stage, and why ortho costs more than pinhole in bench/raster.py:
+bench/README.md.
+
 All kernels work on float32 numpy arrays. They are compiled on first call (``cache=True`` keeps the
 machine code on disk between processes); importing this module compiles nothing.
 
