@@ -94,12 +94,17 @@ def set_worker_threads(threads: int) -> None:
     os.environ["GEOLOC_WORKER_THREADS"] = str(threads)
 
 
+def worker_threads() -> int | None:
+    """This worker process's share of the cores (``set_worker_threads``), None outside one."""
+    raw = os.environ.get("GEOLOC_WORKER_THREADS")
+    return int(raw) if raw else None
+
+
 @worker_process_init.connect
 def _apply_threads(**_: Any) -> None:
-    raw = os.environ.get("GEOLOC_WORKER_THREADS")
-    if not raw:
+    threads = worker_threads()
+    if threads is None:
         return
-    threads = int(raw)
     import cv2
     import torch
 

@@ -29,6 +29,7 @@ from service.crud import jobs as crud
 from service.db import session_scope
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
 from worker import job_io
+from worker.celery_app import worker_threads
 
 log = logging.getLogger(__name__)
 
@@ -144,7 +145,8 @@ def _localize(
         raise _Unavailable(f"pipeline not available: {exc}") from exc
     # The job directory is the pipeline's work dir: render paths are relative to it.
     result = localize_scene(
-        job_dir / "images", job_dir, options, progress, device=settings.resolved_device
+        job_dir / "images", job_dir, options, progress, device=settings.resolved_device,
+        threads=worker_threads(),
     )
     result = _annotate(result, job_dir, options, settings)
     renders = {
@@ -352,7 +354,7 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
     work_dir.mkdir(parents=True, exist_ok=True)
     result = localize_scene(
         images_dir, work_dir, scene_options(claim.options), lambda *_: None,
-        device=settings.resolved_device,
+        device=settings.resolved_device, threads=worker_threads(),
     )
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:

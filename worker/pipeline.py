@@ -198,6 +198,7 @@ def localize_scene(
     gallery: Any | None = None,
     extractor: Any | None = None,
     device: str = "cpu",
+    threads: int | None = None,
 ) -> LocalizationResult:
     """Localize the drone images in ``images_dir`` (folder or zip) against the indexed gallery.
 
@@ -206,6 +207,7 @@ def localize_scene(
     ``progress(stage, fraction, detail)`` reports "reconstructing", "training" and "retrieving".
     ``gallery``, ``extractor``: default to the settings' gallery and the extractor that built it.
     ``device``: where the splats train (``cpu``, ``cuda``, ``auto``; CUDA trains through gsplat).
+    ``threads``: COLMAP's threads (default: SfMConfig's), e.g. the worker's share of the cores.
     """
     cfg = options if isinstance(options, PipelineConfig) else PipelineConfig.from_options(options)
     work_dir = Path(work_dir)
@@ -254,7 +256,8 @@ def localize_scene(
         from worker.sfm import SfMFailure
 
         try:
-            record = reconstruct_scene(images_dir, recon_dir, ingest_cfg)
+            sfm_cfg = SfMConfig() if threads is None else SfMConfig(num_threads=threads)
+            record = reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg)
             images = [v.path for v in record.views]
         except SfMFailure as exc:
             notes.append(f"SfM failed ({exc}); retrieval from the drone images alone")

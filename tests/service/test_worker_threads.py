@@ -29,11 +29,12 @@ def test_a_job_process_gets_the_thread_counts() -> None:
         "set_worker_threads(1)\n"
         "import cv2, numba, torch, json\n"
         "_apply_threads()\n"
+        "from worker.celery_app import worker_threads\n"
         "print(json.dumps([torch.get_num_threads(), numba.get_num_threads(),"
-        " cv2.getNumThreads()]))\n"
+        " cv2.getNumThreads(), worker_threads()]))\n"
     )
     env = {k: v for k, v in os.environ.items() if not k.endswith("_NUM_THREADS")}
     env.pop("GEOLOC_WORKER_THREADS", None)
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True, timeout=120)
-    assert json.loads(out.stdout.strip().splitlines()[-1]) == [1, 1, 1]
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [1, 1, 1, 1]  # last: SfM's
