@@ -54,7 +54,7 @@ class SfMConfig:
     # Small, sparse or shallow flights: COLMAP's defaults (SIFT peak 0.0067, an initial pair of
     # >= 100 inliers at >= 16 deg, 30 inliers per new image) register 2-8 of 16-30 views in
     # `bench/modes.py --suite` sparse-small and tall-oblique scenes; these values registered
-    # every view there and in base and low-texture (README, "Benchmark suite").
+    # every view there and in base and low-texture (bench/README.md, "SfM").
     sift_peak_threshold: float = 0.003
     guided_matching: bool = True
     init_min_num_inliers: int = 50
