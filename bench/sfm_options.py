@@ -1,0 +1,62 @@
+"""Registered views per scene under COLMAP's defaults and the project's SfM options.
+
+    python bench/sfm_options.py /tmp/suite/dev/merged/test/query_drone/sparse-small.201_0002 ...
+
+The scene folders are any drone-image folders, e.g. the benchmark suite's (``python
+bench/modes.py --suite --seed-set dev`` builds them under ``OUT/dev/merged/test/query_drone``).
+Prints registered / total, 3-D points, reprojection error and seconds for each option set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import shutil
+import tempfile
+import time
+from dataclasses import replace
+from pathlib import Path
+
+from worker.sfm import SfMConfig, SfMFailure, run_sfm
+
+# COLMAP's own values for the options SfMConfig sets (pycolmap 4.2.1).
+COLMAP = SfMConfig(
+    sift_peak_threshold=0.02 / 3,
+    guided_matching=False,
+    init_min_num_inliers=100,
+    init_min_tri_angle_deg=16.0,
+    abs_pose_min_num_inliers=30,
+    min_num_matches=15,
+)
+VARIANTS = {
+    "colmap": COLMAP,
+    "mapper": replace(COLMAP, init_min_num_inliers=50, init_min_tri_angle_deg=8.0,
+                      abs_pose_min_num_inliers=15, min_num_matches=10),  # fmt: skip
+    "default": SfMConfig(),
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("scenes", type=Path, nargs="+")
+    ap.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=list(VARIANTS))
+    args = ap.parse_args()
+    print("| scene | " + " | ".join(args.variants) + " |")
+    print("| --- |" + " --- |" * len(args.variants))
+    for scene in args.scenes:
+        cells = []
+        for name in args.variants:
+            work = Path(tempfile.mkdtemp(prefix="sfm-bench-"))
+            t = time.perf_counter()
+            try:
+                r = run_sfm(scene, work, VARIANTS[name])
+                cell = f"{r.registered}/{r.total}, {r.num_points} pts, {r.mean_reproj_error:.2f} px"
+            except SfMFailure as exc:
+                cell = f"failed: {exc}"
+            finally:
+                shutil.rmtree(work, ignore_errors=True)
+            cells.append(f"{cell} ({time.perf_counter() - t:.0f} s)")
+        print(f"| {scene.name} | " + " | ".join(cells) + " |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
