@@ -218,6 +218,7 @@ def localize_scene(
     gallery: Any,
     extractor: Any | None = None,
     device: str = "cpu",
+    threads: int | None = None,
 ) -> LocalizationResult:
     """Localize the drone images in ``images_dir`` (folder or zip) against ``gallery``.
 
@@ -226,14 +227,16 @@ def localize_scene(
     ``progress(stage, fraction, detail)`` reports "reconstructing", "training" and "retrieving".
     ``gallery``: the indexed tiles (``worker.gallery.Gallery``); ``extractor``: defaults to the
     one that built it. ``device``: where the splats train (``cpu``, ``cuda``; CUDA trains
-    through gsplat).
+    through gsplat). ``threads``: COLMAP's threads (default: SfMConfig's), e.g. the worker's
+    share of the cores.
     """
     cfg = options if isinstance(options, PipelineConfig) else PipelineConfig.from_options(options)
     run = _Run(cfg, Path(work_dir), progress or (lambda *_: None), device)
     log.info("localize %s with %s", images_dir, cfg)
     tiles, extractor = _open_gallery(gallery, extractor, cfg)
     stamp = _stamp(images_dir, cfg, device)
-    record, model, images = _reconstruct(run, Path(images_dir), stamp)
+    sfm_cfg = SfMConfig() if threads is None else SfMConfig(num_threads=threads)
+    record, model, images = _reconstruct(run, Path(images_dir), stamp, sfm_cfg)
     query, drone_mean = _drone_features(run, extractor, images)
     if record is None:  # no scene: the drone images are all the evidence (paper §III-A.1)
         return _retrieve_from_drone_images(run, tiles, query, drone_mean)
@@ -268,8 +271,8 @@ def _open_gallery(gallery: Any, extractor: Any | None,
     return GalleryTiles(gallery, cfg.prior), extractor or gallery.load_extractor()
 
 
-def _reconstruct(run: _Run, images_dir: Path,
-                 stamp: dict[str, Any]) -> tuple[Any, Any, list[Path]]:
+def _reconstruct(run: _Run, images_dir: Path, stamp: dict[str, Any],
+                 sfm_cfg: SfMConfig) -> tuple[Any, Any, list[Path]]:
     """Stage 1 (ingest → SfM → ground plane → T_0, Eq. 7): the scene record, the splats of an
     earlier identical run, and the working images. Without a scene (modes ``single`` /
     ``mean``, or a reconstruction that failed) the record is None and only the images remain.
@@ -285,7 +288,7 @@ def _reconstruct(run: _Run, images_dir: Path,
             run.notes.append("reused the reconstruction and splats of an earlier run")
     if cfg.mode in ("render", "full") and record is None:
         (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
-        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, run.notes)
+        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes)
     try:
         images = ([v.path for v in record.views] if record is not None
                   else ingest_images(images_dir, recon_dir, ingest_cfg).images)
@@ -297,11 +300,11 @@ def _reconstruct(run: _Run, images_dir: Path,
 
 
 def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig,
-                              notes: list[str]) -> Any:
+                              sfm_cfg: SfMConfig, notes: list[str]) -> Any:
     """The scene record, or None with a note when the scene cannot be reconstructed (SfM, the
     ground plane or the virtual camera failed): the paper's single-image path takes over."""
     try:
-        return reconstruct_scene(images_dir, recon_dir, ingest_cfg)
+        return reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg)
     except ReconstructionError as exc:
         what = "SfM" if isinstance(exc, SfMFailure) else type(exc).__name__
         notes.append(f"{what} failed ({exc}); retrieval from the drone images alone")

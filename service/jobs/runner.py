@@ -29,6 +29,7 @@ from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
 from service.db import session_scope
 from service.jobs import sync as job_io
+from service.jobs.celery_app import worker_threads
 from service.jobs.gallery import index_gallery, open_gallery
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
 from worker.datasets import DatasetError, Scene, open_dataset
@@ -146,7 +147,7 @@ def _localize(
     # The job directory is the pipeline's work dir: render paths are relative to it.
     result = localize_scene(
         job_dir / "images", job_dir, options, progress, **_gallery_and_extractor(settings),
-        device=settings.resolved_device,
+        device=settings.resolved_device, threads=worker_threads(),
     )
     result = _annotate(result, job_dir, options, settings)
     renders = {
@@ -331,6 +332,7 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
     result = localize_scene(
         images_dir, work_dir, scene_options(claim.options), lambda *_: None,
         **_gallery_and_extractor(settings), device=settings.resolved_device,
+        threads=worker_threads(),
     )
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:
