@@ -147,17 +147,7 @@ def main() -> None:
     from worker.datasets import open_dataset
     from worker.synth import make_dataset
 
-    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    ap.add_argument("--rate", type=float, default=TARGET_RATE)
-    ap.add_argument("--duration", type=float, default=20.0)
-    ap.add_argument("--port", type=int, default=8799)
-    ap.add_argument("--path", default="/jobs/{id}",
-                    help="what is polled; {id} is the job (the viewer polls /jobs/{id}/state)")
-    ap.add_argument("--database-url", default=None, help="default: embedded SQLite")
-    ap.add_argument("--broker-url", default=None, help="default: embedded SQLite broker")
-    ap.add_argument("--worker-nice", type=int, default=10,
-                    help="`geoloc worker --nice`: API and worker share this machine")
-    args = ap.parse_args()
+    args = _parser().parse_args()
 
     tmp = Path(tempfile.mkdtemp(prefix="geoloc-bench-"))
     token = uuid.uuid4().hex
@@ -203,28 +193,8 @@ def main() -> None:
         state0 = _request("GET", f"{base}/jobs/{job_id}")[1]["state"]
         res = asyncio.run(_poll(args.port, path, args.rate, args.duration))
         state1 = _request("GET", f"{base}/jobs/{job_id}")[1]["state"]
-        api_cpu = _cpu_s(api_pid) - before[0]
-        worker_cpu = _tree_cpu_s(worker_pid) - before[1]
-        lat, wall = res["lat"], res["wall"]
-        q = statistics.quantiles(lat, n=100)
-        p99 = 1000 * q[98]
-        print(f"status poll GET {args.path}: {len(lat)} ok, {res['errors']} errors in "
-              f"{wall:.1f} s ({len(lat) / wall:.0f} req/s, offered {args.rate:.0f})")
-        print(f"  p50 {1000 * statistics.median(lat):.1f} ms   p99 {p99:.1f} ms   "
-              f"max {1000 * max(lat):.1f} ms")
-        print(f"  database: {args.database_url or 'embedded SQLite'}; broker: "
-              f"{args.broker_url or 'embedded SQLite'}; worker nice {args.worker_nice}")
-        ran = state0 in RUNNING and state1 in RUNNING
-        print(f"  job {state0} -> {state1} over the window"
-              f"{'' if ran else ' (NOT running the whole window: the load was lighter)'}")
-        print(f"  CPU s over the window ({wall:.1f} s wall, 2 cores = {2 * wall:.0f} CPU s): "
-              f"load generator {res['client_cpu']:.1f}, API {api_cpu:.1f} "
-              f"({1000 * api_cpu / max(len(lat), 1):.2f} ms/request), worker {worker_cpu:.1f}")
-        print(f"  load average before {before[2]}, after {_load()}")
-        met = p99 <= TARGET_P99_MS and len(lat) / wall >= 0.95 * TARGET_RATE and ran \
-            and res["errors"] == 0
-        print(f"  target p99 <= {TARGET_P99_MS:.0f} ms at {TARGET_RATE:.0f} req/s with the job "
-              f"running: {'met' if met else 'NOT met'}")
+        _print_report(args, res, state0, state1, _cpu_s(api_pid) - before[0],
+                      _tree_cpu_s(worker_pid) - before[1], before[2])
     finally:
         for p in procs:
             if p.poll() is None:
@@ -235,6 +205,45 @@ def main() -> None:
                     os.killpg(p.pid, signal.SIGKILL)
         if drop_db is not None:
             drop_db()
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    ap.add_argument("--rate", type=float, default=TARGET_RATE)
+    ap.add_argument("--duration", type=float, default=20.0)
+    ap.add_argument("--port", type=int, default=8799)
+    ap.add_argument("--path", default="/jobs/{id}",
+                    help="what is polled; {id} is the job (the viewer polls /jobs/{id}/state)")
+    ap.add_argument("--database-url", default=None, help="default: embedded SQLite")
+    ap.add_argument("--broker-url", default=None, help="default: embedded SQLite broker")
+    ap.add_argument("--worker-nice", type=int, default=10,
+                    help="`geoloc worker --nice`: API and worker share this machine")
+    return ap
+
+
+def _print_report(args: argparse.Namespace, res: dict, state0: str, state1: str,
+                  api_cpu: float, worker_cpu: float, load_before: object) -> None:
+    """Latency quantiles, the job's state at both ends, CPU per process, the target met."""
+    lat, wall = res["lat"], res["wall"]
+    q = statistics.quantiles(lat, n=100)
+    p99 = 1000 * q[98]
+    print(f"status poll GET {args.path}: {len(lat)} ok, {res['errors']} errors in "
+          f"{wall:.1f} s ({len(lat) / wall:.0f} req/s, offered {args.rate:.0f})")
+    print(f"  p50 {1000 * statistics.median(lat):.1f} ms   p99 {p99:.1f} ms   "
+          f"max {1000 * max(lat):.1f} ms")
+    print(f"  database: {args.database_url or 'embedded SQLite'}; broker: "
+          f"{args.broker_url or 'embedded SQLite'}; worker nice {args.worker_nice}")
+    ran = state0 in RUNNING and state1 in RUNNING
+    print(f"  job {state0} -> {state1} over the window"
+          f"{'' if ran else ' (NOT running the whole window: the load was lighter)'}")
+    print(f"  CPU s over the window ({wall:.1f} s wall, 2 cores = {2 * wall:.0f} CPU s): "
+          f"load generator {res['client_cpu']:.1f}, API {api_cpu:.1f} "
+          f"({1000 * api_cpu / max(len(lat), 1):.2f} ms/request), worker {worker_cpu:.1f}")
+    print(f"  load average before {load_before}, after {_load()}")
+    met = p99 <= TARGET_P99_MS and len(lat) / wall >= 0.95 * TARGET_RATE and ran \
+        and res["errors"] == 0
+    print(f"  target p99 <= {TARGET_P99_MS:.0f} ms at {TARGET_RATE:.0f} req/s with the job "
+          f"running: {'met' if met else 'NOT met'}")
 
 
 def _wait_healthy(base: str, proc: subprocess.Popen[bytes]) -> None:
