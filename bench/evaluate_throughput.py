@@ -59,6 +59,7 @@ def _load() -> str:
 def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
          timeout_s: float) -> dict[str, Any]:
     from service.api.deps import TaskQueue
+    from service.api.evaluation_summary import summarize
     from service.config import Settings
     from service.crud import evaluations as eval_crud
     from service.db import session_scope
@@ -94,7 +95,7 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
             with session_scope(url) as s:
                 ev = eval_crud.get_evaluation(session=s, evaluation_id=ev_id, with_scenes=True)
                 assert ev is not None
-                summary = eval_crud.summarize(ev)
+                summary = summarize(ev)
                 state, error = ev.state, ev.error
             if state in ("succeeded", "failed", "finished"):
                 break
