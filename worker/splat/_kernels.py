@@ -19,7 +19,9 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, prange
+from llvmlite import ir
+from numba import njit, prange, types
+from numba.extending import intrinsic
 
 from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_EPS, TILE
 
@@ -31,12 +33,14 @@ _AMAX = np.float32(ALPHA_MAX)
 _AMIN = np.float32(ALPHA_MIN)
 _TEPS = np.float32(T_EPS)
 _EXP_CLAMP = np.float32(12.0)
-_EXP_SCALE = np.float32(-1.0 / 16.0)
-_EC2 = np.float32(1.0 / 2.0)
-_EC3 = np.float32(1.0 / 6.0)
-_EC4 = np.float32(1.0 / 24.0)
-_EC5 = np.float32(1.0 / 120.0)
-_EC6 = np.float32(1.0 / 720.0)
+_NEG_LOG2E = np.float32(-1.4426950408889634)
+# 2^x - 1 on [-1/2, 1/2] (Cephes exp2f); with the exact 2^n, exp to < 4e-7 relative.
+_P0 = np.float32(1.535336188319500e-4)
+_P1 = np.float32(1.339887440266574e-3)
+_P2 = np.float32(9.618437357674640e-3)
+_P3 = np.float32(5.550332471162809e-2)
+_P4 = np.float32(2.402264791363012e-1)
+_P5 = np.float32(6.931472028550421e-1)
 
 # fastmath lets LLVM contract/vectorise; projection and compositing use the same inline helpers so
 # the forward and backward passes take the same accept/reject decisions on a Gaussian.
@@ -271,19 +275,31 @@ def _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1):
     return px0, px1, py0, py1
 
 
+@intrinsic
+def _bits_to_f32(typingctx, bits):
+    """The float32 whose IEEE bits are the int32 ``bits`` (vectorises: a plain bitcast)."""
+
+    def codegen(context, builder, signature, args):
+        return builder.bitcast(args[0], ir.FloatType())
+
+    return types.float32(types.int32), codegen
+
+
 @njit(inline="always", fastmath=_FM)
 def _exp_neg(s):
-    """exp(-s) for s >= 0 as a branch-free polynomial, so pixel loops vectorise (no SVML here).
+    """exp(-s) for s >= 0, branch-free so pixel loops vectorise (no SVML here).
 
-    exp(-s) = (e^(-s/16))^16 with a degree-6 Taylor polynomial: relative error < 3e-7 where it
-    matters (s < ln 255, i.e. alpha >= 1/255); s is clamped at 12 (e^-12 < 1e-5 of full alpha).
+    exp(-s) = 2^n 2^x with n = round(-s log2 e), |x| <= 1/2: 2^x by a degree-6 polynomial
+    (Estrin form: a short dependency chain, the lane loops are latency bound) and 2^n written
+    into the exponent bits. Relative error < 4e-7 for s <= ln 255 (alpha >= 1/255), checked by
+    tests/splat/test_kernels.py; s is clamped at 12 (e^-12 < 1e-5 of full alpha).
     """
-    x = min(s, _EXP_CLAMP) * _EXP_SCALE
-    p = _F1 + x * (_F1 + x * (_EC2 + x * (_EC3 + x * (_EC4 + x * (_EC5 + x * _EC6)))))
-    p = p * p
-    p = p * p
-    p = p * p
-    return p * p
+    y = min(s, _EXP_CLAMP) * _NEG_LOG2E
+    n = np.floor(y + _F05)
+    x = y - n
+    x2 = x * x
+    p = (_P5 * x + _P4 * x2) + (x2 * x) * ((_P3 + _P2 * x) + x2 * (_P1 + _P0 * x))
+    return (_F1 + p) * _bits_to_f32((np.int32(n) + np.int32(127)) << np.int32(23))
 
 
 @njit(inline="always", fastmath=_FM)
