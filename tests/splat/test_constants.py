@@ -26,9 +26,13 @@ def test_no_backend_defines_its_own(name: str) -> None:
 
 
 def test_backends_see_the_shared_values() -> None:
-    for mod, names in ((_kernels, NAMES), (_torch_impl, NAMES), (_cpu, ("TILE",))):
+    direct = tuple(n for n in NAMES if n != "FOV_CLAMP")
+    for mod, names in ((_kernels, direct), (_torch_impl, direct), (_cpu, ("TILE",))):
         for n in names:
             assert getattr(mod, n) == getattr(constants, n), (mod.__name__, n)
+    # FOV_CLAMP reaches both through the one function that uses it.
+    assert _kernels.fov_limits is constants.fov_limits
+    assert _torch_impl.fov_limits is constants.fov_limits
 
 
 def test_gsplat_is_called_with_the_shared_values() -> None:

@@ -9,6 +9,7 @@ import torch
 from torch.autograd.function import FunctionCtx, once_differentiable
 
 from worker.splat.constants import TILE
+from worker.splat.rasterization import RasterInputs, tile_info
 
 
 def _np(t: torch.Tensor) -> np.ndarray:
@@ -29,18 +30,11 @@ def _intrinsics(K: torch.Tensor) -> tuple[float, float, float, float]:
 
 class _Project(torch.autograd.Function):
     @staticmethod
-    def forward(
-        ctx: FunctionCtx,
-        means: torch.Tensor,  # [N, 3]
-        quats: torch.Tensor,  # [N, 4]
-        scales: torch.Tensor,  # [N, 3]
-        viewmat: torch.Tensor,  # [4, 4]
-        K: torch.Tensor,  # [3, 3]
-        width: int,
-        height: int,
-        near_plane: float,
-        ortho: bool,
-    ) -> tuple[torch.Tensor, ...]:
+    def forward(ctx: FunctionCtx, means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor,
+                viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
+                near_plane: float, ortho: bool) -> tuple[torch.Tensor, ...]:  # fmt: skip
+        """means [N, 3], quats [N, 4], scales [N, 3], viewmat [4, 4], K [3, 3] -> means2d [N, 2],
+        conics [N, 3], depths [N], radii [N], tile rects [N, 4]."""
         kn = _kernels()
         n = means.shape[0]
         means2d = np.zeros((n, 2), np.float32)
@@ -99,17 +93,11 @@ class _Project(torch.autograd.Function):
 
 class _Rasterize(torch.autograd.Function):
     @staticmethod
-    def forward(
-        ctx: FunctionCtx,
-        means2d: torch.Tensor,  # [N, 2]
-        conics: torch.Tensor,  # [N, 3]
-        opacities: torch.Tensor,  # [N]
-        colors: torch.Tensor,  # [N, D]
-        offsets: np.ndarray,  # [n_tiles + 1]
-        ids: np.ndarray,  # [n_isect]
-        width: int,
-        height: int,
-    ) -> tuple[torch.Tensor, torch.Tensor]:
+    def forward(ctx: FunctionCtx, means2d: torch.Tensor, conics: torch.Tensor,
+                opacities: torch.Tensor, colors: torch.Tensor, offsets: np.ndarray, ids: np.ndarray,
+                width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """means2d [N, 2], conics [N, 3], opacities [N], colors [N, D], tile offsets
+        [n_tiles + 1] and depth-sorted ids [n_isect] -> image [H, W, D], alpha [H, W, 1]."""
         kn = _kernels()
         dch = colors.shape[1]
         out_color = np.zeros((height, width, dch), np.float32)
@@ -155,39 +143,21 @@ class _Rasterize(torch.autograd.Function):
         )  # fmt: skip
 
 
-def rasterize_cpu(
-    means: torch.Tensor,  # [N, 3]
-    quats: torch.Tensor,  # [N, 4]
-    scales: torch.Tensor,  # [N, 3]
-    opacities: torch.Tensor,  # [N]
-    colors: torch.Tensor,  # [N, D]
-    viewmat: torch.Tensor,  # [4, 4]
-    K: torch.Tensor,  # [3, 3]
-    width: int,
-    height: int,
-    ortho: bool,
-    near_plane: float,
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+def rasterize_cpu(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    width, height = x.width, x.height
     means2d, conics, depths, radii, rects = _Project.apply(
-        means, quats, scales, viewmat, K, width, height, near_plane, ortho
+        x.means, x.quats, x.scales, x.viewmat, x.K, width, height, x.near_plane, x.ortho
     )
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
-    if means.shape[0]:
+    if x.means.shape[0]:
         offsets, ids = _kernels().bin_tiles(
             rects.numpy(), depths.detach().to(torch.float32).numpy(), radii.numpy(), n_tiles,
             tiles_x,
         )  # fmt: skip
     else:
         offsets, ids = np.zeros(n_tiles + 1, np.int64), np.zeros(0, np.int32)
-    color, alpha = _Rasterize.apply(means2d, conics, opacities, colors, offsets, ids, width, height)
-    info = {
-        "means2d": means2d,
-        "conics": conics,
-        "depths": depths,
-        "radii": radii,
-        "tile_rects": rects,
-        "n_isect": int(ids.shape[0]),
-    }
-    return color, alpha, info
+    color, alpha = _Rasterize.apply(means2d, conics, x.opacities, x.colors, offsets, ids, width,
+                                    height)  # fmt: skip
+    return color, alpha, tile_info(means2d, conics, depths, radii, rects, int(ids.shape[0]))

@@ -7,24 +7,13 @@ from typing import Any
 import torch
 
 from worker.splat.constants import EPS2D, TILE
+from worker.splat.rasterization import RasterInputs
 
 # The version this backend is written against (pyproject.toml's [gpu] extra pins the same).
 GSPLAT_REQUIREMENT = "gsplat==1.5.3"
 
 
-def rasterize_gsplat(
-    means: torch.Tensor,  # [N, 3]
-    quats: torch.Tensor,  # [N, 4]
-    scales: torch.Tensor,  # [N, 3]
-    opacities: torch.Tensor,  # [N]
-    colors: torch.Tensor,  # [N, D]
-    viewmat: torch.Tensor,  # [4, 4]
-    K: torch.Tensor,  # [3, 3]
-    width: int,
-    height: int,
-    ortho: bool,
-    near_plane: float,
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+def rasterize_gsplat(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
     try:
         import gsplat
     except ImportError as exc:
@@ -34,22 +23,15 @@ def rasterize_gsplat(
             "'.[gpu]'), or pass CPU tensors / backend='cpu' (GEOLOC_DEVICE=cpu)"
         ) from exc
     colors_out, alphas, meta = gsplat.rasterization(
-        means,
-        quats,
-        scales,
-        opacities,
-        colors,
-        viewmat[None],
-        K[None],
-        width,
-        height,
-        near_plane=near_plane,
+        x.means, x.quats, x.scales, x.opacities, x.colors, x.viewmat[None], x.K[None], x.width,
+        x.height,
+        near_plane=x.near_plane,
         eps2d=EPS2D,
         tile_size=TILE,
         packed=False,  # keeps means2d/radii per Gaussian, as the other backends report them
         rasterize_mode="classic",
         render_mode="RGB",
-        camera_model="ortho" if ortho else "pinhole",
+        camera_model="ortho" if x.ortho else "pinhole",
     )
     radii = meta["radii"][0]
     if radii.ndim == 2:  # gsplat >= 1.5 reports per-axis radii

@@ -23,7 +23,7 @@ from llvmlite import ir
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
-from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_EPS, TILE
+from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, T_EPS, TILE, fov_limits
 
 # float32 literals: a bare Python float would promote every expression it touches to float64.
 _F0 = np.float32(0.0)
@@ -84,6 +84,45 @@ def _t(a):
 
 
 @njit(inline="always", fastmath=_FM)
+def _rotation(viewmat):
+    """The world-to-camera rotation of ``viewmat`` as a row-major 9-tuple."""
+    return (
+        viewmat[0, 0], viewmat[0, 1], viewmat[0, 2],
+        viewmat[1, 0], viewmat[1, 1], viewmat[1, 2],
+        viewmat[2, 0], viewmat[2, 1], viewmat[2, 2],
+    )  # fmt: skip
+
+
+@njit(inline="always", fastmath=_FM)
+def _to_camera(w, viewmat, mx, my, mz):
+    return (
+        w[0] * mx + w[1] * my + w[2] * mz + viewmat[0, 3],
+        w[3] * mx + w[4] * my + w[5] * mz + viewmat[1, 3],
+        w[6] * mx + w[7] * my + w[8] * mz + viewmat[2, 3],
+    )
+
+
+@njit(inline="always", fastmath=_FM)
+def _rot_scale(r, sx, sy, sz):
+    """M = R diag(s), row-major: the covariance is M M^T."""
+    return (
+        r[0] * sx, r[1] * sy, r[2] * sz,
+        r[3] * sx, r[4] * sy, r[5] * sz,
+        r[6] * sx, r[7] * sy, r[8] * sz,
+    )  # fmt: skip
+
+
+@njit(inline="always", fastmath=_FM)
+def _cov_camera(w, m):
+    """The camera-space covariance (W M)(W M)^T as a row-major 9-tuple."""
+    wm = _mm(w, m)
+    return _mm(wm, _t(wm))
+
+
+_fov_limits = njit(inline="always", fastmath=_FM)(fov_limits)
+
+
+@njit(inline="always", fastmath=_FM)
 def _jacobian(x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho):
     """Rows (j00, j02) and (j11, j12) of the 2x3 projection Jacobian plus clamp flags."""
     if ortho:
@@ -117,17 +156,8 @@ def project_fwd(
     n = means.shape[0]
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
-    tanx = 0.5 * width / fx
-    tany = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + FOV_CLAMP * tanx
-    lim_xn = cx / fx + FOV_CLAMP * tanx
-    lim_yp = (height - cy) / fy + FOV_CLAMP * tany
-    lim_yn = cy / fy + FOV_CLAMP * tany
-    w = (
-        viewmat[0, 0], viewmat[0, 1], viewmat[0, 2],
-        viewmat[1, 0], viewmat[1, 1], viewmat[1, 2],
-        viewmat[2, 0], viewmat[2, 1], viewmat[2, 2],
-    )  # fmt: skip
+    lim_xn, lim_xp, lim_yn, lim_yp = _fov_limits(width, height, fx, fy, cx, cy)
+    w = _rotation(viewmat)
     for i in prange(n):
         radii[i] = 0
         rects[i, 0] = 0
@@ -137,12 +167,10 @@ def project_fwd(
         mx = means[i, 0]
         my = means[i, 1]
         mz = means[i, 2]
-        z = w[6] * mx + w[7] * my + w[8] * mz + viewmat[2, 3]
+        x, y, z = _to_camera(w, viewmat, mx, my, mz)
         depths[i] = z
         if z < near:
             continue
-        x = w[0] * mx + w[1] * my + w[2] * mz + viewmat[0, 3]
-        y = w[3] * mx + w[4] * my + w[5] * mz + viewmat[1, 3]
         qw = quats[i, 0]
         qx = quats[i, 1]
         qy = quats[i, 2]
@@ -155,13 +183,8 @@ def project_fwd(
         sx = scales[i, 0]
         sy = scales[i, 1]
         sz = scales[i, 2]
-        m = (
-            r[0] * sx, r[1] * sy, r[2] * sz,
-            r[3] * sx, r[4] * sy, r[5] * sz,
-            r[6] * sx, r[7] * sy, r[8] * sz,
-        )  # fmt: skip
-        wm = _mm(w, m)
-        sc = _mm(wm, _t(wm))
+        m = _rot_scale(r, sx, sy, sz)
+        sc = _cov_camera(w, m)
         j00, j02, j11, j12, _, _ = _jacobian(x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho)
         a, b, c = _cov2d(j00, j02, j11, j12, sc)
         det = a * c - b * b
@@ -259,6 +282,13 @@ def bin_tiles(rects, depths, radii, n_tiles, tiles_x):
 
 
 @njit(inline="always", fastmath=_FM)
+def _splat2d(means2d, conics, opacities, g):
+    """Gaussian g on screen: centre, conic (A, B, C) and opacity."""
+    return (means2d[g, 0], means2d[g, 1], conics[g, 0], conics[g, 1], conics[g, 2],
+            opacities[g])
+
+
+@njit(inline="always", fastmath=_FM)
 def _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1):
     """Pixel window [px0, px1) x [py0, py1) outside of which alpha < ALPHA_MIN for sure."""
     if op < ALPHA_MIN:
@@ -325,6 +355,16 @@ def _composite(mx, my, ca, cb, cc, op, pcx, pcy, t_old):
     return t_store, a * t_old if use else _F0, term, use
 
 
+@njit(inline="always", fastmath=_FM)
+def _composite_at(tr, last, j, kk, mx, my, ca, cb, cc, op, pcx, pcy):
+    """``_composite`` on pixel j of a tile buffer: stores its T and last index, returns
+    (weight, ends, used)."""
+    t_st, wv, term, use = _composite(mx, my, ca, cb, cc, op, pcx, pcy, tr[j])
+    tr[j] = t_st
+    last[j] = kk if use else last[j]
+    return wv, term, use
+
+
 @njit(parallel=True, fastmath=_FM, cache=True)
 def raster_fwd(
     means2d, conics, opacities, colors, offsets, ids, width, height, out_color, out_t, out_last,
@@ -369,12 +409,7 @@ def raster_fwd(
         start = offsets[t]
         for k in range(start, offsets[t + 1]):
             g = ids[k]
-            mx = means2d[g, 0]
-            my = means2d[g, 1]
-            ca = conics[g, 0]
-            cb = conics[g, 1]
-            cc = conics[g, 2]
-            op = opacities[g]
+            mx, my, ca, cb, cc, op = _splat2d(means2d, conics, opacities, g)
             px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
             kk = np.int32(k - start + 1)
             if px1 <= px0:
@@ -407,25 +442,21 @@ def raster_fwd(
                 if rgb:
                     for lx in range(TILE):
                         j = base + np.uint64(lx)
-                        pcx = np.float32(x0 + lx) + _F05
-                        t_st, wv, term, use = _composite(mx, my, ca, cb, cc, op, pcx, pcy, tr[j])
+                        wv, term, use = _composite_at(tr, last, j, kk, mx, my, ca, cb, cc, op,
+                                                      np.float32(x0 + lx) + _F05, pcy)  # fmt: skip
                         any_term = any_term | term
                         any_use = any_use | use
                         acc[j] += wv * c0
                         acc[j + np.uint64(TILE * TILE)] += wv * c1
                         acc[j + np.uint64(2 * TILE * TILE)] += wv * c2
-                        tr[j] = t_st
-                        last[j] = kk if use else last[j]
                 else:
                     for lx in range(TILE):
-                        j = base + np.uint64(lx)
-                        pcx = np.float32(x0 + lx) + _F05
-                        t_st, wv, term, use = _composite(mx, my, ca, cb, cc, op, pcx, pcy, tr[j])
+                        wv, term, use = _composite_at(tr, last, base + np.uint64(lx), kk, mx, my,
+                                                      ca, cb, cc, op, np.float32(x0 + lx) + _F05,
+                                                      pcy)  # fmt: skip
                         any_term = any_term | term
                         any_use = any_use | use
                         wrow[lx] = wv
-                        tr[j] = t_st
-                        last[j] = kk if use else last[j]
                 if any_use:
                     row_used[k] |= np.uint16(1 << (py - y0))
                 if any_term:
@@ -507,12 +538,7 @@ def raster_bwd(
             k = start + kk
             kk32 = np.int32(kk)
             g = ids[k]
-            mx = means2d[g, 0]
-            my = means2d[g, 1]
-            ca = conics[g, 0]
-            cb = conics[g, 1]
-            cc = conics[g, 2]
-            op = opacities[g]
+            mx, my, ca, cb, cc, op = _splat2d(means2d, conics, opacities, g)
             used = np.int32(row_used[k])
             px0, px1, py0, py1 = _footprint(mx, my, ca, cb, cc, op, x0, y0, x1, y1)
             if px1 <= px0 or used == 0:
@@ -607,17 +633,8 @@ def project_bwd(
 ):  # fmt: skip
     """Chain d(mean2d, conic) to d(mean, quat, scale) for the Gaussians that were not culled."""
     n = means.shape[0]
-    tanx = 0.5 * width / fx
-    tany = 0.5 * height / fy
-    lim_xp = (width - cx) / fx + FOV_CLAMP * tanx
-    lim_xn = cx / fx + FOV_CLAMP * tanx
-    lim_yp = (height - cy) / fy + FOV_CLAMP * tany
-    lim_yn = cy / fy + FOV_CLAMP * tany
-    w = (
-        viewmat[0, 0], viewmat[0, 1], viewmat[0, 2],
-        viewmat[1, 0], viewmat[1, 1], viewmat[1, 2],
-        viewmat[2, 0], viewmat[2, 1], viewmat[2, 2],
-    )  # fmt: skip
+    lim_xn, lim_xp, lim_yn, lim_yp = _fov_limits(width, height, fx, fy, cx, cy)
+    w = _rotation(viewmat)
     for i in prange(n):
         for j in range(3):
             g_means[i, j] = 0.0
@@ -629,9 +646,7 @@ def project_bwd(
         mx = means[i, 0]
         my = means[i, 1]
         mz = means[i, 2]
-        x = w[0] * mx + w[1] * my + w[2] * mz + viewmat[0, 3]
-        y = w[3] * mx + w[4] * my + w[5] * mz + viewmat[1, 3]
-        z = w[6] * mx + w[7] * my + w[8] * mz + viewmat[2, 3]
+        x, y, z = _to_camera(w, viewmat, mx, my, mz)
         qw0 = quats[i, 0]
         qx0 = quats[i, 1]
         qy0 = quats[i, 2]
@@ -645,13 +660,8 @@ def project_bwd(
         sx = scales[i, 0]
         sy = scales[i, 1]
         sz = scales[i, 2]
-        m = (
-            r[0] * sx, r[1] * sy, r[2] * sz,
-            r[3] * sx, r[4] * sy, r[5] * sz,
-            r[6] * sx, r[7] * sy, r[8] * sz,
-        )  # fmt: skip
-        wm = _mm(w, m)
-        sc = _mm(wm, _t(wm))
+        m = _rot_scale(r, sx, sy, sz)
+        sc = _cov_camera(w, m)
         j00, j02, j11, j12, clx, cly = _jacobian(
             x, y, z, fx, fy, lim_xn, lim_xp, lim_yn, lim_yp, ortho
         )

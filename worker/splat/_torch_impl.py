@@ -13,25 +13,17 @@ from typing import Any
 
 import torch
 
-from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, FOV_CLAMP, T_EPS, TILE
+from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, T_EPS, TILE, fov_limits
+from worker.splat.rasterization import RasterInputs, tile_info
 from worker.splat.rotations import quat_to_rotmat
 
 
-def project(
-    means: torch.Tensor,  # [N, 3]
-    quats: torch.Tensor,  # [N, 4]
-    scales: torch.Tensor,  # [N, 3]
-    viewmat: torch.Tensor,  # [4, 4]
-    K: torch.Tensor,  # [3, 3]
-    width: int,
-    height: int,
-    near_plane: float,
-    ortho: bool,
-) -> tuple[torch.Tensor, ...]:
+def project(inp: RasterInputs) -> tuple[torch.Tensor, ...]:
     """means2d [N,2], conics [N,3], depths [N], radii [N] (0 = culled), tile rects [N,4]."""
+    means, quats, scales, width, height = inp.means, inp.quats, inp.scales, inp.width, inp.height
     dt = means.dtype
-    viewmat = viewmat.to(dt)
-    K = K.to(dt)
+    viewmat = inp.viewmat.to(dt)
+    K = inp.K.to(dt)
     rot_w = viewmat[:3, :3]
     p = means @ rot_w.T + viewmat[:3, 3]
     x, y, z = p.unbind(-1)
@@ -42,19 +34,14 @@ def project(
     cov_c = wm @ wm.transpose(1, 2)
     n = means.shape[0]
     jac = torch.zeros(n, 2, 3, dtype=dt)
-    if ortho:
+    if inp.ortho:
         jac[:, 0, 0] = fx
         jac[:, 1, 1] = fy
         u = fx * x + cx
         v = fy * y + cy
     else:
         zs = torch.where(z > 0, z, torch.ones_like(z))  # keeps culled rows finite
-        tanx = 0.5 * width / fx
-        tany = 0.5 * height / fy
-        lim_xp = (width - cx) / fx + FOV_CLAMP * tanx
-        lim_xn = cx / fx + FOV_CLAMP * tanx
-        lim_yp = (height - cy) / fy + FOV_CLAMP * tany
-        lim_yn = cy / fy + FOV_CLAMP * tany
+        lim_xn, lim_xp, lim_yn, lim_yp = fov_limits(width, height, fx, fy, cx, cy)
         tx = zs * torch.clamp(x / zs, -lim_xn, lim_xp)
         ty = zs * torch.clamp(y / zs, -lim_yn, lim_yp)
         jac = torch.stack(
@@ -69,7 +56,7 @@ def project(
     cov2d = jac @ cov_c @ jac.transpose(1, 2) + EPS2D * torch.eye(2, dtype=dt)
     a, b, c = cov2d[:, 0, 0], cov2d[:, 0, 1], cov2d[:, 1, 1]
     det = a * c - b * b
-    ok = (z >= near_plane) & (det > 0)
+    ok = (z >= inp.near_plane) & (det > 0)
     det_s = torch.where(ok, det, torch.ones_like(det))
     conics = torch.stack([c / det_s, -b / det_s, a / det_s], dim=-1)
     means2d = torch.stack([u, v], dim=-1)
@@ -152,32 +139,10 @@ def composite(
     return torch.cat(rows, dim=0) + zero, torch.cat(alpha_rows, dim=0) + zero
 
 
-def rasterize_torch(
-    means: torch.Tensor,  # [N, 3]
-    quats: torch.Tensor,  # [N, 4]
-    scales: torch.Tensor,  # [N, 3]
-    opacities: torch.Tensor,  # [N]
-    colors: torch.Tensor,  # [N, D]
-    viewmat: torch.Tensor,  # [4, 4]
-    K: torch.Tensor,  # [3, 3]
-    width: int,
-    height: int,
-    ortho: bool,
-    near_plane: float,
-) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
-    means2d, conics, depths, radii, rects = project(
-        means, quats, scales, viewmat, K, width, height, near_plane, ortho
-    )
+def rasterize_torch(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
+    means2d, conics, depths, radii, rects = project(x)
     color, alpha = composite(
-        means2d, conics, opacities, colors, depths, radii, rects, width, height
+        means2d, conics, x.opacities, x.colors, depths, radii, rects, x.width, x.height
     )
-    info = {
-        "means2d": means2d,
-        "conics": conics,
-        "depths": depths,
-        "radii": radii,
-        "tile_rects": rects,
-        "n_isect": int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum()),
-    }
-    return color, alpha, info
-
+    n_isect = int(((rects[:, 2] - rects[:, 0]) * (rects[:, 3] - rects[:, 1])).sum())
+    return color, alpha, tile_info(means2d, conics, depths, radii, rects, n_isect)

@@ -16,3 +16,14 @@ ALPHA_MIN = 1.0 / 255.0  # below this a Gaussian is skipped for the pixel
 T_EPS = 1e-4  # a pixel stops before the Gaussian that would take its transmittance below this
 EPS2D = 0.3  # low-pass dilation of the 2D covariance, pixels^2 (3DGS)
 FOV_CLAMP = 0.3  # pinhole Jacobian is evaluated no further than 30% of the FOV outside the image
+
+
+def fov_limits(width: int, height: int, fx: float, fy: float, cx: float,
+               cy: float) -> tuple[float, float, float, float]:
+    """How far left, right, up and down (in x/z, y/z) the pinhole Jacobian is evaluated:
+    the image's extent plus ``FOV_CLAMP`` of the half field of view (plain arithmetic, so the
+    numba kernels compile it and the torch twin calls it on tensors)."""
+    tanx = 0.5 * width / fx
+    tany = 0.5 * height / fy
+    return (cx / fx + FOV_CLAMP * tanx, (width - cx) / fx + FOV_CLAMP * tanx,
+            cy / fy + FOV_CLAMP * tany, (height - cy) / fy + FOV_CLAMP * tany)

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any, Literal, NamedTuple
 
 import torch
 
@@ -10,6 +10,32 @@ CameraModel = Literal["pinhole", "ortho"]
 Backend = Literal["auto", "cpu", "torch", "gsplat"]
 _CAMERA_MODELS = ("pinhole", "ortho")
 _BACKENDS = ("auto", "cpu", "torch", "gsplat")
+
+
+class RasterInputs(NamedTuple):
+    """What every backend receives from ``rasterize``: validated, contiguous, on one device
+    (shapes as in ``rasterize``; ``ortho`` is the camera model as a flag)."""
+
+    means: torch.Tensor
+    quats: torch.Tensor
+    scales: torch.Tensor
+    opacities: torch.Tensor
+    colors: torch.Tensor
+    viewmat: torch.Tensor
+    K: torch.Tensor
+    width: int
+    height: int
+    ortho: bool
+    near_plane: float
+
+
+def tile_info(
+    means2d: torch.Tensor, conics: torch.Tensor, depths: torch.Tensor, radii: torch.Tensor,
+    rects: torch.Tensor, n_isect: int,
+) -> dict[str, Any]:
+    """The ``info`` dict of the tile-based backends (compiled CPU and the torch reference)."""
+    return {"means2d": means2d, "conics": conics, "depths": depths, "radii": radii,
+            "tile_rects": rects, "n_isect": n_isect}
 
 
 def _check(
@@ -80,15 +106,11 @@ def rasterize(
     Raises:
         ValueError: on malformed arguments (shapes, dtypes, devices, sizes, option names).
     """
-    means, quats, scales, opacities, colors, viewmat, K, background = _validate(
+    inputs, background = _validate(
         means, quats, scales, opacities, colors, viewmat, K, width, height, camera_model,
         background, backend, near_plane,
     )
-    impl = _backend(backend, means.device)
-    ortho = camera_model == "ortho"
-    image, alpha, info = impl(
-        means, quats, scales, opacities, colors, viewmat, K, width, height, ortho, float(near_plane)
-    )
+    image, alpha, info = _backend(backend, inputs.means.device)(inputs)
     info["n_visible"] = int((info["radii"] > 0).sum())
     info["width"] = width
     info["height"] = height
@@ -101,8 +123,9 @@ def _validate(
     means: torch.Tensor, quats: torch.Tensor, scales: torch.Tensor, opacities: torch.Tensor,
     colors: torch.Tensor, viewmat: torch.Tensor, K: torch.Tensor, width: int, height: int,
     camera_model: str, background: torch.Tensor | None, backend: str, near_plane: float,
-) -> tuple[torch.Tensor, ...]:
-    """The one validation point of ``rasterize``: its tensors, contiguous, or a ValueError."""
+) -> tuple[RasterInputs, torch.Tensor | None]:
+    """The one validation point of ``rasterize``: the backends' inputs and the background
+    (contiguous), or a ValueError."""
     means = _check("means", means, (None, 3))
     n = means.shape[0]
     dev = means.device
@@ -128,7 +151,9 @@ def _validate(
     fx, fy = float(K[0, 0]), float(K[1, 1])
     if not (fx > 0 and fy > 0):
         raise ValueError(f"K must have positive fx, fy, got {fx}, {fy}")
-    return means, quats, scales, opacities, colors, viewmat, K, background
+    inputs = RasterInputs(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                          camera_model == "ortho", float(near_plane))
+    return inputs, background
 
 
 def _backend(backend: str, dev: torch.device) -> Any:
