@@ -16,6 +16,7 @@ torch glue around them). Where the time goes is written down in bench/README.md.
 
     python bench/raster.py [--reps 15] [--ref-reps 2] [--sizes 128 256] [--threads 1 2]
     python bench/raster.py --layouts --stages --sizes 256 --counts 20000 --threads 2
+    python bench/raster.py --skip-table --lanes --sizes 256
 """
 
 from __future__ import annotations
@@ -164,6 +165,46 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
     return med
 
 
+def lane_use(params: list[torch.Tensor], K: torch.Tensor, size: int,
+             model: str) -> dict[str, float]:
+    """How much of the compositing loops' work composites anything (numpy, outside the kernels).
+
+    The forward kernel runs, per tile pair, every row of the Gaussian's footprint that its
+    ellipse reaches, 16 lanes a row; a lane is useful where alpha >= 1/255. Counts the pairs,
+    the pairs with a useful lane, the rows run and the useful lanes.
+    """
+    import numpy as np
+
+    from worker.splat import _cpu
+
+    kn = _cpu._kernels()
+    m, q, sc, op, _ = (_cpu._np(t) for t in params)
+    n = m.shape[0]
+    fx, fy, cx, cy = _cpu._intrinsics(K)
+    m2, cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
+    dep, rad, rects = np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros((n, 4), np.int32)
+    kn.project_fwd(m, q, sc, np.eye(4, dtype=np.float32), fx, fy, cx, cy, size, size, 0.01,
+                   model == "ortho", m2, cn, dep, rad, rects)  # fmt: skip
+    tile = _cpu.TILE
+    pairs = useful_pairs = rows = lanes = 0
+    for i in np.nonzero(rad > 0)[0]:
+        a, b, c = (float(v) for v in cn[i])
+        smax = math.log(max(float(op[i]), 1e-12) * 255.0)
+        for ty in range(rects[i, 1], rects[i, 3]):
+            ys = np.arange(ty * tile, (ty + 1) * tile) + 0.5
+            for tx in range(rects[i, 0], rects[i, 2]):
+                pairs += 1
+                xs = np.arange(tx * tile, (tx + 1) * tile) + 0.5
+                dx, dy = m2[i, 0] - xs[None, :], m2[i, 1] - ys[:, None]
+                hit = 0.5 * (a * dx * dx + c * dy * dy) + b * dx * dy <= smax
+                if hit.any():
+                    useful_pairs += 1
+                    rows += int(hit.any(1).sum())
+                    lanes += int(hit.sum())
+    return {"pairs": pairs, "useful pairs": useful_pairs, "rows": rows, "useful lanes": lanes,
+            "lane use": lanes / max(1, tile * rows)}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--reps", type=int, default=15)
@@ -178,7 +219,10 @@ def main() -> None:
     ap.add_argument("--layout-count", type=int, default=20000)
     ap.add_argument("--stages", action="store_true",
                     help="time each stage of the compiled backend per layout and camera")
-    ap.add_argument("--skip-table", action="store_true", help="only --layouts / --stages")
+    ap.add_argument("--lanes", action="store_true",
+                    help="count the compositing loops' useful lanes (box scene, both cameras)")
+    ap.add_argument("--skip-table", action="store_true",
+                    help="only --layouts / --stages / --lanes")
     args = ap.parse_args()
     import numba
 
@@ -241,6 +285,13 @@ def main() -> None:
                 print(f"| {name} | {model} | {nl} | {st['pairs']:.0f} | "
                       + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
                       flush=True)
+    if args.lanes:
+        print(f"\nlane use, box scene, {size}x{size}, {n} Gaussians (rows with a useful lane; "
+              "16 lanes run per row)")
+        for model in ("pinhole", "ortho"):
+            u = lane_use(layout("box", n, model), camera(size, model), size, model)
+            print(f"  {model}: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else
+                                              f"{k} {v}" for k, v in u.items()))
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 
