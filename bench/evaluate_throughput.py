@@ -15,7 +15,6 @@ from __future__ import annotations
 import argparse
 import os
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
@@ -60,6 +59,7 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
          timeout_s: float) -> dict[str, Any]:
     from service.api.deps import TaskQueue
     from service.api.evaluation_summary import summarize
+    from service.commands._process import stop_group
     from service.config import Settings
     from service.crud import evaluations as eval_crud
     from service.db import session_scope
@@ -108,12 +108,7 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
         cpu = [_cpu_s(p.pid) - c for p, c in zip(procs, cpu0, strict=True)]
     finally:
         for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout=30)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
+            stop_group(p, grace_s=30)
     return {"workers": n_workers, "threads": threads_per_worker(n_workers), "wall": wall,
             "cpu": cpu, "state": state, "error": error, "counts": summary["counts"],
             "metrics": summary["metrics"], "load0": load0, "load1": _load()}

@@ -21,7 +21,6 @@ import argparse
 import asyncio
 import json
 import os
-import signal
 import statistics
 import subprocess
 import sys
@@ -143,6 +142,7 @@ def _prepare_database(url: str | None) -> tuple[str | None, Any]:
 
 
 def main() -> None:
+    from service.commands._process import stop_group
     from service.commands.demo import _multipart, _request, demo_synth_config
     from worker.datasets import open_dataset
     from worker.synth import make_dataset
@@ -197,12 +197,7 @@ def main() -> None:
                       _tree_cpu_s(worker_pid) - before[1], before[2])
     finally:
         for p in procs:
-            if p.poll() is None:
-                os.killpg(p.pid, signal.SIGTERM)
-                try:
-                    p.wait(timeout=15)
-                except subprocess.TimeoutExpired:
-                    os.killpg(p.pid, signal.SIGKILL)
+            stop_group(p)
         if drop_db is not None:
             drop_db()
 

@@ -1,7 +1,6 @@
 from __future__ import annotations
 
 import os
-import signal
 import socket
 import subprocess
 import sys
@@ -14,6 +13,7 @@ import pytest
 from click.testing import CliRunner
 
 from service.cli import cli
+from service.commands._process import stop_group
 
 GEOLOC = Path(sys.executable).parent / "geoloc"  # the installed console script
 
@@ -85,13 +85,7 @@ def _run_until(tmp_path: Path, args: list[str], ready: Callable[[str], bool],
             assert time.monotonic() < deadline, f"not ready in {timeout} s: {log.read_text()}"
             time.sleep(0.5)
     finally:
-        if p.poll() is None:
-            os.killpg(p.pid, signal.SIGTERM)
-            try:
-                p.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                os.killpg(p.pid, signal.SIGKILL)
-                p.wait()
+        stop_group(p, grace_s=30)
     text = log.read_text()
     assert "Traceback" not in text, text
     return text

@@ -12,7 +12,6 @@ import json
 import os
 import secrets
 import shutil
-import signal
 import subprocess
 import sys
 import time
@@ -25,6 +24,7 @@ from typing import Any
 
 import click
 
+from service.commands._process import stop_group
 from service.config import Settings
 
 
@@ -160,7 +160,7 @@ def command(settings: Settings, port: int, views: int, timeout_s: float) -> None
                 f"default configuration missed it on the demo scene (logs in {root})")
     finally:
         for p in procs:
-            _stop(p)
+            stop_group(p)
 
 
 def _wait_healthy(base: str, procs: list[subprocess.Popen[bytes]], root: Path) -> None:
@@ -205,12 +205,3 @@ def _report(job: dict[str, Any], scene: Any) -> int | None:
         click.echo("  no location: the top tile has no geo-reference")
     return rank
 
-
-def _stop(p: subprocess.Popen[bytes]) -> None:
-    if p.poll() is None:
-        os.killpg(p.pid, signal.SIGTERM)
-        try:
-            p.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(p.pid, signal.SIGKILL)
-            p.wait(timeout=5)

@@ -19,6 +19,7 @@ from sqlalchemy import create_engine, text
 
 from service.api.deps import TaskQueue
 from service.api.main import create_app
+from service.commands._process import stop_group
 from service.config import Settings
 from service.db import get_engine, upgrade_database
 
@@ -118,13 +119,7 @@ class WorkerProcess:
             os.killpg(self.proc.pid, sig)
 
     def stop(self) -> None:
-        if self.proc.poll() is None:
-            self.kill(signal.SIGTERM)
-            try:
-                self.proc.wait(timeout=15)
-            except subprocess.TimeoutExpired:
-                self.kill(signal.SIGKILL)
-                self.proc.wait(timeout=10)
+        stop_group(self.proc)
         self.kill(signal.SIGKILL)  # pool children left behind
         self._log.close()
 
