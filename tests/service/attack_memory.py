@@ -8,7 +8,6 @@ status, the reason, and the server's peak RSS (VmHWM) above its idle RSS after e
 
 from __future__ import annotations
 
-import io
 import json
 import os
 import socket
@@ -23,6 +22,7 @@ import zlib
 from pathlib import Path
 
 import httpx
+from svc_helpers import image_bytes, make_zip  # this folder is first on sys.path
 
 
 def rss_kb(pid: int, field: str) -> int:
@@ -45,22 +45,6 @@ def big_png(side: int) -> bytes:
         b"IEND", b"")
 
 
-def small_jpeg(seed: int) -> bytes:
-    import cv2
-    import numpy as np
-
-    img = np.random.default_rng(seed).integers(0, 255, (64, 64, 3), dtype=np.uint8)
-    return cv2.imencode(".jpg", img)[1].tobytes()
-
-
-def zip_of(members: dict[str, bytes], method: int = zipfile.ZIP_DEFLATED) -> bytes:
-    buf = io.BytesIO()
-    with zipfile.ZipFile(buf, "w", method) as zf:
-        for n, d in members.items():
-            zf.writestr(n, d)
-    return buf.getvalue()
-
-
 def main() -> None:
     tmp = Path(tempfile.mkdtemp(prefix="geoloc-attack-"))
     with socket.socket() as s:
@@ -78,18 +62,19 @@ def main() -> None:
                 break
             except OSError:
                 time.sleep(0.2)
-        ok = {f"ok{i}.jpg": small_jpeg(i) for i in range(3)}
+        ok = {f"ok{i}.jpg": image_bytes(seed=i) for i in range(3)}
+        good = {"file": ("s.zip", make_zip(ok, zipfile.ZIP_DEFLATED), "application/zip")}
         with httpx.Client(base_url=base, timeout=120) as c:
-            c.post("/jobs", files={"file": ("s.zip", zip_of(ok), "application/zip")})  # warm up
+            c.post("/jobs", files=good)  # warm up
             idle = rss_kb(proc.pid, "VmRSS")
             print(f"idle RSS after one good upload: {idle / 1024:.0f} MiB")
             zeros = b"\xff\xd8\xff" + b"\0" * ((1 << 20) - 4096)
             attacks = {
-                "300 members just under 1 MiB": zip_of(
-                    {**{f"m{i:03d}.jpg": zeros for i in range(300)}, **ok}),
-                "PNG declaring 20000x20000": zip_of({"huge.png": big_png(20000), **ok}),
-                "200 000 members": zip_of({f"f{i}": b"" for i in range(200_000)},
-                                          zipfile.ZIP_STORED),
+                "300 members just under 1 MiB": make_zip(
+                    {**{f"m{i:03d}.jpg": zeros for i in range(300)}, **ok}, zipfile.ZIP_DEFLATED),
+                "PNG declaring 20000x20000": make_zip({"huge.png": big_png(20000), **ok},
+                                                      zipfile.ZIP_DEFLATED),
+                "200 000 members": make_zip({f"f{i}": b"" for i in range(200_000)}),
             }
             for name, data in attacks.items():
                 t0 = time.perf_counter()
@@ -102,10 +87,9 @@ def main() -> None:
                       f"idle); {str(detail)[:140]}")
             for name, req in {
                 "options nested 1000 deep": lambda: c.post(
-                    "/jobs", files={"file": ("s.zip", zip_of(ok), "application/zip")},
-                    data={"options": "[" * 1000 + "]" * 1000}),
+                    "/jobs", files=good, data={"options": "[" * 1000 + "]" * 1000}),
                 "Infinity radius": lambda: c.post(
-                    "/jobs", files={"file": ("s.zip", zip_of(ok), "application/zip")},
+                    "/jobs", files=good,
                     data={"options": json.dumps({"prior": {"lat": 1, "lon": 1}})[:-2]
                           + ', "radius_m": Infinity}}'}),
                 "/renders/10**20": lambda: c.get(f"/jobs/x/renders/{10**20}"),
