@@ -148,9 +148,7 @@ class GalleryTiles:
 
     def georef(self, tile_id: str) -> TileGeoRef | None:
         m = self.gallery.metadata(tile_id)
-        if m.get("lat") is None or m.get("lon") is None or not m.get("extent_m"):
-            return None
-        return TileGeoRef(m["lat"], m["lon"], m["extent_m"], m.get("rotation") or 0.0)
+        return TileGeoRef.from_row(m.get("lat"), m.get("lon"), m.get("extent_m"), m.get("rotation"))
 
 
 class SplatRenderer:

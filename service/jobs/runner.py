@@ -190,9 +190,7 @@ def _annotate(result: LocalizationResult, job_dir: Path, options: dict[str, Any]
 
     def georef(tile_id: str) -> TileGeoRef | None:
         lat, lon, extent, rotation, _ = meta.get(tile_id, (None,) * 5)
-        if lat is None or lon is None or not extent:
-            return None
-        return TileGeoRef(lat, lon, extent, rotation or 0.0)
+        return TileGeoRef.from_row(lat, lon, extent, rotation)
 
     cfg = PipelineConfig.from_options(options)
     result = with_provenance(with_tile_geo(result, georef), asdict(cfg), extractor)

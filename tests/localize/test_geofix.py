@@ -52,3 +52,11 @@ def test_unverified_fix_falls_back_to_tile_centre() -> None:
     fix = locate((0.0, 0.0), None, TileGeoRef(1.0, 2.0, 100.0), (384, 384))
     assert (fix.lat, fix.lon) == pytest.approx((1.0, 2.0))
     assert fix.uncertainty_m == pytest.approx(70.71, abs=0.01)
+
+
+def test_a_gallery_row_without_lat_lon_or_extent_has_no_georef() -> None:
+    assert TileGeoRef.from_row(1.0, 2.0, 100.0, None) == TileGeoRef(1.0, 2.0, 100.0, 0.0)
+    assert TileGeoRef.from_row(1.0, 2.0, 100.0, 7.5) == TileGeoRef(1.0, 2.0, 100.0, 7.5)
+    for row in [(None, 2.0, 100.0, 0.0), (1.0, None, 100.0, 0.0), (1.0, 2.0, None, 0.0),
+                (1.0, 2.0, 0.0, 0.0)]:
+        assert TileGeoRef.from_row(*row) is None

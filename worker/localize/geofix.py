@@ -28,6 +28,15 @@ class TileGeoRef:
     extent_m: float
     rotation_deg: float = 0.0
 
+    @classmethod
+    def from_row(cls, lat: float | None, lon: float | None, extent_m: float | None,
+                 rotation: float | None) -> TileGeoRef | None:
+        """A gallery row's geo-reference; None where the row has none (no lat, lon or extent:
+        retrieval-only benchmarks). No rotation means north-up."""
+        if lat is None or lon is None or not extent_m:
+            return None
+        return cls(lat, lon, extent_m, rotation or 0.0)
+
 
 def convergence_point(centers: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, float]:
     """The point closest to a bundle of rays, and the RMS distance of the rays from it.
