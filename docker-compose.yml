@@ -46,7 +46,10 @@ services:
 
   worker:
     <<: *geoloc-image
-    command: ["geoloc", "worker"]
+    # Idle CPU priority: the API and the database on this host answer first, the job gets every
+    # cycle they leave (status polls p99 11 ms instead of 20 ms beside a running job on 2 cores,
+    # no slower job: bench/README.md, "Status polls").
+    command: ["geoloc", "worker", "--idle"]
     environment: *geoloc-env
     # Replicas on this host share the volume (gallery sync takes a file lock); a worker on
     # another host starts with an empty one and fetches what it needs from the database.

@@ -170,6 +170,7 @@ def main() -> None:
         # One after the other: both run the migrations on start, and two racing on a fresh
         # database collide ("table already exists").
         nice = ["--nice", str(args.worker_nice)] if args.worker_nice else []
+        nice += ["--idle"] if args.worker_idle else []
         for cmd in (["serve", "--port", str(args.port)], ["worker", *nice]):
             log = open(tmp / f"{cmd[0]}.log", "wb")  # noqa: SIM115 - lives as long as the process
             procs.append(subprocess.Popen([sys.executable, "-m", "service.cli", *cmd], env=env,
@@ -213,6 +214,9 @@ def _parser() -> argparse.ArgumentParser:
     ap.add_argument("--broker-url", default=None, help="default: embedded SQLite broker")
     ap.add_argument("--worker-nice", type=int, default=10,
                     help="`geoloc worker --nice`: API and worker share this machine")
+    ap.add_argument("--worker-idle", action=argparse.BooleanOptionalAction, default=True,
+                    help="`geoloc worker --idle` (SCHED_IDLE) as well as the nice level: what "
+                         "docker-compose.yml runs, the API and database share the machine")
     return ap
 
 
@@ -227,7 +231,8 @@ def _print_report(args: argparse.Namespace, res: dict, state0: str, state1: str,
     print(f"  p50 {1000 * statistics.median(lat):.1f} ms   p99 {p99:.1f} ms   "
           f"max {1000 * max(lat):.1f} ms")
     print(f"  database: {args.database_url or 'embedded SQLite'}; broker: "
-          f"{args.broker_url or 'embedded SQLite'}; worker nice {args.worker_nice}")
+          f"{args.broker_url or 'embedded SQLite'}; worker nice {args.worker_nice}"
+          f"{', SCHED_IDLE' if args.worker_idle else ''}")
     ran = state0 in RUNNING and state1 in RUNNING
     print(f"  job {state0} -> {state1} over the window"
           f"{'' if ran else ' (NOT running the whole window: the load was lighter)'}")

@@ -81,10 +81,10 @@ class ArchiveStoreError(StorageError, ArchiveError):
 
 @dataclass(frozen=True)
 class ArchiveLimits:
-    max_bytes: int
-    max_unzipped_bytes: int
-    max_members: int
-    max_image_pixels: int = 50_000_000
+    max_bytes: int  # the zip file itself
+    max_unzipped_bytes: int  # the images inflated, at most (see inflate_budget)
+    max_members: int  # entries, folders included
+    max_image_pixels: int = 50_000_000  # per decoded image (decompression bombs)
 
 
 # What the CLI uses (the API reads its own from settings, same defaults).

@@ -57,14 +57,14 @@ class SfMConfig:
     # Small, sparse or shallow flights: COLMAP's defaults (SIFT peak 0.0067, an initial pair of
     # >= 100 inliers at >= 16 deg, 30 inliers per new image) register too few of their views;
     # these values register them all (bench/modes.py --suite: bench/README.md, "SfM").
-    sift_peak_threshold: float = 0.003
-    guided_matching: bool = True
-    init_min_num_inliers: int = 50
-    init_min_tri_angle_deg: float = 8.0
-    abs_pose_min_num_inliers: int = 15
-    min_num_matches: int = 10
+    sift_peak_threshold: float = 0.003  # weaker SIFT peaks kept: more features on small images
+    guided_matching: bool = True  # re-match along the verified two-view geometry
+    init_min_num_inliers: int = 50  # initial image pair
+    init_min_tri_angle_deg: float = 8.0  # initial image pair
+    abs_pose_min_num_inliers: int = 15  # to register a further image
+    min_num_matches: int = 10  # for an image pair to count as overlapping
     num_threads: int = 2
-    seed: int = 0
+    seed: int = 0  # COLMAP's random seed (RANSAC), for repeatable models
     colmap_log_level: int = 1  # glog minloglevel while running: 0 info, 1 warnings, 2 errors
 
 

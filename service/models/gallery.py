@@ -30,16 +30,11 @@ class GalleryTile(Base):
     vector_row: Mapped[int] = mapped_column(Integer, unique=True)
     added_at: Mapped[datetime] = mapped_column(DateTime(timezone=True), default=utcnow)
 
+    # What readers of the gallery see of a tile (its FAISS row and insertion time stay inside).
+    JSON_COLUMNS = ("tile_id", "source_path", "lat", "lon", "extent_m", "rotation", "extractor_id")
+
     def to_json(self) -> dict[str, object]:
-        return {
-            "tile_id": self.tile_id,
-            "source_path": self.source_path,
-            "lat": self.lat,
-            "lon": self.lon,
-            "extent_m": self.extent_m,
-            "rotation": self.rotation,
-            "extractor_id": self.extractor_id,
-        }
+        return {c: getattr(self, c) for c in self.JSON_COLUMNS}
 
 
 class GallerySnapshot(Base):

@@ -38,3 +38,23 @@ def test_a_job_process_gets_the_thread_counts() -> None:
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True, timeout=120)
     assert json.loads(out.stdout.strip().splitlines()[-1]) == [1, 1, 1, 1]  # last: SfM's
+
+
+@pytest.mark.skipif(not hasattr(os, "SCHED_IDLE"), reason="SCHED_IDLE is Linux-only")
+def test_idle_priority_reaches_threads_started_after_it() -> None:
+    """`geoloc worker --idle --nice 5`: the process and a thread it starts afterwards (numba's,
+    torch's, the pool's) run in the idle class, niced; in a fresh process, not this one."""
+    code = (
+        "import os, threading, json\n"
+        "from service.commands.worker import lower_priority\n"
+        "lower_priority(5, True)\n"
+        "seen = []\n"
+        "t = threading.Thread(target=lambda: seen.append(os.sched_getscheduler(0)))\n"
+        "t.start(); t.join()\n"
+        "print(json.dumps([os.sched_getscheduler(0), seen[0], os.nice(0)]))\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, timeout=60)
+    base = os.nice(0)
+    assert json.loads(out.stdout.strip().splitlines()[-1]) == [os.SCHED_IDLE, os.SCHED_IDLE,
+                                                               min(19, base + 5)]

@@ -33,18 +33,19 @@ VERSION = 1  # bump when the computation changes: it is part of the id
 @dataclass(frozen=True)
 class OfflineConfig:
     size: int = 256  # working resolution (renders and tiles are resized to it)
-    orientation: Orientation = "dominant"
-    step: int = 8
+    orientation: Orientation = "dominant"  # patch rotation: renders come at any yaw
+    step: int = 8  # dense grid spacing, pixels
     patches: tuple[int, ...] = (24, 40, 64)  # descriptor supports, pixels
-    words: int = 64
+    words: int = 64  # k-means vocabulary size of the VLAD
     pca_dim: int = 64  # 0 keeps RootSIFT's 128 dimensions
     rings: int = 2  # equal-area concentric rings for VLAD pooling
-    lbp_weight: float = 0.0
-    radial_weight: float = 0.0
-    fourier_weight: float = 0.0
-    fit_max_images: int = 400
-    fit_max_descriptors: int = 150_000
-    seed: int = 0
+    # Shares of the optional rotation-invariant texture blocks (0: left out of the descriptor).
+    lbp_weight: float = 0.0  # LBP histograms
+    radial_weight: float = 0.0  # radial gradient rings
+    fourier_weight: float = 0.0  # polar Fourier magnitudes
+    fit_max_images: int = 400  # gallery images sampled, evenly, to fit PCA and vocabulary
+    fit_max_descriptors: int = 150_000  # local descriptors kept for the fit (random subset)
+    seed: int = 0  # of that subset and of k-means
 
     def __post_init__(self) -> None:
         if self.orientation not in ("upright", "dominant", "radial"):

@@ -20,10 +20,10 @@ Facet = Literal["token", "key", "query", "value"]
 @dataclass(frozen=True)
 class ViTConfig:
     embed_dim: int
-    depth: int
+    depth: int  # transformer blocks
     num_heads: int
-    patch_size: int = 14
-    num_registers: int = 0
+    patch_size: int = 14  # pixels per side of a patch token
+    num_registers: int = 0  # register tokens after the class token (DINOv2 "reg" models)
     mlp_hidden: int = 0  # hidden width of the MLP; 0 -> 4 * embed_dim
     swiglu: bool = False  # ViT-g/14 uses a SwiGLU MLP (fused w12 + w3)
     pos_grid: int = 37  # side of the positional-embedding grid (518 px / 14 in DINOv2)

@@ -38,11 +38,14 @@ class GalleryInputError(InputError):
 
 @dataclass(frozen=True)
 class TileRecord:
+    """One gallery tile as read from its folder and CSV; no geo-reference where the CSV has
+    none (retrieval-only benchmarks)."""
+
     tile_id: str
-    path: Path
-    lat: float | None = None
+    path: Path  # the tile image
+    lat: float | None = None  # centre, WGS84 degrees
     lon: float | None = None
-    extent_m: float | None = None
+    extent_m: float | None = None  # side on the ground
     rotation: float | None = None  # degrees, see worker.geo.tile_pixel_to_latlon for the sign
 
 

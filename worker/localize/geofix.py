@@ -23,10 +23,10 @@ from worker.result import GeoFix
 
 @dataclass(frozen=True)
 class TileGeoRef:
-    lat: float
+    lat: float  # tile centre, WGS84 degrees
     lon: float
-    extent_m: float
-    rotation_deg: float = 0.0
+    extent_m: float  # side of the tile on the ground
+    rotation_deg: float = 0.0  # counter-clockwise from north-up (worker.geo)
 
     @classmethod
     def from_row(cls, lat: float | None, lon: float | None, extent_m: float | None,

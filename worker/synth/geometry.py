@@ -61,11 +61,11 @@ class OrbitConfig:
     angle (``pitch_deg`` below the horizon) towards the target."""
 
     n_views: int = 54
-    alt_start_m: float = 256.0
-    alt_end_m: float = 121.0
+    alt_start_m: float = 256.0  # first view's altitude
+    alt_end_m: float = 121.0  # last view's altitude
     pitch_deg: float = 48.0
-    turns: float = 1.0
-    hfov_deg: float = 55.0
+    turns: float = 1.0  # full circles around the target over the flight
+    hfov_deg: float = 55.0  # horizontal field of view of the camera
     start_azimuth_deg: float = 0.0
 
 
