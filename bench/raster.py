@@ -205,6 +205,45 @@ def lane_use(params: list[torch.Tensor], K: torch.Tensor, size: int,
             "lane use": lanes / max(1, tile * rows)}
 
 
+def _extras(args: argparse.Namespace, size: int, n: int) -> None:
+    """The --layouts, --stages and --lanes tables."""
+    if args.layouts:
+        print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, numba threads "
+              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
+        print("| layout | camera | Gaussians | tile pairs | cpu (ms) | torch ref (ms) "
+              "| ref / cpu |")
+        print("|---|---|---:|---:|---:|---:|---:|")
+        for name in LAYOUTS:
+            nl = n // COUNT_DIVISOR.get(name, 1)
+            for model in ("pinhole", "ortho"):
+                params, K = layout(name, nl, model), camera(size, model)
+                dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
+                t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
+                print(f"| {name} | {model} | {nl} | {n_isect} | {1e3 * dt:.1f} | "
+                      f"{1e3 * t_ref:.0f} | {t_ref / dt:.0f}x |", flush=True)
+    if args.stages:
+        names = ("project", "bin+sort", "forward", "backward", "reduce", "project bwd", "glue")
+        print(f"\nstages (median ms), {size}x{size}, {n} Gaussians, numba threads "
+              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
+        print("| layout | camera | Gaussians | tile pairs | " + " | ".join(names) + " | total |")
+        print("|---|---|---:|---:|" + "---:|" * (len(names) + 1))
+        for name in LAYOUTS if args.layouts else ("box",):
+            nl = n // COUNT_DIVISOR.get(name, 1)
+            for model in ("pinhole", "ortho"):
+                st = time_stages(layout(name, nl, model), camera(size, model), size, model,
+                                 args.reps)
+                print(f"| {name} | {model} | {nl} | {st['pairs']:.0f} | "
+                      + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
+                      flush=True)
+    if args.lanes:
+        print(f"\nlane use, box scene, {size}x{size}, {n} Gaussians (rows with a useful lane; "
+              "16 lanes run per row)")
+        for model in ("pinhole", "ortho"):
+            u = lane_use(layout("box", n, model), camera(size, model), size, model)
+            print(f"  {model}: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else
+                                              f"{k} {v}" for k, v in u.items()))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--reps", type=int, default=15)
@@ -257,41 +296,7 @@ def main() -> None:
                       flush=True)  # fmt: skip
     size, n = args.sizes[-1], args.layout_count
     numba.set_num_threads(args.threads[-1])
-    if args.layouts:
-        print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, numba threads "
-              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
-        print("| layout | camera | Gaussians | tile pairs | cpu (ms) | torch ref (ms) "
-              "| ref / cpu |")
-        print("|---|---|---:|---:|---:|---:|---:|")
-        for name in LAYOUTS:
-            nl = n // COUNT_DIVISOR.get(name, 1)
-            for model in ("pinhole", "ortho"):
-                params, K = layout(name, nl, model), camera(size, model)
-                dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
-                t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
-                print(f"| {name} | {model} | {nl} | {n_isect} | {1e3 * dt:.1f} | "
-                      f"{1e3 * t_ref:.0f} | {t_ref / dt:.0f}x |", flush=True)
-    if args.stages:
-        names = ("project", "bin+sort", "forward", "backward", "reduce", "project bwd", "glue")
-        print(f"\nstages (median ms), {size}x{size}, {n} Gaussians, numba threads "
-              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
-        print("| layout | camera | Gaussians | tile pairs | " + " | ".join(names) + " | total |")
-        print("|---|---|---:|---:|" + "---:|" * (len(names) + 1))
-        for name in LAYOUTS if args.layouts else ("box",):
-            nl = n // COUNT_DIVISOR.get(name, 1)
-            for model in ("pinhole", "ortho"):
-                st = time_stages(layout(name, nl, model), camera(size, model), size, model,
-                                 args.reps)
-                print(f"| {name} | {model} | {nl} | {st['pairs']:.0f} | "
-                      + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
-                      flush=True)
-    if args.lanes:
-        print(f"\nlane use, box scene, {size}x{size}, {n} Gaussians (rows with a useful lane; "
-              "16 lanes run per row)")
-        for model in ("pinhole", "ortho"):
-            u = lane_use(layout("box", n, model), camera(size, model), size, model)
-            print(f"  {model}: " + ", ".join(f"{k} {v:.2f}" if isinstance(v, float) else
-                                              f"{k} {v}" for k, v in u.items()))
+    _extras(args, size, n)
     print(f"load average at end: {os.getloadavg()[0]:.1f}")
 
 
