@@ -4,7 +4,7 @@ takes ``EPS2D`` and ``TILE`` as arguments; its CUDA kernels hard-code the same a
 transmittance thresholds, the values of 3DGS).
 
 numba freezes these into the machine code it caches on disk (``cache=True``), and that cache
-is keyed on ``_kernels.py``'s own timestamp: after changing a value here, touch
+is keyed on ``_kernels.py``'s own timestamp: after changing a value or ``fov_limits`` here, touch
 ``worker/splat/_kernels.py`` so the kernels recompile.
 """
 
