@@ -47,8 +47,8 @@ services:
   worker:
     <<: *geoloc-image
     # Idle CPU priority: the API and the database on this host answer first, the job gets every
-    # cycle they leave (status polls p99 11 ms instead of 20 ms beside a running job on 2 cores,
-    # no slower job: bench/README.md, "Status polls").
+    # cycle they leave (status polls p99 11-17 ms instead of 20-36 ms beside a running job on 2
+    # cores, the job no slower: bench/README.md, "Status polls").
     command: ["geoloc", "worker", "--idle"]
     environment: *geoloc-env
     # Replicas on this host share the volume (gallery sync takes a file lock); a worker on

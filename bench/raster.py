@@ -171,20 +171,18 @@ def lane_use(params: list[torch.Tensor], K: torch.Tensor, size: int,
 
     The forward kernel runs, per tile pair, every row of the Gaussian's footprint that its
     ellipse reaches, 16 lanes a row; a lane is useful where alpha >= 1/255. Counts the pairs,
-    the pairs with a useful lane, the rows run and the useful lanes.
+    the pairs with a useful lane, the rows run and the useful lanes, from the compiled
+    backend's own projection and tile rectangles (``rasterize``'s ``info``).
     """
     import numpy as np
 
     from worker.splat import _cpu
 
-    kn = _cpu._kernels()
-    m, q, sc, op, _ = (_cpu._np(t) for t in params)
-    n = m.shape[0]
-    fx, fy, cx, cy = _cpu._intrinsics(K)
-    m2, cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
-    dep, rad, rects = np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros((n, 4), np.int32)
-    kn.project_fwd(m, q, sc, np.eye(4, dtype=np.float32), fx, fy, cx, cy, size, size, 0.01,
-                   model == "ortho", m2, cn, dep, rad, rects)  # fmt: skip
+    with torch.no_grad():
+        _, _, info = rasterize(*params, torch.eye(4), K, size, size, camera_model=model,
+                               backend="cpu")  # fmt: skip
+    m2, cn = info["means2d"].numpy(), info["conics"].numpy()
+    rad, rects, op = info["radii"].numpy(), info["tile_rects"].numpy(), params[3].numpy()
     tile = _cpu.TILE
     pairs = useful_pairs = rows = lanes = 0
     for i in np.nonzero(rad > 0)[0]:
@@ -201,6 +199,7 @@ def lane_use(params: list[torch.Tensor], K: torch.Tensor, size: int,
                     useful_pairs += 1
                     rows += int(hit.any(1).sum())
                     lanes += int(hit.sum())
+    assert pairs == info["n_isect"]
     return {"pairs": pairs, "useful pairs": useful_pairs, "rows": rows, "useful lanes": lanes,
             "lane use": lanes / max(1, tile * rows)}
 

@@ -232,8 +232,8 @@ def localize_scene(
     run = _Run(cfg, Path(work_dir), progress or (lambda *_: None), device)
     log.info("localize %s with %s", images_dir, cfg)
     tiles, extractor = _open_gallery(gallery, extractor, cfg)
-    stamp = _stamp(images_dir, cfg, device)
     sfm_cfg = SfMConfig() if threads is None else SfMConfig(num_threads=threads)
+    stamp = _stamp(images_dir, cfg, sfm_cfg, device)
     record, model, images = _reconstruct(run, Path(images_dir), stamp, sfm_cfg)
     query, drone_mean = _drone_features(run, extractor, images)
     if record is None:  # no scene: the drone images are all the evidence (paper §III-A.1)
@@ -433,7 +433,8 @@ STAMP_NAME = "pipeline_stamp.json"
 UNBOUNDED_GAUSSIANS = 2**62  # the trainer's cap when splat_max_gaussians is 0 ("no budget")
 
 
-def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[str, Any]:
+def _stamp(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
+           device: str = "cpu") -> dict[str, Any]:
     """What the reconstruction and splats depend on: same stamp, same result."""
     src = Path(images_dir).resolve()
     files = sorted(p for p in src.rglob("*") if p.is_file()) if src.is_dir() else [src]
@@ -445,7 +446,8 @@ def _stamp(images_dir: Path, cfg: PipelineConfig, device: str = "cpu") -> dict[s
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
         # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
-        "sfm": json.loads(json.dumps({k: v for k, v in asdict(SfMConfig()).items()
+        # (threads change the speed, not the model)
+        "sfm": json.loads(json.dumps({k: v for k, v in asdict(sfm_cfg).items()
                                       if k != "num_threads"})),
         **({} if device == "cpu" else {"device": device}),  # GPU splats differ numerically
     }

@@ -160,12 +160,12 @@ def get_result(*, session: Session, job_id: str) -> JobResult | None:
     return session.scalars(select(JobResult).where(JobResult.job_id == job_id)).one_or_none()
 
 
-def stage_timings(job: Any, events: list[Any] | None = None) -> dict[str, float]:
-    """Seconds per stage of the latest attempt, from its events (the running one counts so far).
-    ``events`` defaults to ``job.events`` (a loaded model)."""
+def stage_timings(job: Any, events: list[Any]) -> dict[str, float]:
+    """Seconds per stage of the latest attempt (``job.attempts``), from the job's events in
+    order (the running one counts so far)."""
     now = utcnow()
     out: dict[str, float] = {}
-    for ev in job.events if events is None else events:
+    for ev in events:
         if ev.attempt != job.attempts:
             continue
         seconds = (naive_utc(ev.finished_at or now) - naive_utc(ev.started_at)).total_seconds()

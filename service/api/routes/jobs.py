@@ -104,9 +104,8 @@ def list_jobs(
                               total=total, limit=limit, offset=offset)
 
 
-def _job_or_404(session: SessionDep, caller: CallerDep, job_id: str,
-                with_details: bool = False) -> Job:
-    job = crud.get_job(session=session, job_id=job_id, with_details=with_details)
+def _job_or_404(session: SessionDep, caller: CallerDep, job_id: str) -> Job:
+    job = crud.get_job(session=session, job_id=job_id)
     # Another client's job is "not found" too: its existence is none of the caller's business.
     if job is None or not caller.owns(job.client_id):
         raise HTTPException(404, f"no job {job_id}")
