@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from worker.localize.refinement import Render
+from worker.surface import SplatSurface
 from worker.virtual_camera import VirtualCamera
 
 
@@ -41,16 +42,20 @@ class GroundMosaic:
     small: an average that blurs where the plane is wrong).
     """
 
-    def __init__(self, views: Sequence[MosaicView], size: int, sharpness: float = 8.0) -> None:
+    def __init__(self, views: Sequence[MosaicView], size: int, sharpness: float = 8.0,
+                 surface: SplatSurface | None = None) -> None:
         if not views:
             raise ValueError("a ground mosaic needs at least one registered view")
         self.views = list(views)
         self.size = size
         self.sharpness = sharpness
+        self.surface = surface  # None: the ground plane; else a true orthophoto on it
         # Down-sampled copies, so a view seen at a coarser mosaic scale is not aliased by remap.
         self._pyramids = [_pyramid(v.image) for v in self.views]
 
     def render(self, camera: VirtualCamera) -> Render:
+        if self.surface is not None:
+            return self._render_on_surface(camera, self.surface)
         s = self.size
         frame = np.asarray(camera.frame, float)
         # Mosaic pixel (i, j) (centre at +0.5) -> homogeneous world point on the plane z = 0.
@@ -106,6 +111,59 @@ class GroundMosaic:
         out = np.zeros((s, s, 3), np.float32)
         out[mask] = acc[mask] / wsum[mask, None]
         return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask)
+
+
+    def _render_on_surface(self, camera: VirtualCamera, surface: SplatSurface) -> Render:
+        """Each pixel is the splats' surface point under it, coloured by the views that see it
+        (depth test against each view's own depth map) and resolve it best."""
+        s = self.size
+        frame = np.asarray(camera.frame, float)
+        uv = np.stack(np.meshgrid(np.arange(s), np.arange(s)), axis=-1).reshape(-1, 2) + 0.5
+        xy = camera.pixel_to_plane(uv.astype(float), s, s)
+        h = surface.heights(camera, s).reshape(-1).astype(float)
+        pts = np.c_[xy, h, np.ones(len(h))] @ np.linalg.inv(frame).T  # world, homogeneous
+        ground_px = camera.extent_w / s
+        acc = np.zeros((s * s, 3), np.float32)
+        wsum = np.zeros(s * s, np.float32)
+        for k, (view, pyramid) in enumerate(zip(self.views, self._pyramids, strict=True)):
+            img_h, img_w = view.image.shape[:2]
+            cam = pts @ np.asarray(view.viewmat, float)[:3].T
+            z = cam[:, 2]
+            front = z > 1e-9
+            zs = np.where(front, z, 1.0)
+            K = np.asarray(view.K, float)
+            u = K[0, 0] * cam[:, 0] / zs + K[0, 2]
+            v = K[1, 1] * cam[:, 1] / zs + K[1, 2]
+            inside = front & (u >= 0) & (u < img_w) & (v >= 0) & (v < img_h)
+            if not inside.any():
+                continue
+            depth, ds = surface.depth(k, view.viewmat, K, img_w, img_h)
+            di = np.clip((v * ds).astype(int), 0, depth.shape[0] - 1)
+            dj = np.clip((u * ds).astype(int), 0, depth.shape[1] - 1)
+            seen = inside & (z <= depth[di, dj] * (1.0 + surface.config.occlusion_tol))
+            if not seen.any():
+                continue
+            centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
+            c_scene = frame[:3, :3] @ centre + frame[:3, 3]
+            d = np.c_[xy, h] - c_scene
+            ray = np.linalg.norm(d, axis=1)
+            res = np.where(seen, K[0, 0] * np.abs(d[:, 2]) / (zs * ray), 0.0)
+            level_px = float(np.median(res[seen])) * ground_px
+            level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(pyramid) - 1))
+            sc = 0.5**level
+            mx = (u * sc - 0.5).astype(np.float32).reshape(s, s)
+            my = (v * sc - 0.5).astype(np.float32).reshape(s, s)
+            colour = cv2.remap(pyramid[level], mx, my, cv2.INTER_LINEAR,
+                               borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)
+            wgt = np.where(seen, np.clip(res * ground_px, 1e-3, 1e3), 0.0).astype(np.float32)
+            wgt **= self.sharpness
+            acc += colour.astype(np.float32) * wgt[:, None]
+            wsum += wgt
+        mask = wsum > 0
+        out = np.zeros((s * s, 3), np.float32)
+        out[mask] = acc[mask] / wsum[mask, None]
+        img = np.clip(out + 0.5, 0, 255).astype(np.uint8).reshape(s, s, 3)
+        return Render(img, mask.reshape(s, s))
 
 
 def _pyramid(image: np.ndarray, levels: int = 5) -> list[np.ndarray]:

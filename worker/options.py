@@ -209,6 +209,8 @@ PAPER: dict[str, Any] = {
     "match_clahe": False,
     "ground_mosaic": False,
     "match_mutual": False,
+    "match_ratio": 0.8,
+    "match_tile_blur": 0.0,
     "fallback": "fused",
 }
 
@@ -264,7 +266,8 @@ OPTIONS: tuple[Option, ...] = (
     # Ours, measured on bench/modes.py --suite; at these defaults the paper's behaviour.
     Option("initial", "choice", "mean", choices=("single", "mean"),
            help="f_0 of Eq. 8: one drone image's feature, or the mean of all of them."),
-    Option("extent_factors", "floats", (1.0, 1.5, 2.0, 3.0, 4.0), min=0.1, max=10.0, max_items=8,
+    Option("extent_factors", "floats", (0.7, 1.0, 1.5, 2.0, 3.0, 4.0), min=0.1, max=10.0,
+           max_items=8,
            help="At T=0 candidates are also verified on renders of these multiples of Eq. "
                 "7's footprint."),
     Option("margin", "float", 1.3, min=0.0, max=10.0,
@@ -274,8 +277,13 @@ OPTIONS: tuple[Option, ...] = (
                 "middle."),
     Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
-    Option("match_mutual", "bool", False,
+    Option("match_mutual", "bool", True,
            help="Keep only mutual nearest-neighbour matches in matching verification."),
+    Option("match_ratio", "float", 0.95, min=0.5, max=1.0,
+           help="Lowe's ratio test of matching verification (1: none, mutual matches only)."),
+    Option("match_tile_blur", "float", 1.5, min=0.0, max=8.0, special={0: "off"},
+           help="Blur tiles by this sigma (px at 384 px) before matching, to the sharpness of "
+                "CPU-trained renders."),
     Option("ground_mosaic", "bool", True,
            help="Also verify on top-down views warped from the drone photos onto the ground "
                 "plane (sharp where the splats are blurred)."),

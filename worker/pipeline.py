@@ -83,7 +83,8 @@ class _PipelineConfigMethods:
             lambda_s=self.lambda_s,
             fusion=self.fusion,
             matching=MatchingConfig(
-                min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual
+                min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual,
+                ratio=self.match_ratio, tile_blur=self.match_tile_blur,
             ),
             render_size=self.render_size,
             ranking_size=self.ranking_size,
@@ -555,7 +556,7 @@ def _geofix(
     elif not checks:
         match = match_features(
             extract_local_features(final.render.image, final.render.mask, mcfg),
-            extract_local_features(tiles.tile_image(top, size), None, mcfg),
+            extract_local_features(tiles.tile_image(top, size), None, mcfg, tile=True),
             mcfg,
         )
         match = match if match.accepted(mcfg) else None

@@ -139,7 +139,6 @@ def _annotate(result, gallery, options, work_dir: Path, geojson_path: Path | Non
 
     from worker.geojson import feature_collection
     from worker.localize.match_picture import add_match_pictures
-    from worker.localize.matching_verification import MatchingConfig
     from worker.pipeline import GalleryTiles, PipelineConfig
     from worker.result import with_provenance, with_tile_geo
 
@@ -149,7 +148,7 @@ def _annotate(result, gallery, options, work_dir: Path, geojson_path: Path | Non
     wanted = {t.tile_id for it in result.iterations for t in it.ranking[:3]}
     result = add_match_pictures(
         result, work_dir, {t: gallery.image_path(t) for t in wanted if t in gallery},
-        MatchingConfig(min_inliers=cfg.min_inliers),
+        cfg.refinement().matching,
     )
     if geojson_path is not None:
         try:

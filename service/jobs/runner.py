@@ -37,7 +37,6 @@ from worker.evaluate import scene_record
 from worker.images import image_files
 from worker.localize.geofix import TileGeoRef
 from worker.localize.match_picture import add_match_pictures
-from worker.localize.matching_verification import MatchingConfig
 from worker.pipeline import PipelineConfig, localize_scene
 from worker.result import LocalizationResult, with_provenance, with_tile_geo
 
@@ -196,7 +195,7 @@ def _annotate(result: LocalizationResult, job_dir: Path, options: dict[str, Any]
     result = with_provenance(with_tile_geo(result, georef), asdict(cfg), extractor)
     try:
         return add_match_pictures(result, job_dir, {t: Path(m[4]) for t, m in meta.items()},
-                                  MatchingConfig(min_inliers=cfg.min_inliers),
+                                  cfg.refinement().matching,
                                   MATCH_PICTURES_PER_ITERATION)
     except Exception as exc:  # an illustration: the localization itself stands without it
         log.warning("match pictures failed", exc_info=True)

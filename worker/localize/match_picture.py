@@ -5,23 +5,27 @@ descriptors are those of matching verification
 (:func:`~worker.localize.matching_verification.extract_local_features`); the ratio test and the
 RANSAC similarity are re-run here with the same settings to get the inlier pairs themselves
 (``match_features`` returns only their count), so the inlier count drawn can differ by a few from
-the one the pipeline recorded: RANSAC is randomised. :func:`match_picture` is pure (arrays in,
-arrays out); :func:`add_match_pictures` writes them for a finished result into its work dir.
+the one the pipeline recorded: RANSAC is randomised. The matching itself is verification's
+(:func:`~worker.localize.matching_verification.fit_similarity`), tile blur included.
+:func:`match_picture` is pure (arrays in, arrays out); :func:`add_match_pictures` writes them
+for a finished result into its work dir.
 """
 
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
 import numpy as np
 
 from worker.localize.matching_verification import (
+    InlierPairs,
     LocalFeatures,
     MatchingConfig,
     extract_local_features,
+    fit_similarity,
 )
 from worker.result import LocalizationResult
 
@@ -31,38 +35,9 @@ _INLIER = (40, 230, 80)  # RGB
 _OUTLIER = (230, 60, 40)
 
 
-@dataclass(frozen=True)
-class InlierPairs:
-    render_pts: np.ndarray  # [N, 2] float32 render pixels of the inliers
-    tile_pts: np.ndarray  # [N, 2] float32 tile pixels, same order
-    matches: int  # ratio-test matches before RANSAC
-    similarity: np.ndarray | None  # [2, 3] render -> tile pixels
-
-    @property
-    def inliers(self) -> int:
-        return len(self.render_pts)
-
-
 def inlier_pairs(a: LocalFeatures, b: LocalFeatures, config: MatchingConfig) -> InlierPairs:
-    """Ratio-test matches of ``a`` onto ``b`` and the inliers of their RANSAC similarity, with
-    matching verification's thresholds."""
-    empty = np.zeros((0, 2), np.float32)
-    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
-        return InlierPairs(empty, empty, 0, None)
-    knn = cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
-    if len(good) < 3:
-        return InlierPairs(empty, empty, len(good), None)
-    src = a.keypoints[[m.queryIdx for m in good]]
-    dst = b.keypoints[[m.trainIdx for m in good]]
-    sim, inl = cv2.estimateAffinePartial2D(
-        src, dst, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
-        maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
-    )
-    if sim is None or inl is None:
-        return InlierPairs(empty, empty, len(good), None)
-    keep = inl.reshape(-1).astype(bool)
-    return InlierPairs(src[keep], dst[keep], len(good), sim.astype(np.float64))
+    """The inlier pairs of matching verification's own step (same thresholds and filters)."""
+    return fit_similarity(a, b, config)
 
 
 def _as_rgb_u8(image: np.ndarray) -> np.ndarray:
@@ -128,7 +103,9 @@ def match_picture(
     if t.shape[:2] != r.shape[:2]:
         t = cv2.resize(t, (r.shape[1], r.shape[0]), interpolation=cv2.INTER_AREA)
     pairs = inlier_pairs(
-        extract_local_features(r, mask, config), extract_local_features(t, None, config), config
+        extract_local_features(r, mask, config),
+        extract_local_features(t, None, config, tile=True),
+        config,
     )
     accepted = pairs.inliers >= config.min_inliers and pairs.similarity is not None
     verdict = "verified" if accepted else f"< N_m={config.min_inliers}"

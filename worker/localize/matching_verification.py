@@ -22,7 +22,7 @@ from worker.options import PAPER
 class MatchingConfig:
     min_inliers: int = PAPER["min_inliers"]  # N_m of the paper (worker.options.PAPER)
     max_features: int = 4000
-    ratio: float = 0.8
+    ratio: float = PAPER["match_ratio"]  # Lowe's ratio test (1: none)
     ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
     ransac_iters: int = 5000
     # Local contrast equalisation before SIFT (sun, season, soft renders); off in the paper.
@@ -30,6 +30,10 @@ class MatchingConfig:
     # Keep only mutual nearest neighbours: without it many render keypoints can match one tile
     # keypoint, and a similarity that shrinks the render onto it counts each as an inlier.
     mutual: bool = PAPER["match_mutual"]
+    # Gaussian blur (sigma in px at a 384 px tile) on the tile before SIFT: CPU splats render
+    # soft, and a sharp tile's descriptors then differ from the render's at the same place
+    # (bench/README.md, "Matching on real scenes"). 0: off, the paper.
+    tile_blur: float = PAPER["match_tile_blur"]
 
 
 @dataclass(frozen=True)
@@ -67,17 +71,25 @@ def _gray(image: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)
 
 
+BLUR_REFERENCE_PX = 384  # the tile size at which ``tile_blur`` is given
+
+
 def extract_local_features(
-    image: np.ndarray, mask: np.ndarray | None = None, config: MatchingConfig | None = None
+    image: np.ndarray, mask: np.ndarray | None = None, config: MatchingConfig | None = None,
+    *, tile: bool = False,
 ) -> LocalFeatures:
     """RootSIFT on an RGB (uint8 or float 0..1) or gray image.
 
-    ``mask`` excludes the empty (unrendered) areas of a render.
+    ``mask`` excludes the empty (unrendered) areas of a render; ``tile``: the image is a
+    satellite tile (``config.tile_blur`` applies).
     """
     config = config or MatchingConfig()
     sift = cv2.SIFT_create(nfeatures=config.max_features)
     m = None if mask is None else (np.asarray(mask) > 0).astype(np.uint8) * 255
     gray = _gray(image)
+    if tile and config.tile_blur > 0:
+        sigma = config.tile_blur * gray.shape[1] / BLUR_REFERENCE_PX
+        gray = cv2.GaussianBlur(gray, (0, 0), sigma)
     if config.clahe:
         gray = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(gray)
     kps, desc = sift.detectAndCompute(gray, m)
@@ -93,9 +105,36 @@ def match_features(
     a: LocalFeatures, b: LocalFeatures, config: MatchingConfig | None = None
 ) -> MatchResult:
     """Fit the similarity mapping ``a``'s pixels onto ``b``'s and count its inliers."""
+    pairs = fit_similarity(a, b, config)
+    if pairs.similarity is None or pairs.inliers == 0:
+        return MatchResult(0, pairs.matches, None, float("inf"))
+    sim = pairs.similarity
+    proj = pairs.render_pts @ sim[:, :2].T + sim[:, 2]
+    rms = float(np.sqrt(np.mean(np.sum((proj - pairs.tile_pts) ** 2, axis=1))))
+    return MatchResult(pairs.inliers, pairs.matches, sim, rms)
+
+
+@dataclass(frozen=True)
+class InlierPairs:
+    render_pts: np.ndarray  # [n, 2] inlier keypoints in the render
+    tile_pts: np.ndarray  # [n, 2] their matches in the tile
+    matches: int  # matches that passed the ratio (and mutual) test
+    similarity: np.ndarray | None
+
+    @property
+    def inliers(self) -> int:
+        return len(self.render_pts)
+
+
+def fit_similarity(
+    a: LocalFeatures, b: LocalFeatures, config: MatchingConfig | None = None
+) -> InlierPairs:
+    """Ratio-test (and mutual) matches of ``a`` onto ``b`` and the inliers of their RANSAC
+    similarity: the one matching step that verification and the match pictures share."""
     config = config or MatchingConfig()
+    empty = np.zeros((0, 2), np.float32)
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
-        return MatchResult(0, 0, None, float("inf"))
+        return InlierPairs(empty, empty, 0, None)
     matcher = cv2.BFMatcher(cv2.NORM_L2)
     knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
     good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
@@ -104,27 +143,17 @@ def match_features(
         nearest = {m.queryIdx: m.trainIdx for m in back}
         good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
     if len(good) < 3:
-        return MatchResult(0, len(good), None, float("inf"))
+        return InlierPairs(empty, empty, len(good), None)
     src = a.keypoints[[m.queryIdx for m in good]]
     dst = b.keypoints[[m.trainIdx for m in good]]
     sim, inl = cv2.estimateAffinePartial2D(
-        src,
-        dst,
-        method=cv2.RANSAC,
-        ransacReprojThreshold=config.ransac_px,
-        maxIters=config.ransac_iters,
-        confidence=0.999,
-        refineIters=10,
+        src, dst, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
+        maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
     )
     if sim is None or inl is None:
-        return MatchResult(0, len(good), None, float("inf"))
-    mask = inl.reshape(-1).astype(bool)
-    n = int(mask.sum())
-    if n == 0:
-        return MatchResult(0, len(good), None, float("inf"))
-    proj = src[mask] @ sim[:, :2].T + sim[:, 2]
-    rms = float(np.sqrt(np.mean(np.sum((proj - dst[mask]) ** 2, axis=1))))
-    return MatchResult(n, len(good), sim.astype(np.float64), rms)
+        return InlierPairs(empty, empty, len(good), None)
+    keep = inl.reshape(-1).astype(bool)
+    return InlierPairs(src[keep], dst[keep], len(good), sim.astype(np.float64))
 
 
 class TileFeatureCache:
@@ -138,7 +167,7 @@ class TileFeatureCache:
         if key in self._items:
             self._items.move_to_end(key)
             return self._items[key]
-        feats = extract_local_features(image_loader(), None, config)
+        feats = extract_local_features(image_loader(), None, config, tile=True)
         self._items[key] = feats
         if len(self._items) > self.capacity:
             self._items.popitem(last=False)
