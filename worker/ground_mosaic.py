@@ -138,9 +138,11 @@ class GroundMosaic:
             if not inside.any():
                 continue
             depth, ds = surface.depth(k, view.viewmat, K, img_w, img_h)
-            di = np.clip((v * ds).astype(int), 0, depth.shape[0] - 1)
-            dj = np.clip((u * ds).astype(int), 0, depth.shape[1] - 1)
-            seen = inside & (z <= depth[di, dj] * (1.0 + surface.config.occlusion_tol))
+            near = cv2.remap(np.minimum(depth, 1e30).astype(np.float32),
+                             (u * ds - 0.5).astype(np.float32).reshape(s, s),
+                             (v * ds - 0.5).astype(np.float32).reshape(s, s),
+                             cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1)
+            seen = inside & (z <= near * (1.0 + surface.config.occlusion_tol))
             if not seen.any():
                 continue
             centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]

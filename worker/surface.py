@@ -23,10 +23,11 @@ from worker.virtual_camera import VirtualCamera
 @dataclass(frozen=True)
 class SurfaceConfig:
     min_alpha: float = 0.5  # below it a pixel has no surface (height 0, no occluder)
-    depth_scale: float = 0.25  # drone-view depth maps at this fraction of the image size
+    depth_scale: float = 0.5  # drone-view depth maps at this fraction of the image size
     # A point is seen by a view when its depth is within this fraction of the view's own
-    # depth there (splat depth is soft at edges; a tight tolerance drops visible ground).
-    occlusion_tol: float = 0.03
+    # depth there: composited splat depth lies in front of an oblique surface by up to a few
+    # per cent (the nearest overlapping Gaussian wins), so a tight tolerance drops what is seen.
+    occlusion_tol: float = 0.06
 
 
 class SplatSurface:
