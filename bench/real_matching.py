@@ -43,8 +43,7 @@ def _views(record: Any, model: Any, variant: dict[str, Any]) -> list[tuple[str, 
     if "ortho" in variant["views"]:
         from worker.surface import SplatSurface
 
-        renderers["ortho"] = _ground_mosaic(record, size)
-        renderers["ortho"].surface = SplatSurface(model, record.camera.frame)
+        renderers["ortho"] = _ground_mosaic(record, size, SplatSurface(model, record.camera.frame))
     cam0 = record.camera
     for kind in variant["views"]:
         for f in variant["factors"]:

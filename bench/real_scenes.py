@@ -100,6 +100,8 @@ def scene_row(scene: Any, result: Any, seconds: float, gallery: Any) -> dict[str
         "wrong_tile": wrong_tile,
         "fix_error_m": err,
         "fix_error_frac": frac,
+        # a fix from a verified alignment has a small uncertainty; a tile centre half the side
+        "fix_uncertainty_m": None if result.location is None else result.location.uncertainty_m,
         "seconds": seconds,
         "timings": {k: round(v, 1) for k, v in result.timings.items()},
         "notes": result.notes,
@@ -108,14 +110,16 @@ def scene_row(scene: Any, result: Any, seconds: float, gallery: Any) -> dict[str
 
 def _print_rows(name: str, rows: list[dict[str, Any]]) -> None:
     print(f"\n### {name}\n")
-    print("| scene | rank | true inliers | best wrong (tile) | ratio | fix error m (of side) | s |")
-    print("| --- | --- | --- | --- | --- | --- | --- |")
+    print("| scene | rank | true inliers | best wrong (tile) | ratio | fix error m (of side) "
+          "| ± m | s |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         ratio = r["true_inliers"] / max(r["wrong_inliers"], 1)
         fix = ("–" if r["fix_error_m"] is None
                else f"{r['fix_error_m']:.1f} ({r['fix_error_frac']:.3f})")
         print(f"| {r['scene']} | {r['rank']} | {r['true_inliers']} | {r['wrong_inliers']} "
-              f"({r['wrong_tile']}) | {ratio:.1f} | {fix} | {r['seconds']:.0f} |")
+              f"({r['wrong_tile']}) | {ratio:.1f} | {fix} | {r.get('fix_uncertainty_m') or 0:.0f} "
+              f"| {r['seconds']:.0f} |")
     for r in rows:
         print(f"  {r['scene']}: {r['timings']}")
     sys.stdout.flush()

@@ -211,6 +211,7 @@ PAPER: dict[str, Any] = {
     "match_mutual": False,
     "match_ratio": 0.8,
     "match_tile_blur": 0.0,
+    "orthophoto": False,
     "fallback": "fused",
 }
 
@@ -287,6 +288,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("ground_mosaic", "bool", True,
            help="Also verify on top-down views warped from the drone photos onto the ground "
                 "plane (sharp where the splats are blurred)."),
+    Option("orthophoto", "bool", False,
+           help="Draw the ground mosaic on the splats' surface (heights, occlusion) instead of "
+                "the ground plane: a true orthophoto."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
     Option("fallback", "choice", "rrf", choices=("fused", "rrf"),

@@ -50,6 +50,7 @@ from worker.options import DEFAULTS, MODES, OPTIONS, PRESETS, resolve
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
 from worker.scene import SPLATS_RELPATH, SceneRecord, reconstruct_scene
 from worker.sfm import SfMConfig, SfMFailure
+from worker.surface import SplatSurface
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -368,7 +369,9 @@ def _initial_state(run: _Run, record: Any, renderer: SplatRenderer, extractor: A
     )
     full = cfg.mode == "full"  # only refinement and its re-rank verify the T=0 state
     factors = cfg.refinement().extent_factors
-    companions = [_ground_mosaic(record, cfg.render_size)] if full and cfg.ground_mosaic else []
+    surface = SplatSurface(renderer.model, record.camera.frame) if cfg.orthophoto else None
+    companions = ([_ground_mosaic(record, cfg.render_size, surface)]
+                  if full and cfg.ground_mosaic else [])
     views = wider_views(record.camera, renderer, factors) if full else []
     for mosaic in companions:
         m0 = mosaic.render(record.camera)
@@ -512,9 +515,10 @@ def _train_splats(
     return model
 
 
-def _ground_mosaic(record: Any, size: int) -> GroundMosaic:
+def _ground_mosaic(record: Any, size: int, surface: SplatSurface | None = None) -> GroundMosaic:
     return GroundMosaic(
-        [MosaicView(_read_rgb(v.path), v.viewmat, v.K) for v in record.views], size
+        [MosaicView(_read_rgb(v.path), v.viewmat, v.K) for v in record.views], size,
+        surface=surface,
     )
 
 
