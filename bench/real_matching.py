@@ -54,7 +54,11 @@ def _views(record: Any, model: Any, variant: dict[str, Any]) -> list[tuple[str, 
 
 def evaluate_variant(record: Any, model: Any, tiles: Any, candidates: list[str],
                      true_tile: str, variant: dict[str, Any]) -> dict[str, Any]:
-    from worker.localize.matching_verification import extract_local_features, match_features
+    from worker.localize.matching_verification import (
+        extract_local_features,
+        match_features,
+        match_views_pooled,
+    )
     from worker.pipeline import PipelineConfig
 
     mcfg = replace(PipelineConfig.from_options({}).refinement().matching, **variant["matching"])
@@ -63,8 +67,14 @@ def evaluate_variant(record: Any, model: Any, tiles: Any, candidates: list[str],
              for name, cam, r in _views(record, model, variant)]
     t_views = time.perf_counter() - t0
     best: dict[str, tuple[int, str, Any]] = {}
+    size = variant["size"]
     for tid in candidates:
-        tf = extract_local_features(tiles.tile_image(tid, variant["size"]), None, mcfg, tile=True)
+        tf = extract_local_features(tiles.tile_image(tid, size), None, mcfg, tile=True)
+        if mcfg.pool_views:  # one ground alignment over every view, as verification does
+            p = match_views_pooled([(vf, cam.pixel_to_plane_affine(size, size))
+                                    for _, cam, _, vf in views], tf, mcfg)
+            best[tid] = (p.result.inliers, views[p.view][0], (views[p.view][2], p.result))
+            continue
         for name, _cam, r, vf in views:
             m = match_features(vf, tf, mcfg)
             if tid not in best or m.inliers > best[tid][0]:

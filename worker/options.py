@@ -212,6 +212,7 @@ PAPER: dict[str, Any] = {
     "match_ratio": 0.8,
     "match_tile_blur": 0.0,
     "orthophoto": False,
+    "match_pool_views": False,
     "fallback": "fused",
 }
 
@@ -288,6 +289,9 @@ OPTIONS: tuple[Option, ...] = (
     Option("ground_mosaic", "bool", True,
            help="Also verify on top-down views warped from the drone photos onto the ground "
                 "plane (sharp where the splats are blurred)."),
+    Option("match_pool_views", "bool", False,
+           help="Verify a tile with one ground alignment fitted over the matches of every view "
+                "(distinct tile keypoints counted), not the best single view."),
     Option("orthophoto", "bool", False,
            help="Draw the ground mosaic on the splats' surface (heights, occlusion) instead of "
                 "the ground plane: a true orthophoto."),

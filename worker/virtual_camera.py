@@ -84,6 +84,12 @@ class VirtualCamera:
         ax = self.axes()
         return np.asarray(self.center_xy) + xc[:, None] * ax[0, :2] + yc[:, None] * ax[1, :2]
 
+    def pixel_to_plane_affine(self, width: int, height: int) -> np.ndarray:
+        """[2, 3] affine A with plane xy = A @ (u, v, 1): ``pixel_to_plane`` as a matrix."""
+        o, du, dv = self.pixel_to_plane(np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]]),
+                                        width, height)
+        return np.c_[du - o, dv - o, o]
+
     def plane_to_pixel(self, xy: np.ndarray, width: int, height: int) -> np.ndarray:
         xy = np.atleast_2d(np.asarray(xy, float)) - np.asarray(self.center_xy)
         K = self.K(width, height)

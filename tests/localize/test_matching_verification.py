@@ -81,3 +81,46 @@ def test_clahe_recovers_matches_across_a_flat_dark_exposure() -> None:
     m_eq = match_features(extract_local_features(dark, None, eq),
                           extract_local_features(img, None, eq), eq)  # fmt: skip
     assert m_eq.inliers > 1.2 * m_plain.inliers, (m_eq.inliers, m_plain.inliers)
+
+
+def _crop(world: np.ndarray, x0: int, side: int, out: int) -> tuple[np.ndarray, np.ndarray]:
+    """A square view of ``world`` and its [2, 3] view px -> world px affine."""
+    img = cv2.resize(world[x0:x0 + side, x0:x0 + side], (out, out), interpolation=cv2.INTER_AREA)
+    s = side / out
+    return img, np.array([[s, 0.0, x0], [0.0, s, x0]])
+
+
+def test_pooled_views_add_up_on_one_alignment_and_count_a_tile_keypoint_once() -> None:
+    from worker.localize.matching_verification import match_views_pooled
+
+    world = _texture(3)
+    cfg = MatchingConfig(min_inliers=8)
+    tile = world[150:450, 150:450]  # tile px = world px - 150
+    tf = extract_local_features(tile, None, cfg, tile=True)
+    views = [_crop(world, 100, 400, 300), _crop(world, 160, 280, 300)]
+    feats = [(extract_local_features(img, None, cfg), a) for img, a in views]
+    pooled = match_views_pooled(feats, tf, cfg)
+    singles = [match_features(f, tf, cfg).inliers for f, _ in feats]
+    assert pooled.result.inliers >= max(singles)
+    assert pooled.result.inliers <= sum(singles) + 5  # a tile keypoint counts once
+    assert sum(pooled.per_view) == pooled.result.inliers
+    # the similarity is the best view's render px -> tile px
+    img, a = views[pooled.view]
+    uv = np.array([[50.0, 60.0], [250.0, 200.0]])
+    want = uv @ a[:, :2].T + a[:, 2] - 150
+    got = uv @ pooled.result.similarity[:, :2].T + pooled.result.similarity[:, 2]
+    assert np.abs(got - want).max() < 1.5
+    # the same views against an unrelated tile stay far below
+    other = extract_local_features(_texture(4)[150:450, 150:450], None, cfg, tile=True)
+    assert match_views_pooled(feats, other, cfg).result.inliers < pooled.result.inliers / 5
+
+
+def test_tile_blur_applies_to_tiles_only() -> None:
+    img = _texture(5)[:300, :300]
+    cfg = MatchingConfig(tile_blur=3.0)
+    sharp = extract_local_features(img, None, cfg)
+    blurred = extract_local_features(img, None, cfg, tile=True)
+    assert len(blurred.keypoints) < 0.8 * len(sharp.keypoints)
+    off = MatchingConfig(tile_blur=0.0)
+    assert len(extract_local_features(img, None, off, tile=True).keypoints) == len(
+        sharp.keypoints)

@@ -34,6 +34,10 @@ class MatchingConfig:
     # soft, and a sharp tile's descriptors then differ from the render's at the same place
     # (bench/README.md, "Matching on real scenes"). 0: off, the paper.
     tile_blur: float = PAPER["match_tile_blur"]
+    # Fit one similarity from the scene's ground plane to the tile over the matches of every
+    # view (splat renders and mosaics at every extent) instead of taking the best single view:
+    # views of the right place agree on one alignment, random matches of a wrong tile do not.
+    pool_views: bool = PAPER["match_pool_views"]
 
 
 @dataclass(frozen=True)
@@ -135,13 +139,7 @@ def fit_similarity(
     empty = np.zeros((0, 2), np.float32)
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return InlierPairs(empty, empty, 0, None)
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
-    if config.mutual and good:
-        back = matcher.match(b.descriptors, a.descriptors)
-        nearest = {m.queryIdx: m.trainIdx for m in back}
-        good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
+    good = _good_matches(a, b, config)
     if len(good) < 3:
         return InlierPairs(empty, empty, len(good), None)
     src = a.keypoints[[m.queryIdx for m in good]]
@@ -172,3 +170,71 @@ class TileFeatureCache:
         if len(self._items) > self.capacity:
             self._items.popitem(last=False)
         return feats
+
+
+def _good_matches(a: LocalFeatures, b: LocalFeatures,
+                  config: MatchingConfig) -> list[cv2.DMatch]:
+    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
+        return []
+    matcher = cv2.BFMatcher(cv2.NORM_L2)
+    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
+    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    if config.mutual and good:
+        back = matcher.match(b.descriptors, a.descriptors)
+        nearest = {m.queryIdx: m.trainIdx for m in back}
+        good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
+    return good
+
+
+@dataclass(frozen=True)
+class PooledMatch:
+    """One plane -> tile alignment verified over several views."""
+
+    result: MatchResult  # inliers: distinct tile keypoints; similarity: render px of ``view``
+    view: int  # index of the view with the most inliers
+    per_view: tuple[int, ...]  # inliers each view contributed
+
+
+def match_views_pooled(
+    views: list[tuple[LocalFeatures, np.ndarray]], tile: LocalFeatures,
+    config: MatchingConfig | None = None,
+) -> PooledMatch:
+    """Match every view against ``tile`` and fit one similarity from the ground plane to the
+    tile over all their matches. ``views``: (features, [2, 3] render px -> plane affine) each.
+    A tile keypoint counts once however many views match it."""
+    config = config or MatchingConfig()
+    src, dst, tile_idx, view_idx = [], [], [], []
+    for k, (feats, to_plane) in enumerate(views):
+        good = _good_matches(feats, tile, config)
+        if not good:
+            continue
+        px = feats.keypoints[[m.queryIdx for m in good]].astype(np.float64)
+        src.append(px @ to_plane[:, :2].T + to_plane[:, 2])
+        dst.append(tile.keypoints[[m.trainIdx for m in good]])
+        tile_idx += [m.trainIdx for m in good]
+        view_idx += [k] * len(good)
+    none = PooledMatch(MatchResult(0, len(tile_idx), None, float("inf")), 0, (0,) * len(views))
+    if len(tile_idx) < 3:
+        return none
+    plane_pts = np.concatenate(src).astype(np.float32)
+    tile_pts = np.concatenate(dst).astype(np.float32)
+    sim, inl = cv2.estimateAffinePartial2D(
+        plane_pts, tile_pts, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
+        maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
+    )
+    if sim is None or inl is None or not inl.any():
+        return none
+    keep = inl.reshape(-1).astype(bool)
+    tiles_kept = np.asarray(tile_idx)[keep]
+    _, first = np.unique(tiles_kept, return_index=True)
+    views_kept = np.asarray(view_idx)[keep][first]
+    per_view = tuple(int((views_kept == k).sum()) for k in range(len(views)))
+    best = int(np.argmax(per_view))
+    # render px of the best view -> tile px: the plane similarity after that view's affine
+    a = views[best][1]
+    render_sim = np.c_[sim[:, :2] @ a[:, :2], sim[:, :2] @ a[:, 2] + sim[:, 2]]
+    proj = plane_pts[keep] @ sim[:, :2].T + sim[:, 2]
+    rms = float(np.sqrt(np.mean(np.sum((proj - tile_pts[keep]) ** 2, axis=1))))
+    n = len(first)
+    return PooledMatch(MatchResult(n, len(tile_idx), render_sim.astype(np.float64), rms), best,
+                       per_view)

@@ -30,6 +30,7 @@ from worker.localize.matching_verification import (
     TileFeatureCache,
     extract_local_features,
     match_features,
+    match_views_pooled,
 )
 from worker.localize.pose_verification import verify_pose
 from worker.options import PAPER
@@ -164,6 +165,11 @@ def verify_candidates(
             lambda tid=hit.tile_id: gallery.tile_image(tid, size),
             config.matching,
         )
+        if config.matching.pool_views:
+            pooled = match_views_pooled([(f, c.pixel_to_plane_affine(size, size))
+                                         for c, f in views], tile_feats, config.matching)
+            out.append(Verification(hit.tile_id, pooled.result, view=views[pooled.view][0]))
+            continue
         best: tuple[MatchResult, VirtualCamera] | None = None
         for cam, feats in views:
             m = match_features(feats, tile_feats, config.matching)
