@@ -91,6 +91,18 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     assert any("reused" in n for n in again.notes) and "train_s" not in again.timings
     assert [t.tile_id for t in again.ranking] == [t.tile_id for t in result.iterations[0].ranking]
 
+    # The orthophoto and pooled verification on the same splats: they run and verify.
+    ortho = localize_scene(
+        _scene_dir(town), tmp_path / "job",
+        {"mode": "full", "views": 20, "splat_iterations": 150, "iterations": 1,
+         "extent_factors": [1.0, 2.0], "orthophoto": True, "match_pool_views": True},
+        gallery=g, extractor=extractor,
+    )
+    mosaic = cv2.imread(str(tmp_path / "job" / "renders" / "T0_mosaic.png"))
+    assert mosaic is not None and mosaic.std() > 5
+    assert ortho.iterations[1].inliers and max(ortho.iterations[1].inliers.values()) > 0
+    assert ortho.location is not None
+
 
 def test_two_images_fall_back_to_the_drone_images(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     g, extractor = gallery
