@@ -98,7 +98,9 @@ def test_pooled_views_add_up_on_one_alignment_and_count_a_tile_keypoint_once() -
     tile = world[150:450, 150:450]  # tile px = world px - 150
     tf = extract_local_features(tile, None, cfg, tile=True)
     views = [_crop(world, 100, 400, 300), _crop(world, 160, 280, 300)]
-    feats = [(extract_local_features(img, None, cfg), a) for img, a in views]
+    # as a camera's pixel -> plane map does, the plane's y axis points up (a reflection)
+    flip = np.diag([1.0, -1.0])
+    feats = [(extract_local_features(img, None, cfg), flip @ a) for img, a in views]
     pooled = match_views_pooled(feats, tf, cfg)
     singles = [match_features(f, tf, cfg).inliers for f, _ in feats]
     assert pooled.result.inliers >= max(singles)

@@ -199,27 +199,34 @@ def match_views_pooled(
     views: list[tuple[LocalFeatures, np.ndarray]], tile: LocalFeatures,
     config: MatchingConfig | None = None,
 ) -> PooledMatch:
-    """Match every view against ``tile`` and fit one similarity from the ground plane to the
-    tile over all their matches. ``views``: (features, [2, 3] render px -> plane affine) each.
-    A tile keypoint counts once however many views match it."""
+    """Match every view against ``tile`` and fit one similarity over all their matches, each
+    view's keypoints carried onto the ground plane and into the first view's pixel frame.
+    ``views``: (features, [2, 3] render px -> plane affine) each. A tile keypoint counts once
+    however many views match it."""
     config = config or MatchingConfig()
+    if not views:
+        return PooledMatch(MatchResult(0, 0, None, float("inf")), 0, ())
+    # Pool in the first view's pixel frame, not the plane's: pixel -> plane flips the y axis,
+    # which a similarity (no reflection) cannot fit.
+    ref_inv = np.linalg.inv(np.vstack([views[0][1], [0.0, 0.0, 1.0]]))
+    to_ref = [(ref_inv @ np.vstack([a, [0.0, 0.0, 1.0]]))[:2] for _, a in views]
     src, dst, tile_idx, view_idx = [], [], [], []
-    for k, (feats, to_plane) in enumerate(views):
+    for k, (feats, _) in enumerate(views):
         good = _good_matches(feats, tile, config)
         if not good:
             continue
         px = feats.keypoints[[m.queryIdx for m in good]].astype(np.float64)
-        src.append(px @ to_plane[:, :2].T + to_plane[:, 2])
+        src.append(px @ to_ref[k][:, :2].T + to_ref[k][:, 2])
         dst.append(tile.keypoints[[m.trainIdx for m in good]])
         tile_idx += [m.trainIdx for m in good]
         view_idx += [k] * len(good)
     none = PooledMatch(MatchResult(0, len(tile_idx), None, float("inf")), 0, (0,) * len(views))
     if len(tile_idx) < 3:
         return none
-    plane_pts = np.concatenate(src).astype(np.float32)
+    ref_pts = np.concatenate(src).astype(np.float32)
     tile_pts = np.concatenate(dst).astype(np.float32)
     sim, inl = cv2.estimateAffinePartial2D(
-        plane_pts, tile_pts, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
+        ref_pts, tile_pts, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
         maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
     )
     if sim is None or inl is None or not inl.any():
@@ -230,10 +237,10 @@ def match_views_pooled(
     views_kept = np.asarray(view_idx)[keep][first]
     per_view = tuple(int((views_kept == k).sum()) for k in range(len(views)))
     best = int(np.argmax(per_view))
-    # render px of the best view -> tile px: the plane similarity after that view's affine
-    a = views[best][1]
+    # render px of the best view -> tile px: the pooled similarity after that view's map
+    a = to_ref[best]
     render_sim = np.c_[sim[:, :2] @ a[:, :2], sim[:, :2] @ a[:, 2] + sim[:, 2]]
-    proj = plane_pts[keep] @ sim[:, :2].T + sim[:, 2]
+    proj = ref_pts[keep] @ sim[:, :2].T + sim[:, 2]
     rms = float(np.sqrt(np.mean(np.sum((proj - tile_pts[keep]) ** 2, axis=1))))
     n = len(first)
     return PooledMatch(MatchResult(n, len(tile_idx), render_sim.astype(np.float64), rms), best,

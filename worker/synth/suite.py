@@ -64,6 +64,13 @@ SETTINGS: dict[str, SynthConfig] = {
     ),
     # Few, small images: 16 views at 192 px.
     "sparse-small": replace(_BASE, views=16, size=192),
+    # 40-120 m buildings seen from 150-300 m (a real SUES-200 scene): a plane mosaic smears
+    # them across the view. Appended last: the settings above keep their town slots.
+    "tall": replace(
+        _BASE,
+        town=TownConfig(building_height_m=(40.0, 120.0)),
+        orbit=OrbitConfig(alt_start_m=300.0, alt_end_m=150.0, pitch_deg=45.0),
+    ),
 }
 
 
