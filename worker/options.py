@@ -283,7 +283,7 @@ OPTIONS: tuple[Option, ...] = (
            help="Keep only mutual nearest-neighbour matches in matching verification."),
     Option("match_ratio", "float", 0.95, min=0.5, max=1.0,
            help="Lowe's ratio test of matching verification (1: none, mutual matches only)."),
-    Option("match_tile_blur", "float", 1.5, min=0.0, max=8.0, special={0: "off"},
+    Option("match_tile_blur", "float", 1.5, min=0.1, max=8.0, special={0: "off"},
            help="Blur tiles by this sigma (px at 384 px) before matching, to the sharpness of "
                 "CPU-trained renders."),
     Option("ground_mosaic", "bool", True,
