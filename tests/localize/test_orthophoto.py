@@ -13,6 +13,7 @@ import torch
 from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.splat.model import GaussianModel
 from worker.surface import SplatSurface
+from worker.synth.geometry import look_at
 from worker.virtual_camera import VirtualCamera
 
 BLOCK = 0.35  # half-width of the raised block, world units
@@ -46,24 +47,12 @@ def _scene(seed: int = 0) -> GaussianModel:
     return model
 
 
-def _look_at(centre: np.ndarray, target: np.ndarray) -> np.ndarray:
-    z = target - centre
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z])
-    T[:3, 3] = -T[:3, :3] @ centre
-    return T
-
-
 def _photos(model: GaussianModel, n: int = 6, size: int = 192) -> list[MosaicView]:
     K = np.array([[200.0, 0, size / 2], [0, 200.0, size / 2], [0, 0, 1]])
     views = []
     for ang in np.linspace(0, 2 * math.pi, n, endpoint=False):
         c = np.array([2.2 * math.cos(ang), 2.2 * math.sin(ang), 2.6])
-        vm = _look_at(c, np.zeros(3))
+        vm = look_at(c, np.zeros(3))
         with torch.no_grad():
             img, _, _ = model.render(torch.tensor(vm, dtype=torch.float32),
                                      torch.tensor(K, dtype=torch.float32), size, size)
@@ -119,7 +108,7 @@ def test_surface_heights_and_depths() -> None:
     assert abs(np.median(h[inner]) - BLOCK_H) < 0.05
     assert abs(np.median(h[outer])) < 0.05
     # a view straight down from 3 units above: the roof is 2.4 away, the ground 3
-    vm = _look_at(np.array([0.0, 0.001, 3.0]), np.zeros(3))
+    vm = look_at(np.array([0.0, 0.001, 3.0]), np.zeros(3))
     K = np.array([[100.0, 0, 32], [0, 100.0, 32], [0, 0, 1]])
     depth, scale = surf.depth(0, vm, K, 64, 64)
     assert scale == surf.config.depth_scale and depth.shape == (32, 32)
