@@ -370,9 +370,10 @@ def _initial_state(run: _Run, record: Any, renderer: SplatRenderer, extractor: A
     )
     full = cfg.mode == "full"  # only refinement and its re-rank verify the T=0 state
     factors = cfg.refinement().extent_factors
-    surface = SplatSurface(renderer.model, record.camera.frame) if cfg.orthophoto else None
-    companions = ([_ground_mosaic(record, cfg.render_size, surface)]
-                  if full and cfg.ground_mosaic else [])
+    companions = []
+    if full and cfg.ground_mosaic:
+        surface = SplatSurface(renderer.model, record.camera.frame) if cfg.orthophoto else None
+        companions = [_ground_mosaic(record, cfg.render_size, surface)]
     views = wider_views(record.camera, renderer, factors) if full else []
     for mosaic in companions:
         m0 = mosaic.render(record.camera)
