@@ -2,11 +2,10 @@
 
 What a person looks at to see why a candidate was accepted or rejected. The keypoints and
 descriptors are those of matching verification
-(:func:`~worker.localize.matching_verification.extract_local_features`); the ratio test and the
-RANSAC similarity are re-run here with the same settings to get the inlier pairs themselves
-(``match_features`` returns only their count), so the inlier count drawn can differ by a few from
-the one the pipeline recorded: RANSAC is randomised. The matching itself is verification's
-(:func:`~worker.localize.matching_verification.fit_similarity`), tile blur included.
+(:func:`~worker.localize.matching_verification.extract_local_features`); the matching is
+verification's own step (:func:`~worker.localize.matching_verification.fit_similarity`), re-run
+here to get the inlier pairs themselves, so the count drawn can differ by a few from the one the
+pipeline recorded: RANSAC is randomised.
 :func:`match_picture` is pure (arrays in, arrays out); :func:`add_match_pictures` writes them
 for a finished result into its work dir.
 """
@@ -22,7 +21,6 @@ import numpy as np
 
 from worker.localize.matching_verification import (
     InlierPairs,
-    LocalFeatures,
     MatchingConfig,
     extract_local_features,
     fit_similarity,
@@ -33,11 +31,6 @@ GAP_PX = 8
 HEADER_PX = 28
 _INLIER = (40, 230, 80)  # RGB
 _OUTLIER = (230, 60, 40)
-
-
-def inlier_pairs(a: LocalFeatures, b: LocalFeatures, config: MatchingConfig) -> InlierPairs:
-    """The inlier pairs of matching verification's own step (same thresholds and filters)."""
-    return fit_similarity(a, b, config)
 
 
 def _as_rgb_u8(image: np.ndarray) -> np.ndarray:
@@ -102,7 +95,7 @@ def match_picture(
     t = _as_rgb_u8(tile)
     if t.shape[:2] != r.shape[:2]:
         t = cv2.resize(t, (r.shape[1], r.shape[0]), interpolation=cv2.INTER_AREA)
-    pairs = inlier_pairs(
+    pairs = fit_similarity(
         extract_local_features(r, mask, config),
         extract_local_features(t, None, config, tile=True),
         config,
