@@ -110,7 +110,7 @@ def test_measured_configuration_is_the_default() -> None:
     assert (cfg.initial, cfg.extent_factors, cfg.margin, cfg.centre_window,
             cfg.drone_candidates, cfg.fallback, cfg.match_clahe, cfg.ground_mosaic,
             cfg.match_mutual, cfg.match_ratio, cfg.match_tile_blur) == (
-        "mean", (0.7, 1.0, 1.5, 2.0, 3.0, 4.0), 1.3, 0.4, True, "rrf", True, True, True, 0.95,
+        "mean", (0.7, 1.0, 1.5, 2.0, 3.0, 4.0), 1.3, 0, True, "rrf", True, True, True, 0.95,
         1.5)
 
 

@@ -274,9 +274,9 @@ OPTIONS: tuple[Option, ...] = (
                 "7's footprint."),
     Option("margin", "float", 1.3, min=0.0, max=10.0,
            help="Verified also needs this many times the best other candidate's inliers."),
-    Option("centre_window", "float", 0.4, min=0.05, max=5.0, special={0: "off"},
-           help="Verified also needs the scene centre within ± this fraction of the tile's "
-                "middle."),
+    Option("centre_window", "float", 0, min=0.05, max=5.0, special={0: "off"},
+           help="For galleries cut around their targets (University-1652, SUES-200): verified "
+                "also needs the scene centre within ± this fraction of the tile's middle."),
     Option("match_clahe", "bool", True,
            help="Equalise local contrast (CLAHE) of renders and tiles before matching."),
     Option("match_mutual", "bool", True,

@@ -27,7 +27,8 @@ from worker.errors import ReconstructionError, StageError
 from worker.geo import distance_m
 from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.ingest import IngestConfig, IngestError, ingest_images
-from worker.localize.geofix import TileGeoRef, convergence_point, locate
+from worker.localize.geofix import TileGeoRef, combine, convergence_point, locate
+from worker.localize.ground_consensus import containing_tile
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
     MatchingConfig,
@@ -253,7 +254,7 @@ def localize_scene(
     final = _refine(run, state0, renderer, extractor, tiles, cache, companions)
     run.timings["retrieve_s"] = time.perf_counter() - t0
     final, checks = _final_ranking(run, final, tiles, cache, drone_ranking)
-    location = _geofix(record, final, tiles, cfg, checks)
+    location, final = _geofix(record, final, tiles, cfg, checks)
     run.report("retrieving", 1.0, {"iteration": final.iteration})
     return run.result(cfg.mode, final.ranking, location)
 
@@ -540,39 +541,65 @@ def _geofix(
     tiles: GalleryTiles,
     cfg: PipelineConfig,
     checks: Sequence[Verification] = (),
-) -> GeoFix | None:
-    """Scene centre (where the drone views converge) → render pixel → top tile → lat/lon.
+) -> tuple[GeoFix | None, IterationState]:
+    """Scene centre (where the drone views converge) → render pixel → tile → lat/lon; and the
+    final state with the tile that contains the fix ranked first.
 
-    The render↔tile similarity of the top tile's verification (or a fresh match against the
-    final render) carries the centre into the tile; without a verified alignment only the tile
-    centre is known and the uncertainty says so.
+    Verified alignments that agree on the scene's ground position (a scene across tile
+    borders) each carry the centre into their tile and are weighed by inliers, whichever tiles
+    they are with. Without a verified alignment the top tile is matched afresh against the
+    final render (modes that verify nothing), or only its centre is known and the uncertainty
+    says so.
     """
     if not final.ranking:
-        return None
-    top = final.ranking[0].tile_id
-    ref = tiles.georef(top)
-    if ref is None:
-        return None
+        return None, final
     size = cfg.render_size
-    mcfg = cfg.refinement().matching
-    cam, match = final.camera, None
-    check = next((v for v in checks if v.tile_id == top), None)
-    if check is not None and check.verified and check.view is not None:
-        cam, match = check.view, check.match
-    elif not checks:
+    centre, spread = _scene_centre(record)
+    fixes = [(v, ref, _alignment_fix(v.view, v.match, ref, centre, spread, size))
+             for v in _agreeing(checks)
+             if v.view is not None and (ref := tiles.georef(v.tile_id)) is not None]
+    if fixes:
+        fix = combine([(f, v.match.inliers) for v, _, f in fixes])
+        top = containing_tile((fix.lat, fix.lon), [(v.tile_id, ref) for v, ref, _ in fixes])
+        top = top or fixes[0][0].tile_id
+        ranking = sorted(final.ranking, key=lambda h: h.tile_id != top)  # stable: top first
+        return fix, replace(final, ranking=ranking)
+    top_id = final.ranking[0].tile_id
+    ref = tiles.georef(top_id)
+    if ref is None:
+        return None, final
+    match = None
+    if not checks:
+        mcfg = cfg.refinement().matching
         match = match_features(
             extract_local_features(final.render.image, final.render.mask, mcfg),
-            extract_local_features(tiles.tile_image(top, size), None, mcfg, tile=True),
+            extract_local_features(tiles.tile_image(top_id, size), None, mcfg, tile=True),
             mcfg,
         )
         match = match if match.accepted(mcfg) else None
-    x, spread = _scene_centre(record)
-    xy = cam.world_to_plane(x[None])[0, :2]
+    return _alignment_fix(final.camera, match, ref, centre, spread, size), final
+
+
+def _agreeing(checks: Sequence[Verification]) -> list[Verification]:
+    """The verified alignments that agree with the best-backed one, strongest first."""
+    verified = sorted((v for v in checks if v.verified),
+                      key=lambda v: (-v.backing, -v.match.inliers))
+    if not verified:
+        return []
+    best = verified[0]
+    return [best] + [
+        v for v in verified[1:]
+        if best.placement is not None and v.placement is not None
+        and v.placement.agrees(best.placement)
+    ]
+
+
+def _alignment_fix(cam: VirtualCamera, match: Any, ref: TileGeoRef, centre: np.ndarray,
+                   spread: float, size: int) -> GeoFix:
+    """The scene centre carried through one render→tile alignment (None: the tile centre)."""
+    xy = cam.world_to_plane(centre[None])[0, :2]
     pixel = cam.plane_to_pixel(xy[None], size, size)[0]
     if match is None:
         return locate((float(pixel[0]), float(pixel[1])), None, ref, (size, size))
-    spread_px = spread * size / cam.extent_w
-    return locate(
-        (float(pixel[0]), float(pixel[1])), match.similarity, ref, (size, size), match.rms_px,
-        spread_px,
-    )
+    return locate((float(pixel[0]), float(pixel[1])), match.similarity, ref, (size, size),
+                  match.rms_px, spread * size / cam.extent_w)

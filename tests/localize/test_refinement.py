@@ -13,7 +13,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from worker.localize.matching_verification import TileFeatureCache
+from worker.localize.geofix import TileGeoRef
+from worker.localize.matching_verification import MatchingConfig, TileFeatureCache
 from worker.localize.refinement import (
     Hit,
     IterationState,
@@ -49,11 +50,20 @@ class IdealRenderer:
 
 
 class MemoryGallery:
-    """Exact inner-product search over tiles held in memory."""
+    """Exact inner-product search over tiles held in memory, north-up at known town xy."""
 
-    def __init__(self, ids: list[str], images: list[np.ndarray], extractor) -> None:  # type: ignore[no-untyped-def]
+    def __init__(self, ids: list[str], images: list[np.ndarray], extractor,  # type: ignore[no-untyped-def]
+                 centres: dict[str, tuple[float, float]] | None = None) -> None:
         self.ids, self.images = ids, dict(zip(ids, images, strict=True))
         self.vectors = extractor.extract(images)
+        self.centres = centres or {}
+
+    def georef(self, tile_id: str) -> TileGeoRef | None:
+        from worker.synth.geometry import xy_to_latlon
+
+        if tile_id not in self.centres:
+            return None
+        return TileGeoRef(*xy_to_latlon(*self.centres[tile_id]), EXTENT)
 
     def search(self, vectors: np.ndarray, k: int) -> list[list[Hit]]:
         scores = np.atleast_2d(vectors) @ self.vectors.T
@@ -79,7 +89,7 @@ def world():  # type: ignore[no-untyped-def]
     images = [render_topdown(town, centres[t], EXTENT, SIZE, 0.0, SATELLITE_LIGHTING) for t in ids]
     extractor = get_extractor("offline")
     extractor.fit(images)
-    return town, true_xy, MemoryGallery(ids, images, extractor), extractor
+    return town, true_xy, MemoryGallery(ids, images, extractor, centres), extractor
 
 
 def _start(town, extractor, gallery, camera: VirtualCamera) -> IterationState:  # type: ignore[no-untyped-def]
@@ -234,3 +244,58 @@ def test_companion_views_verify_what_a_blurred_render_cannot(world) -> None:  # 
     bare = replace(states[1], views=[], checks=None)
     assert "true" not in [v.tile_id for v in checks if not v.verified]
     assert not any(v.verified for v in verify_candidates(bare, gallery, TileFeatureCache(), cfg))
+
+
+def test_tiles_that_share_the_scene_back_each_other(world) -> None:  # type: ignore[no-untyped-def]
+    # A grid-cut map: the scene straddles the border of two tiles, each showing half of it. Both
+    # alignments put the scene at the same ground position, so neither vetoes the other by the
+    # margin (the old rule verified the stronger alone), and the tile holding the centre is found from the
+    # fix. A strong alignment elsewhere still out-votes them.
+    from worker.features import get_extractor
+    from worker.localize.ground_consensus import containing_tile, support
+    from worker.synth import SATELLITE_LIGHTING, render_topdown
+    from worker.synth.geometry import latlon_to_xy
+
+    town, true_xy, _, _ = world
+    west, east = (true_xy[0] - 70.0, true_xy[1]), (true_xy[0] + 170.0, true_xy[1])  # 240 m apart
+    centres = {"west": west, "east": east, "far": (-250.0, 200.0)}
+    ids = list(centres)
+    images = [render_topdown(town, centres[t], EXTENT, SIZE, 0.0, SATELLITE_LIGHTING) for t in ids]
+    extractor = get_extractor("offline")
+    extractor.fit(images)
+    gallery = MemoryGallery(ids, images, extractor, centres)
+    scene_xy = (true_xy[0] + 40.0, true_xy[1] + 5.0)  # 10 m west of the border: in "west"
+    cam = VirtualCamera(np.eye(4), scene_xy, 0.3, EXTENT, EXTENT, 100.0)
+    state = _start(town, extractor, gallery, cam)
+    state.extra = [Hit(t, 0.0) for t in ids]
+    state.centre_xy = np.array(scene_xy)
+    cfg = RefinementConfig(render_size=SIZE, margin=1.3, matching=MatchingConfig(min_inliers=8))
+    checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
+    w, e = checks["west"], checks["east"]
+    print({t: (v.match.inliers, v.backing, v.reason) for t, v in checks.items()})
+    assert w.match.inliers >= 20 and e.match.inliers >= 20
+    assert w.verified and e.verified, (w.reason, e.reason)
+    assert w.placement is not None and e.placement is not None and w.placement.agrees(e.placement)
+    assert w.backing == e.backing == w.match.inliers + e.match.inliers
+    # Where the alignments put the scene centre: within a few metres of the truth, in "west".
+    for v in (w, e):
+        got = latlon_to_xy(*_centre_latlon(v, state, gallery))
+        assert math.dist(got, scene_xy) < 3.0, (v.tile_id, got)
+    refs = [(t, gallery.georef(t)) for t in ids]
+    assert containing_tile(_centre_latlon(e, state, gallery), refs) == "west"
+    # The same alignment moved 60 m away disagrees: it becomes the other's rival.
+    moved = replace(e.placement, centre_en=e.placement.centre_en + 60.0)
+    counts = [w.match.inliers, e.match.inliers]
+    assert support([w.placement, moved], counts, [True, True]) == (counts, counts[::-1])
+    assert support([w.placement, e.placement], counts, [True, True]) == ([sum(counts)] * 2, [0, 0])
+    # Without a geo-reference an alignment agrees with nothing but itself.
+    assert support([w.placement, None], counts, [True, True]) == (counts, counts[::-1])
+
+
+def _centre_latlon(v, state, gallery) -> tuple[float, float]:  # type: ignore[no-untyped-def]
+    from worker.geo import tile_pixel_to_latlon
+
+    ref = gallery.georef(v.tile_id)
+    px = v.view.plane_to_pixel(state.centre_xy[None], SIZE, SIZE)[0]
+    u, w = v.match.similarity[:, :2] @ px + v.match.similarity[:, 2]
+    return tile_pixel_to_latlon(float(u), float(w), SIZE, SIZE, ref.lat, ref.lon, ref.extent_m)

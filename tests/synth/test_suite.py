@@ -72,3 +72,43 @@ def test_suite_has_at_least_six_settings_and_disjoint_seed_sets() -> None:
     assert setting("low-orbit", 9).seed == 9
     with pytest.raises(ValueError, match="unknown suite setting"):
         setting("nope", 1)
+
+
+def test_grid_layout_cuts_the_whole_town_and_the_target_may_sit_anywhere() -> None:
+    cfg = SynthConfig(scenes=2, seed=5, views=3, size=64, layout="grid", grid_stride=0.5,
+                      town=SMALL, tile_extent_m=120.0, target_region=0.9)  # fmt: skip
+    data = generate(cfg)
+    centres = np.array([t.center_xy for t in data.tiles])
+    steps = np.unique(np.round(np.diff(np.unique(centres[:, 0])), 6))
+    assert steps.tolist() == [60.0]  # a regular grid at the stride
+    assert len(data.tiles) >= 36 and len({t.tile_id for t in data.tiles}) == len(data.tiles)
+    for sc in data.scenes:
+        true = next(t for t in data.tiles if t.scene_id == sc.scene_id)
+        assert true.tile_id == sc.scene_id
+        off = np.max(np.abs(sc.target_xyz[:2] - np.asarray(true.center_xy)))
+        # its tile is the one whose middle is nearest, wherever in the tile the target sits
+        assert off <= 0.5 * 60.0 + 1e-6
+        others = [np.max(np.abs(sc.target_xyz[:2] - np.asarray(t.center_xy)))
+                  for t in data.tiles if t is not true]
+        assert min(others) >= off
+    assert extra_distractors(cfg, 5) == []  # a grid already covers its town
+    with pytest.raises(ValueError, match="layout"):
+        SynthConfig(layout="spiral")
+
+
+def test_relief_raises_the_ground_and_buildings_stay_level() -> None:
+    flat = make_town(3, SMALL)
+    hilly = make_town(3, replace(SMALL, relief_m=20.0, relief_scale_m=150.0))
+    assert flat.terrain is None and hilly.terrain is not None
+    assert 39.0 < float(np.ptp(hilly.terrain)) <= 40.0 + 1e-3  # ± 20 m
+    ground = hilly.building_id < 0
+    np.testing.assert_allclose(hilly.height[ground] - hilly.terrain[ground], flat.height[ground],
+                               atol=1e-4)  # fmt: skip
+    b = hilly.buildings[0]
+    roof = hilly.building_id == b["id"]
+    assert float(np.ptp(hilly.height[roof])) < float(np.ptp(flat.height[roof])) + 1e-4
+    # The drone orbits the target on the ground, not at z = 0.
+    cfg = SynthConfig(scenes=1, seed=3, views=3, size=64, distractors=1, town=hilly.config,
+                      tile_extent_m=120.0)  # fmt: skip
+    target = generate(cfg).scenes[0].target_xyz
+    assert target[2] == pytest.approx(hilly.ground_at(target[0], target[1]))

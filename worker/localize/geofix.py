@@ -4,6 +4,8 @@ The scene centre is the point the drone views converge on (least squares over th
 dropped onto the ground plane. It maps into the top tile through two known transforms: the final
 orthographic camera takes it to a render pixel, and the render↔tile similarity fitted by matching
 verification takes that pixel to a tile pixel, which the tile's geo-reference turns into lat/lon.
+Where several tiles' alignments agree on the scene's ground position (a grid-cut map, the scene
+across tile borders), each gives a fix and :func:`combine` weighs them by their inliers.
 
 Uncertainty (1-σ-like radius in metres) adds the RANSAC residual of the alignment and the spread of
 the view convergence, both converted to metres at the tile's ground resolution. Without a verified
@@ -13,11 +15,12 @@ alignment the tile centre is all we know, so the radius is half the tile diagona
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-from worker.geo import tile_pixel_to_latlon
+from worker.geo import latlon_to_offset, offset_to_latlon, tile_pixel_to_latlon
 from worker.result import GeoFix
 
 
@@ -94,3 +97,20 @@ def locate(
     )
     sigma_px = math.hypot(alignment_rms_px, centre_spread_px * scale)
     return GeoFix(lat, lon, max(sigma_px, 1.0) * m_per_px)
+
+
+def combine(fixes: Sequence[tuple[GeoFix, float]]) -> GeoFix:
+    """One fix from the fixes of agreeing alignments (each with its weight, e.g. its inliers):
+    their weighted mean; the uncertainty is the larger of their weighted uncertainty and their
+    weighted spread about the mean, so alignments that disagree by metres say so."""
+    if not fixes:
+        raise ValueError("no fixes to combine")
+    lat0, lon0 = fixes[0][0].lat, fixes[0][0].lon
+    w = np.array([max(float(wt), 1e-9) for _, wt in fixes])
+    w = w / w.sum()
+    en = np.array([latlon_to_offset(lat0, lon0, f.lat, f.lon) for f, _ in fixes])
+    mean = w @ en
+    spread = math.sqrt(float(w @ np.sum((en - mean) ** 2, axis=1)))
+    sigma = float(w @ np.array([f.uncertainty_m for f, _ in fixes]))
+    lat, lon = offset_to_latlon(lat0, lon0, float(mean[0]), float(mean[1]))
+    return GeoFix(lat, lon, max(sigma, spread))

@@ -24,6 +24,8 @@ import numpy as np
 
 from worker.localize.candidate_camera import camera_from_alignment
 from worker.localize.consistency_fusion import FusionMode, fuse
+from worker.localize.geofix import TileGeoRef
+from worker.localize.ground_consensus import GroundPlacement, place, support
 from worker.localize.matching_verification import (
     MatchingConfig,
     MatchResult,
@@ -66,6 +68,9 @@ class TileGallery(Protocol):
 
     def tile_image(self, tile_id: str, size: int) -> np.ndarray: ...
 
+    # None: the tile has no geo-reference; its alignments then agree with no other tile's.
+    def georef(self, tile_id: str) -> TileGeoRef | None: ...
+
 
 @dataclass(frozen=True)
 class RefinementConfig:
@@ -84,12 +89,13 @@ class RefinementConfig:
     # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
     # multiples of its extent, each tile keeping the one it matches best.
     extent_factors: tuple[float, ...] = PAPER["extent_factors"]
-    # A tile verifies when it has >= N_m inliers and >= margin x the most inliers of any other
-    # candidate (0: the paper's fixed count alone).
+    # A tile verifies when it has >= N_m inliers and, with the tiles whose alignments put the
+    # scene at the same ground position, >= margin x the most inliers of any alignment that
+    # puts it elsewhere (0: the paper's fixed count alone).
     margin: float = PAPER["margin"]
-    # Gallery tiles are cut around their target (University-1652, SUES-200): a verified tile
-    # must show the scene centre within this half-width of its middle (fraction of the tile; 0.5
-    # = anywhere inside it). None: not checked (the paper).
+    # For galleries cut around their target (University-1652, SUES-200), declared by the
+    # data-set layout: a verified tile must show the scene centre within this half-width of its
+    # middle (fraction of the tile; 0.5 = anywhere inside it). None: not checked.
     centre_window: float | None = None
 
 
@@ -131,6 +137,8 @@ class Verification:
     reason: str = ""
     view: VirtualCamera | None = None  # the camera of the render that matched best
     verified: bool = False  # matching verification passed (count and margin)
+    placement: GroundPlacement | None = None  # where the alignment puts the scene
+    backing: int = 0  # inliers of the alignments that agree with it, its own included
 
 
 def wider_views(
@@ -177,20 +185,29 @@ def verify_candidates(
                 best = (m, cam)
         assert best is not None
         out.append(Verification(hit.tile_id, best[0], view=best[1]))
-    # The scene-centre check first: the margin is then taken over the plausible candidates only,
-    # so a neighbour tile that shares half the scene cannot veto the one cut around it.
+    # The scene-centre window (an option a data-set layout may declare) first; then each tile
+    # is weighed against the alignments that put the scene elsewhere on the ground, while those
+    # that agree with it (neighbour tiles of a grid sharing the scene) back it.
     plausible = [_centre_check(v, state, config, size) for v in out]
     counts = [v.match.inliers if ok == "" else 0 for v, ok in zip(out, plausible, strict=True)]
+    placements = _placements(out, state, gallery, size)
+    backing, rivals = support(
+        placements, counts, [ok == "" and v.match.accepted(config.matching)
+                             for v, ok in zip(out, plausible, strict=True)],
+    )
     for i, v in enumerate(out):
-        others = max((c for j, c in enumerate(counts) if j != i), default=0)
+        v.placement, v.backing = placements[i], backing[i]
         if not v.match.accepted(config.matching):
             v.reason = f"{v.match.inliers} inliers < N_m={config.matching.min_inliers}"
             continue
         if plausible[i]:
             v.reason = plausible[i]
             continue
-        if v.match.inliers < config.margin * others:
-            v.reason = f"{v.match.inliers} inliers < {config.margin:g} x {others} (best other)"
+        if backing[i] < config.margin * rivals[i]:
+            agreeing = (f" (with the tiles that agree: {backing[i]})"
+                        if backing[i] > counts[i] else "")
+            v.reason = (f"{v.match.inliers} inliers{agreeing} < {config.margin:g} x {rivals[i]} "
+                        "(best alignment elsewhere)")
             continue
         assert v.view is not None and v.match.similarity is not None
         try:
@@ -211,6 +228,28 @@ def verify_candidates(
         else:
             v.reason = f"pose check failed: Δd={check.delta_d:.2f}, Δθ={check.delta_theta_deg:.1f}°"
     return out
+
+
+def _placements(out: Sequence[Verification], state: IterationState, gallery: TileGallery,
+                size: int) -> list[GroundPlacement | None]:
+    """Where each alignment puts the scene on the ground (None: no alignment or no
+    geo-reference), in one frame for the whole gallery."""
+    refs = [gallery.georef(v.tile_id) if v.match.similarity is not None else None for v in out]
+    origin = next(((r.lat, r.lon) for r in refs if r is not None), None)
+    if origin is None:
+        return [None] * len(out)
+    centre = np.asarray(state.centre_xy if state.centre_xy is not None
+                        else state.camera.center_xy, dtype=np.float64)
+    # The probe is a scene point, not a pixel offset: views at other extents must agree on it.
+    probe = centre + np.array([0.25 * state.camera.extent_w, 0.0])
+    placements: list[GroundPlacement | None] = []
+    for v, ref in zip(out, refs, strict=True):
+        if ref is None or v.view is None or v.match.similarity is None:
+            placements.append(None)
+            continue
+        px = v.view.plane_to_pixel(np.stack([centre, probe]), size, size)
+        placements.append(place(v.match.similarity, px[0], px[1], ref, size, origin))
+    return placements
 
 
 def _centre_check(

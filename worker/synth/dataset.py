@@ -62,12 +62,21 @@ class SynthConfig:
     satellite_lighting: Lighting = SATELLITE_LIGHTING
     jpeg_quality: int = 92
     satellite_season: float = 0.0  # vegetation shift of the satellite imagery, 0..1
+    # "centred": each true tile is cut around its target (offset by ``tile_jitter``), plus
+    # ``distractors`` placed at random, as University-1652 is cut. "grid": the whole town cut
+    # on a regular grid of ``tile_extent_m`` every ``grid_stride`` x the extent from a random
+    # origin, as a user's map is; a scene's true tile is the one whose middle is nearest its
+    # target, which lies anywhere in it (``distractors`` and ``tile_jitter`` unused).
+    layout: str = "centred"
+    grid_stride: float = 1.0
 
     def __post_init__(self) -> None:
         if self.scenes < 1 or self.views < 2 or self.size < 32 or self.distractors < 0:
             raise ValueError(
                 f"need scenes >= 1, views >= 2, size >= 32, distractors >= 0; got {self}"
             )
+        if self.layout not in ("centred", "grid") or not 0.1 <= self.grid_stride <= 1.0:
+            raise ValueError(f"layout must be centred or grid, grid_stride in 0.1..1; got {self}")
 
 
 @dataclass
@@ -108,11 +117,13 @@ def _pick_targets(town: Town, cfg: SynthConfig, rng: np.random.Generator) -> lis
     cands = [c for c in cands if np.all(np.abs(c) <= lim)]
     rng.shuffle(cands)
     out: list[np.ndarray] = []
+    # On a grid, targets this far apart can never share their nearest tile.
+    sep = max(0.75, np.sqrt(2) * cfg.grid_stride if cfg.layout == "grid" else 0.0)
     for c in cands:
-        if all(np.linalg.norm(c - o) >= 0.75 * cfg.tile_extent_m for o in out):
+        if all(np.linalg.norm(c - o) >= sep * cfg.tile_extent_m for o in out):
             out.append(c)
         if len(out) == cfg.scenes:
-            return [np.array([c[0], c[1], 0.0]) for c in out]
+            return [np.array([c[0], c[1], town.ground_at(c[0], c[1])]) for c in out]
     raise ValueError(
         f"town seed {cfg.seed} fits only {len(out)} well-separated targets, {cfg.scenes} asked"
     )
@@ -132,18 +143,12 @@ def generate(cfg: SynthConfig) -> SynthData:
     ext = cfg.tile_extent_m
     sat_town = season_shift(town, cfg.satellite_season)
 
-    scenes: list[SynthScene] = []
+    scenes = [_scene(town, cfg, target, s, K, orbit) for s, target in enumerate(targets)]
+    if cfg.layout == "grid":
+        return SynthData(cfg, town, *_grid_gallery(town, sat_town, cfg, scenes, rng))
     tiles: list[SynthTile] = []
-    for s, target in enumerate(targets):
-        sid = ids[s]
-        vms = orbit_viewmats(target, orbit)
-        images = [
-            render_perspective(
-                town, vm, K, cfg.size, cfg.size, cfg.drone_lighting, noise_seed=s * 1000 + k
-            )
-            for k, vm in enumerate(vms)
-        ]
-        scenes.append(SynthScene(sid, target, vms, K, cfg.size, cfg.size, images))
+    for s, (target, sc) in enumerate(zip(targets, scenes, strict=True)):
+        sc.scene_id = sid = ids[s]
         c = target[:2] + rng.uniform(-1, 1, 2) * cfg.tile_jitter * ext
         img = render_topdown(sat_town, (c[0], c[1]), ext, sat_size, 0.0, cfg.satellite_lighting, s)
         tiles.append(SynthTile(sid, (float(c[0]), float(c[1])), ext, img, sid))
@@ -173,10 +178,58 @@ def generate(cfg: SynthConfig) -> SynthData:
     return SynthData(cfg, town, scenes, tiles)
 
 
+def _scene(town: Town, cfg: SynthConfig, target: np.ndarray, s: int, K: np.ndarray,
+           orbit: OrbitConfig) -> SynthScene:
+    """The drone orbit of one target (its id is set with its tile)."""
+    vms = orbit_viewmats(target, orbit)
+    images = [
+        render_perspective(
+            town, vm, K, cfg.size, cfg.size, cfg.drone_lighting, noise_seed=s * 1000 + k
+        )
+        for k, vm in enumerate(vms)
+    ]
+    return SynthScene("", target, vms, K, cfg.size, cfg.size, images)
+
+
+def grid_centres(town: Town, cfg: SynthConfig, rng: np.random.Generator) -> np.ndarray:
+    """[N, 2] tile centres of a regular grid over the town from a random origin."""
+    ext, step = cfg.tile_extent_m, cfg.grid_stride * cfg.tile_extent_m
+    xmin, xmax, ymin, ymax = town.extent
+    ox, oy = rng.uniform(0, step, 2)
+    xs = np.arange(xmin + ext / 2 + ox, xmax - ext / 2 + 1e-6, step)
+    ys = np.arange(ymin + ext / 2 + oy, ymax - ext / 2 + 1e-6, step)
+    return np.array([(x, y) for y in ys for x in xs], float)
+
+
+def _grid_gallery(town: Town, sat_town: Town, cfg: SynthConfig, scenes: list[SynthScene],
+                  rng: np.random.Generator) -> tuple[list[SynthScene], list[SynthTile]]:
+    """Cut the town on a grid; each scene takes the id of the tile nearest its target."""
+    centres = grid_centres(town, cfg, rng)
+    ids = [f"{i + 1:04d}" for i in rng.permutation(len(centres))]
+    owner: dict[int, str] = {}
+    for sc in scenes:
+        near = int(np.argmin(np.max(np.abs(centres - sc.target_xyz[:2]), axis=1)))
+        if near in owner:
+            raise ValueError(f"town seed {cfg.seed}: two targets share grid tile {ids[near]}")
+        sc.scene_id = owner[near] = ids[near]
+    size = cfg.sat_size or cfg.size
+    tiles = [
+        SynthTile(ids[i], (float(c[0]), float(c[1])), cfg.tile_extent_m,
+                  render_topdown(sat_town, (c[0], c[1]), cfg.tile_extent_m, size, 0.0,
+                                 cfg.satellite_lighting, 100 + i),
+                  owner.get(i))
+        for i, c in enumerate(centres)
+    ]
+    return scenes, tiles
+
+
 def extra_distractors(cfg: SynthConfig, n: int) -> list[SynthTile]:
     """``n`` more distractor tiles of the town of ``cfg`` (ids ``x0001``...), clear of its
     targets like the others; the scenes and tiles of :func:`generate` are untouched, so a gallery
-    can grow without re-rendering (or renaming) any drone scene."""
+    can grow without re-rendering (or renaming) any drone scene. A grid already covers its
+    whole town: none."""
+    if cfg.layout == "grid":
+        return []
     town = make_town(cfg.seed, cfg.town)
     targets = _pick_targets(town, cfg, np.random.default_rng([cfg.seed, 1652]))
     rng = np.random.default_rng([cfg.seed, 1652, 2])
@@ -208,7 +261,7 @@ def ground_truth(data: SynthData) -> dict:
             "tile_id": sc.scene_id,
             "target_xy": [x, y],
             "target_latlon": [lat, lon],
-            "ground_z": 0.0,
+            "ground_z": float(sc.target_xyz[2]),
             "up": [0.0, 0.0, 1.0],
             "camera": {
                 "model": "PINHOLE",

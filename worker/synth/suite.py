@@ -2,9 +2,10 @@
 
 Each setting turns one knob that broke us on imagery we did not make: tile extent against the
 orbited area, sun and season between drone and satellite, texture statistics, building heights,
-flight altitude and tilt, view count and image size. Every setting also offsets the true tile's
-centre from the target by up to a quarter of its extent, so a fix snapped to a tile centre
-cannot score. Methods are chosen on the ``dev`` seeds and reported on the ``report`` seeds; no
+flight altitude and tilt, view count and image size, terrain relief, and maps cut on a regular
+grid. Every centred setting offsets the true tile's centre from the target by up to a quarter of
+its extent, and the grid settings put the target anywhere in its tile, so a fix snapped to a
+tile centre cannot score. Methods are chosen on the ``dev`` seeds and reported on the ``report`` seeds; no
 setting's numbers were looked at before the knobs were fixed here.
 """
 
@@ -71,6 +72,19 @@ SETTINGS: dict[str, SynthConfig] = {
         town=TownConfig(building_height_m=(40.0, 120.0)),
         orbit=OrbitConfig(alt_start_m=300.0, alt_end_m=150.0, pitch_deg=45.0),
     ),
+    # A map cut on a regular grid, as a user's is: the target lies anywhere in its tile, often
+    # near a border, and neighbouring tiles show the rest of the scene.
+    "grid": replace(
+        _BASE, layout="grid", grid_stride=1.0, target_region=0.5,
+        town=TownConfig(size_m=1600.0, urban_half_m=560.0),
+    ),
+    # The same with tiles every half side: each point lies in four tiles.
+    "grid-overlap": replace(
+        _BASE, layout="grid", grid_stride=0.5, target_region=0.5,
+        town=TownConfig(size_m=1600.0, urban_half_m=560.0),
+    ),
+    # Hills of ±30 m under the town (real towns are not flat): no single ground plane.
+    "hills": replace(_BASE, town=TownConfig(relief_m=30.0, relief_scale_m=250.0)),
 }
 
 

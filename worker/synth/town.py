@@ -63,6 +63,10 @@ class TownConfig:
     grain: float = 0.0  # extra per-cell noise (fine noisy grass), amplitude
     roof_colors: int = 7  # roof palette entries used; 1-2 = repeated roofs
     landmarks: bool = True  # rooftop units, parapet rims, road and parking markings
+    # Terrain: smooth hills of ± relief_m about their mean (0: flat ground at z = 0) with
+    # features of about relief_scale_m; buildings stand level on the ground at their centre.
+    relief_m: float = 0.0
+    relief_scale_m: float = 300.0
 
 
 @dataclass
@@ -80,6 +84,16 @@ class Town:
     building_id: np.ndarray  # (ny, nx) int32, -1 where no building
     facade: np.ndarray  # (n_buildings, 3) float32 wall colour per building
     buildings: list[dict] = field(default_factory=list)  # footprint boxes, heights (metadata)
+    terrain: np.ndarray | None = None  # (ny, nx) ground height; None: flat at z = 0
+
+    def ground_at(self, x: float, y: float) -> float:
+        """Height of the bare ground (under buildings and trees) at world (x, y)."""
+        if self.terrain is None:
+            return 0.0
+        ny, nx = self.terrain.shape
+        c = int(np.clip(np.floor((x - self.x0) / self.cell), 0, nx - 1))
+        r = int(np.clip(np.floor((y - self.y0) / self.cell), 0, ny - 1))
+        return float(self.terrain[r, c])
 
     @property
     def hmax(self) -> float:
@@ -183,6 +197,7 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
             _block(c, (xs[i] + widths_x[i] / 2 + 3.0, xs[i + 1] - widths_x[i + 1] / 2 - 3.0,
                        ys[j] + widths_y[j] / 2 + 3.0, ys[j + 1] - widths_y[j + 1] / 2 - 3.0))
     _trees(c)
+    terrain = _relief(c, seed) if cfg.relief_m > 0 else None
     if cfg.grain > 0:  # drawn last so towns without grain keep their exact draws
         c.albedo *= (1.0 + cfg.grain * c.rng.standard_normal((c.n, c.n)).astype(np.float32)
                      )[..., None]
@@ -198,7 +213,35 @@ def make_town(seed: int, config: TownConfig | None = None) -> Town:
         building_id=c.bid,
         facade=np.array(c.facades, np.float32).reshape(-1, 3),
         buildings=c.buildings,
+        terrain=terrain,
     )
+
+
+def _relief(c: _Canvas, seed: int) -> np.ndarray:
+    """Raise everything onto smooth hills (own generator: flat towns keep their draws). The
+    ground spans 0..2 relief_m, so the ray marcher's "z = 0 is always below" still holds; a
+    building sits level at the ground height of its centre. Returns the bare ground."""
+    cfg = c.cfg
+    rng = np.random.default_rng([seed, 4040])
+    s = cfg.relief_scale_m
+    hills = _fbm(rng, c.n, cfg.cell_m, [2.0 * s, s, 0.5 * s])
+    hills = (hills - hills.min()) / max(float(np.ptp(hills)), 1e-6)  # 0..1
+    ground = (2.0 * cfg.relief_m * hills).astype(np.float32)
+    if c.buildings:
+        def at(v: float) -> int:
+            return min(c.idx(v), c.n - 1)
+
+        centre = np.array([ground[at((b["box"][2] + b["box"][3]) / 2),
+                                  at((b["box"][0] + b["box"][1]) / 2)] for b in c.buildings],
+                          np.float32)
+        ids = np.array([b["id"] for b in c.buildings])
+        lookup = np.zeros(int(ids.max()) + 1, np.float32)
+        lookup[ids] = centre
+        base = np.where(c.bid >= 0, lookup[np.clip(c.bid, 0, None)], ground)
+    else:
+        base = ground
+    c.height += base
+    return ground
 
 
 def _ground(rng: np.random.Generator, cfg: TownConfig) -> _Canvas:
