@@ -213,6 +213,7 @@ PAPER: dict[str, Any] = {
     "match_tile_blur": 0.0,
     "orthophoto": False,
     "match_pool_views": False,
+    "match_guided_k": 0,
     "fallback": "fused",
 }
 
@@ -292,6 +293,10 @@ OPTIONS: tuple[Option, ...] = (
     Option("match_pool_views", "bool", False,
            help="Verify a tile with one ground alignment fitted over the matches of every view "
                 "(distinct tile keypoints counted), not the best single view."),
+    Option("match_guided_k", "int", 0, min=2, max=50, special={0: "off"},
+           help="Guided matching: after the first alignment, also accept a tile keypoint "
+                "within the RANSAC radius of its predicted place among a render keypoint's "
+                "this many nearest descriptors, and refit."),
     Option("orthophoto", "bool", False,
            help="Draw the ground mosaic on the splats' surface (heights, occlusion) instead of "
                 "the ground plane: a true orthophoto."),

@@ -87,7 +87,7 @@ class _PipelineConfigMethods:
             matching=MatchingConfig(
                 min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual,
                 ratio=self.match_ratio, tile_blur=self.match_tile_blur,
-                pool_views=self.match_pool_views,
+                pool_views=self.match_pool_views, guided_k=self.match_guided_k,
             ),
             render_size=self.render_size,
             ranking_size=self.ranking_size,

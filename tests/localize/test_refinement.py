@@ -249,8 +249,8 @@ def test_companion_views_verify_what_a_blurred_render_cannot(world) -> None:  # 
 def test_tiles_that_share_the_scene_back_each_other(world) -> None:  # type: ignore[no-untyped-def]
     # A grid-cut map: the scene straddles the border of two tiles, each showing half of it. Both
     # alignments put the scene at the same ground position, so neither vetoes the other by the
-    # margin (the old rule verified the stronger alone), and the tile holding the centre is found from the
-    # fix. A strong alignment elsewhere still out-votes them.
+    # margin (the old rule verified the stronger alone), and the tile holding the centre is
+    # found from the fix. An alignment that puts the scene elsewhere is still a rival.
     from worker.features import get_extractor
     from worker.localize.ground_consensus import containing_tile, support
     from worker.synth import SATELLITE_LIGHTING, render_topdown

@@ -38,6 +38,11 @@ class MatchingConfig:
     # view (splat renders and mosaics at every extent) instead of taking the best single view:
     # views of the right place agree on one alignment, random matches of a wrong tile do not.
     pool_views: bool = PAPER["match_pool_views"]
+    # Guided matching: after the first similarity, each render keypoint may also match a tile
+    # keypoint that lands within ``ransac_px`` of where the similarity puts it, if that one is
+    # among its ``guided_k`` nearest descriptors (soft renders fail the ratio test, not the
+    # neighbourhood); the similarity is then refitted. 0: off.
+    guided_k: int = PAPER["match_guided_k"]
 
 
 @dataclass(frozen=True)
@@ -139,19 +144,62 @@ def fit_similarity(
     empty = np.zeros((0, 2), np.float32)
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return InlierPairs(empty, empty, 0, None)
-    good = _good_matches(a, b, config)
+    knn = _knn(a, b, max(2, config.guided_k))
+    good = _good_matches(a, b, config, knn)
     if len(good) < 3:
         return InlierPairs(empty, empty, len(good), None)
     src = a.keypoints[[m.queryIdx for m in good]]
     dst = b.keypoints[[m.trainIdx for m in good]]
+    sim, keep = _ransac(src, dst, config)
+    if sim is None:
+        return InlierPairs(empty, empty, len(good), None)
+    if config.guided_k and keep.sum() >= 3:
+        gsrc, gdst = _guided_pairs(a, b, sim, knn, config)
+        if len(gsrc) > keep.sum():
+            gsim, gkeep = _ransac(gsrc, gdst, config)
+            if gsim is not None and gkeep.sum() > keep.sum():
+                return InlierPairs(gsrc[gkeep], gdst[gkeep], len(good), gsim)
+    return InlierPairs(src[keep], dst[keep], len(good), sim)
+
+
+def _ransac(src: np.ndarray, dst: np.ndarray,
+            config: MatchingConfig) -> tuple[np.ndarray | None, np.ndarray]:
     sim, inl = cv2.estimateAffinePartial2D(
         src, dst, method=cv2.RANSAC, ransacReprojThreshold=config.ransac_px,
         maxIters=config.ransac_iters, confidence=0.999, refineIters=10,
     )
     if sim is None or inl is None:
-        return InlierPairs(empty, empty, len(good), None)
-    keep = inl.reshape(-1).astype(bool)
-    return InlierPairs(src[keep], dst[keep], len(good), sim.astype(np.float64))
+        return None, np.zeros(len(src), bool)
+    return sim.astype(np.float64), inl.reshape(-1).astype(bool)
+
+
+def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
+                  knn: list[list[cv2.DMatch]],
+                  config: MatchingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (render kp, tile kp) where the tile kp is among the render kp's ``guided_k``
+    nearest descriptors and within ``ransac_px`` of its image under ``sim``; the closest
+    descriptor wins, and each tile keypoint is used once."""
+    proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
+    best: dict[int, tuple[float, int]] = {}  # tile kp -> (distance, render kp)
+    r2 = config.ransac_px**2
+    for row in knn:
+        for m in row[: config.guided_k]:
+            d = b.keypoints[m.trainIdx] - proj[m.queryIdx]
+            if d[0] * d[0] + d[1] * d[1] <= r2:
+                if m.trainIdx not in best or m.distance < best[m.trainIdx][0]:
+                    best[m.trainIdx] = (m.distance, m.queryIdx)
+                break  # rows are sorted: the nearest descriptor in reach
+    # A render kp keeps one tile kp (its nearest in reach) even if two claimed it.
+    pairs: dict[int, tuple[float, int]] = {}
+    for t, (dist, q) in best.items():
+        if q not in pairs or dist < pairs[q][0]:
+            pairs[q] = (dist, t)
+    if not pairs:
+        empty = np.zeros((0, 2), np.float32)
+        return empty, empty
+    q_idx = np.fromiter(pairs, dtype=np.int64)
+    t_idx = np.array([pairs[q][1] for q in q_idx], np.int64)
+    return a.keypoints[q_idx], b.keypoints[t_idx]
 
 
 class TileFeatureCache:
@@ -172,15 +220,20 @@ class TileFeatureCache:
         return feats
 
 
-def _good_matches(a: LocalFeatures, b: LocalFeatures,
-                  config: MatchingConfig) -> list[cv2.DMatch]:
+def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> list[list[cv2.DMatch]]:
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return []
-    matcher = cv2.BFMatcher(cv2.NORM_L2)
-    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    good = [m[0] for m in knn if len(m) == 2 and m[0].distance < config.ratio * m[1].distance]
+    return cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=k)
+
+
+def _good_matches(a: LocalFeatures, b: LocalFeatures, config: MatchingConfig,
+                  knn: list[list[cv2.DMatch]] | None = None) -> list[cv2.DMatch]:
+    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
+        return []
+    knn = _knn(a, b, 2) if knn is None else knn
+    good = [m[0] for m in knn if len(m) >= 2 and m[0].distance < config.ratio * m[1].distance]
     if config.mutual and good:
-        back = matcher.match(b.descriptors, a.descriptors)
+        back = cv2.BFMatcher(cv2.NORM_L2).match(b.descriptors, a.descriptors)
         nearest = {m.queryIdx: m.trainIdx for m in back}
         good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
     return good

@@ -5,8 +5,8 @@ orbited area, sun and season between drone and satellite, texture statistics, bu
 flight altitude and tilt, view count and image size, terrain relief, and maps cut on a regular
 grid. Every centred setting offsets the true tile's centre from the target by up to a quarter of
 its extent, and the grid settings put the target anywhere in its tile, so a fix snapped to a
-tile centre cannot score. Methods are chosen on the ``dev`` seeds and reported on the ``report`` seeds; no
-setting's numbers were looked at before the knobs were fixed here.
+tile centre cannot score. Methods are chosen on the ``dev`` seeds and reported on the
+``report`` seeds; no setting's numbers were looked at before the knobs were fixed here.
 """
 
 from __future__ import annotations
