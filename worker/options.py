@@ -226,10 +226,10 @@ DEFAULT_PRESET = "cpu"
 # The table. Defaults are the measured configuration, chosen on the dev seeds of the harder
 # suite (`python bench/modes.py --suite --seed-set dev`; numbers in bench/README.md and the
 # README's "Benchmark suite"): SfM has no metric scale and CPU splats are soft, so the tile is
-# verified on T=0 renders at several extents, with a low N_m made safe by the scene-centre window
-# and a margin over the other plausible tiles; K = 100 plus the drone images' own top-K keep the
-# true tile among the candidates when the global descriptor ranks it low; CLAHE before SIFT
-# makes sun and season differences matchable.
+# verified on T=0 renders at several extents, with a low N_m made safe by a margin over the
+# alignments that put the scene elsewhere on the ground (worker/localize/ground_consensus.py);
+# K = 100 plus the drone images' own top-K keep the true tile among the candidates when the
+# global descriptor ranks it low; CLAHE before SIFT makes sun and season differences matchable.
 OPTIONS: tuple[Option, ...] = (
     Option("preset", "choice", DEFAULT_PRESET, choices=tuple(PRESETS),
            help="Named settings: cpu, the measured defaults; paper, the paper's §IV-B values "

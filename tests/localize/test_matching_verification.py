@@ -126,3 +126,22 @@ def test_tile_blur_applies_to_tiles_only() -> None:
     off = MatchingConfig(tile_blur=0.0)
     assert len(extract_local_features(img, None, off, tile=True).keypoints) == len(
         sharp.keypoints)
+
+
+def test_guided_matching_recovers_what_the_ratio_test_drops_on_a_soft_render() -> None:
+    # A soft, noisy render (CPU splats) of a sharp tile: many true pairs fail the ratio test
+    # but sit among each other's nearest descriptors where the first similarity puts them.
+    world = _texture(0)
+    M = cv2.getRotationMatrix2D((300, 300), 20, 0.9)
+    tile = extract_local_features(cv2.warpAffine(world, M, (600, 600)))
+    soft = cv2.GaussianBlur(world, (0, 0), 3.0)
+    soft = np.clip(soft + np.random.default_rng(1).normal(0, 6, soft.shape), 0, 255)
+    render = extract_local_features(soft.astype(np.uint8))
+    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True)
+    guided = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=5)
+    a, b = match_features(render, tile, plain), match_features(render, tile, guided)
+    assert b.inliers >= 1.1 * a.inliers, (a.inliers, b.inliers)
+    np.testing.assert_allclose(b.similarity, M, atol=1.5)
+    # An unrelated tile gains no verification from it.
+    other = extract_local_features(_texture(2))
+    assert match_features(render, other, guided).inliers < guided.min_inliers
