@@ -112,3 +112,23 @@ def test_relief_raises_the_ground_and_buildings_stay_level() -> None:
                       tile_extent_m=120.0)  # fmt: skip
     target = generate(cfg).scenes[0].target_xyz
     assert target[2] == pytest.approx(hilly.ground_at(target[0], target[1]))
+
+
+def test_years_apart_changes_buildings_and_trees_not_roads() -> None:
+    from worker.synth.town import years_apart
+
+    town = make_town(4, SMALL)
+    later = years_apart(town, 0.4)
+    assert years_apart(town, 0.0) is town
+    ids = {b["id"] for b in town.buildings}
+    kept = set(np.unique(later.building_id[later.building_id >= 0]).tolist())
+    gone = ids - kept
+    assert 0.1 * len(ids) < len(gone) < 0.35 * len(ids)  # ~ a fifth are construction sites
+    site = np.isin(town.building_id, list(gone))
+    assert np.all(later.height[site] == 0.0)  # flat ground where they stood
+    roofs = (later.building_id >= 0)
+    recoloured = np.any(np.abs(later.albedo[roofs] - town.albedo[roofs]) > 1e-6, axis=-1)
+    assert 0.05 < recoloured.mean() < 0.5
+    # Roads and bare ground (nothing standing, no building) keep their albedo.
+    bare = (town.building_id < 0) & (town.height < 0.01)
+    assert np.array_equal(later.albedo[bare], town.albedo[bare])

@@ -37,7 +37,7 @@ from worker.synth.render import (
     render_perspective,
     render_topdown,
 )
-from worker.synth.town import Town, TownConfig, make_town, season_shift
+from worker.synth.town import Town, TownConfig, make_town, season_shift, years_apart
 
 log = logging.getLogger(__name__)
 
@@ -62,6 +62,9 @@ class SynthConfig:
     satellite_lighting: Lighting = SATELLITE_LIGHTING
     jpeg_quality: int = 92
     satellite_season: float = 0.0  # vegetation shift of the satellite imagery, 0..1
+    # Satellite imagery from another year: share of buildings demolished or re-roofed and of
+    # the area whose trees are gone (``town.years_apart``), 0..1.
+    satellite_changes: float = 0.0
     # "centred": each true tile is cut around its target (offset by ``tile_jitter``), plus
     # ``distractors`` placed at random, as University-1652 is cut. "grid": the whole town cut
     # on a regular grid of ``tile_extent_m`` every ``grid_stride`` x the extent from a random
@@ -141,7 +144,7 @@ def generate(cfg: SynthConfig) -> SynthData:
     K = pinhole_K(cfg.size, cfg.size, orbit.hfov_deg)
     sat_size = cfg.sat_size or cfg.size
     ext = cfg.tile_extent_m
-    sat_town = season_shift(town, cfg.satellite_season)
+    sat_town = years_apart(season_shift(town, cfg.satellite_season), cfg.satellite_changes)
 
     scenes = [_scene(town, cfg, target, s, K, orbit) for s, target in enumerate(targets)]
     if cfg.layout == "grid":
@@ -233,7 +236,7 @@ def extra_distractors(cfg: SynthConfig, n: int) -> list[SynthTile]:
     town = make_town(cfg.seed, cfg.town)
     targets = _pick_targets(town, cfg, np.random.default_rng([cfg.seed, 1652]))
     rng = np.random.default_rng([cfg.seed, 1652, 2])
-    sat_town = season_shift(town, cfg.satellite_season)
+    sat_town = years_apart(season_shift(town, cfg.satellite_season), cfg.satellite_changes)
     ext, size = cfg.tile_extent_m, cfg.sat_size or cfg.size
     xmin, xmax, ymin, ymax = town.extent
     lo, hi = np.array([xmin, ymin]) + ext / 2, np.array([xmax, ymax]) - ext / 2

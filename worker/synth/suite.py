@@ -85,6 +85,9 @@ SETTINGS: dict[str, SynthConfig] = {
     ),
     # Hills of ±30 m under the town (real towns are not flat): no single ground plane.
     "hills": replace(_BASE, town=TownConfig(relief_m=30.0, relief_scale_m=250.0)),
+    # Satellite imagery from another year (the real 1518 case): 40 % of buildings a
+    # construction site or re-roofed, trees gone over 40 % of the area, in a drier season.
+    "other-year": replace(_BASE, satellite_changes=0.4, satellite_season=0.3),
 }
 
 

@@ -456,3 +456,43 @@ def season_shift(town: Town, amount: float) -> Town:
     straw = np.clip(lum * np.array([1.55, 1.3, 0.75], np.float32) + 0.06, 0, 1)
     shifted = np.where(veg[..., None], (1 - amount) * a + amount * straw, a)
     return replace(town, albedo=np.ascontiguousarray(shifted, np.float32))
+
+
+def years_apart(town: Town, amount: float, seed: int = 0) -> Town:
+    """The same town some years earlier or later, as a satellite archive shows it: of the
+    buildings, ``amount`` / 2 are a bare construction site (soil, no height) and ``amount`` / 2
+    have a new roof colour; trees are cleared over about ``amount`` of the area; roads stay.
+    ``amount`` in [0, 1]; 0 returns ``town``."""
+    if amount <= 0:
+        return town
+    rng = np.random.default_rng([town.seed, seed, 1999])
+    n = len(town.buildings)
+    fate = rng.random(n)
+    bid = town.building_id
+    height, albedo = town.height.copy(), town.albedo.copy()
+    ground = (town.terrain if town.terrain is not None
+              else np.zeros_like(town.height))  # fmt: skip
+    ids = np.array([b["id"] for b in town.buildings], np.int64)
+    lookup = np.zeros(int(ids.max(initial=0)) + 2, np.int8)  # 1 demolished, 2 re-roofed
+    lookup[ids[fate < amount / 2]] = 1
+    lookup[ids[(fate >= amount / 2) & (fate < amount)]] = 2
+    kind = np.where(bid >= 0, lookup[np.clip(bid, 0, None)], 0)
+    site = kind == 1
+    ny, nx = bid.shape
+    grit = 1.0 + 0.25 * rng.standard_normal((ny, nx)).astype(np.float32)
+    height[site] = ground[site]
+    albedo[site] = np.clip(_SOIL * 1.15 * grit[site, None], 0, 1)
+    tint = rng.uniform(0.55, 1.5, (int(ids.max(initial=0)) + 2, 3)).astype(np.float32)
+    roof = kind == 2
+    albedo[roof] = np.clip(albedo[roof] * tint[bid[roof]], 0, 1)
+    # Trees (vegetation standing above the ground, not a building) cleared in random patches.
+    patches = cv2.resize(rng.standard_normal((max(2, ny // 160), max(2, nx // 160))),
+                         (nx, ny), interpolation=cv2.INTER_CUBIC)
+    cleared = (patches < np.quantile(patches, amount)) & (bid < 0) & (height > ground + 1.0)
+    height[cleared] = ground[cleared]
+    albedo[cleared] = np.clip(albedo[cleared] * np.array([1.6, 1.35, 1.3], np.float32), 0, 1)
+    new_bid = np.where(site, -1, bid).astype(np.int32)
+    return replace(town, height=np.ascontiguousarray(height, np.float32),
+                   albedo=np.ascontiguousarray(albedo, np.float32),
+                   normal=np.ascontiguousarray(_normals(height, town.cell), np.float32),
+                   building_id=new_bid)
