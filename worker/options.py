@@ -214,6 +214,7 @@ PAPER: dict[str, Any] = {
     "orthophoto": False,
     "match_pool_views": False,
     "match_guided_k": 0,
+    "match_frame_check": False,
     "fallback": "fused",
 }
 
@@ -297,6 +298,9 @@ OPTIONS: tuple[Option, ...] = (
            help="Guided matching: after the first alignment, also accept a tile keypoint "
                 "within the RANSAC radius of its predicted place among a render keypoint's "
                 "this many nearest descriptors, and refit."),
+    Option("match_frame_check", "bool", False,
+           help="Count an inlier only if its keypoints' SIFT orientation and scale follow the "
+                "alignment's rotation and scale."),
     Option("orthophoto", "bool", False,
            help="Draw the ground mosaic on the splats' surface (heights, occlusion) instead of "
                 "the ground plane: a true orthophoto."),

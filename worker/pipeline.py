@@ -88,6 +88,7 @@ class _PipelineConfigMethods:
                 min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual,
                 ratio=self.match_ratio, tile_blur=self.match_tile_blur,
                 pool_views=self.match_pool_views, guided_k=self.match_guided_k,
+                frame_check=self.match_frame_check,
             ),
             render_size=self.render_size,
             ranking_size=self.ranking_size,

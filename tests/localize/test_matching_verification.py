@@ -145,3 +145,18 @@ def test_guided_matching_recovers_what_the_ratio_test_drops_on_a_soft_render() -
     # An unrelated tile gains no verification from it.
     other = extract_local_features(_texture(2))
     assert match_features(render, other, guided).inliers < guided.min_inliers
+
+
+def test_frame_check_removes_random_inliers_and_keeps_true_ones() -> None:
+    world = _texture(0)
+    M = cv2.getRotationMatrix2D((300, 300), 20, 0.9)
+    tile = extract_local_features(cv2.warpAffine(world, M, (600, 600)))
+    render = extract_local_features(cv2.GaussianBlur(world, (0, 0), 3.0))
+    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True)
+    framed = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, frame_check=True)
+    a, b = match_features(render, tile, plain), match_features(render, tile, framed)
+    assert b.inliers >= 0.95 * a.inliers and b.accepted(framed)
+    others = [extract_local_features(_texture(s)) for s in (2, 3, 4, 5)]
+    loose = [match_features(render, o, plain).inliers for o in others]
+    strict = [match_features(render, o, framed).inliers for o in others]
+    assert sum(strict) <= 0.3 * sum(loose) and max(strict) <= 2, (loose, strict)

@@ -43,12 +43,22 @@ class MatchingConfig:
     # among its ``guided_k`` nearest descriptors (soft renders fail the ratio test, not the
     # neighbourhood); the similarity is then refitted. 0: off.
     guided_k: int = PAPER["match_guided_k"]
+    # Keypoint frames must agree with the similarity: a true pair's SIFT orientations differ
+    # by its rotation and its scales by its scale (both images are nadir views), a random pair
+    # rarely does. Inliers off by more than FRAME_ANGLE_DEG or FRAME_SCALE x are not counted.
+    frame_check: bool = PAPER["match_frame_check"]
+
+
+FRAME_ANGLE_DEG = 30.0
+FRAME_SCALE = 2.0
 
 
 @dataclass(frozen=True)
 class LocalFeatures:
     keypoints: np.ndarray  # [N, 2] float32 pixel coordinates
     descriptors: np.ndarray  # [N, 128] float32 RootSIFT
+    angles: np.ndarray | None = None  # [N] SIFT orientation, degrees (OpenCV's convention)
+    sizes: np.ndarray | None = None  # [N] SIFT keypoint diameter, px
 
 
 @dataclass(frozen=True)
@@ -103,11 +113,13 @@ def extract_local_features(
         gray = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(gray)
     kps, desc = sift.detectAndCompute(gray, m)
     if desc is None or len(kps) == 0:
-        return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32))
+        return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
+                             np.zeros(0, np.float32), np.zeros(0, np.float32))
     desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
     desc = np.sqrt(desc).astype(np.float32)  # RootSIFT: Hellinger kernel as L2
     pts = np.array([k.pt for k in kps], dtype=np.float32)
-    return LocalFeatures(pts, desc)
+    return LocalFeatures(pts, desc, np.array([k.angle for k in kps], np.float32),
+                         np.array([k.size for k in kps], np.float32))
 
 
 def match_features(
@@ -148,18 +160,34 @@ def fit_similarity(
     good = _good_matches(a, b, config, knn)
     if len(good) < 3:
         return InlierPairs(empty, empty, len(good), None)
-    src = a.keypoints[[m.queryIdx for m in good]]
-    dst = b.keypoints[[m.trainIdx for m in good]]
-    sim, keep = _ransac(src, dst, config)
+    qi = np.array([m.queryIdx for m in good], np.int64)
+    ti = np.array([m.trainIdx for m in good], np.int64)
+    sim, keep = _ransac(a.keypoints[qi], b.keypoints[ti], config)
     if sim is None:
         return InlierPairs(empty, empty, len(good), None)
+    if config.frame_check:
+        keep &= _frames_agree(a, b, qi, ti, sim)
     if config.guided_k and keep.sum() >= 3:
-        gsrc, gdst = _guided_pairs(a, b, sim, knn, config)
-        if len(gsrc) > keep.sum():
-            gsim, gkeep = _ransac(gsrc, gdst, config)
+        gq, gt = _guided_pairs(a, b, sim, knn, config)
+        if len(gq) > keep.sum():
+            gsim, gkeep = _ransac(a.keypoints[gq], b.keypoints[gt], config)
+            if gsim is not None and config.frame_check:
+                gkeep &= _frames_agree(a, b, gq, gt, gsim)
             if gsim is not None and gkeep.sum() > keep.sum():
-                return InlierPairs(gsrc[gkeep], gdst[gkeep], len(good), gsim)
-    return InlierPairs(src[keep], dst[keep], len(good), sim)
+                qi, ti, sim, keep = gq, gt, gsim, gkeep
+    return InlierPairs(a.keypoints[qi[keep]], b.keypoints[ti[keep]], len(good), sim)
+
+
+def _frames_agree(a: LocalFeatures, b: LocalFeatures, qi: np.ndarray, ti: np.ndarray,
+                  sim: np.ndarray) -> np.ndarray:
+    """Whether each pair's keypoint orientation and scale follow the similarity's."""
+    if a.angles is None or b.angles is None or a.sizes is None or b.sizes is None:
+        return np.ones(len(qi), bool)
+    rot = np.degrees(np.arctan2(sim[1, 0], sim[0, 0]))
+    scale = float(np.hypot(sim[0, 0], sim[1, 0]))
+    turn = (b.angles[ti] - a.angles[qi] - rot + 180.0) % 360.0 - 180.0
+    ratio = b.sizes[ti] / np.maximum(a.sizes[qi] * scale, 1e-6)
+    return (np.abs(turn) <= FRAME_ANGLE_DEG) & (ratio <= FRAME_SCALE) & (ratio >= 1 / FRAME_SCALE)
 
 
 def _ransac(src: np.ndarray, dst: np.ndarray,
@@ -176,30 +204,32 @@ def _ransac(src: np.ndarray, dst: np.ndarray,
 def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
                   knn: list[list[cv2.DMatch]],
                   config: MatchingConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Pairs (render kp, tile kp) where the tile kp is among the render kp's ``guided_k``
-    nearest descriptors and within ``ransac_px`` of its image under ``sim``; the closest
-    descriptor wins, and each tile keypoint is used once."""
+    """Index pairs (render kp, tile kp) where the tile kp lies within ``ransac_px`` of the render
+    kp's image under ``sim`` and is no farther in descriptor space than the render kp's
+    ``guided_k``-th nearest tile descriptor; per render kp the nearest such descriptor, and each
+    tile keypoint used once."""
+    from scipy.spatial import cKDTree
+
+    empty = np.zeros(0, np.int64)
+    kth = np.array([row[min(config.guided_k, len(row)) - 1].distance if row else -1.0
+                    for row in knn], np.float32)
     proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
-    best: dict[int, tuple[float, int]] = {}  # tile kp -> (distance, render kp)
-    r2 = config.ransac_px**2
-    for row in knn:
-        for m in row[: config.guided_k]:
-            d = b.keypoints[m.trainIdx] - proj[m.queryIdx]
-            if d[0] * d[0] + d[1] * d[1] <= r2:
-                if m.trainIdx not in best or m.distance < best[m.trainIdx][0]:
-                    best[m.trainIdx] = (m.distance, m.queryIdx)
-                break  # rows are sorted: the nearest descriptor in reach
-    # A render kp keeps one tile kp (its nearest in reach) even if two claimed it.
-    pairs: dict[int, tuple[float, int]] = {}
-    for t, (dist, q) in best.items():
-        if q not in pairs or dist < pairs[q][0]:
-            pairs[q] = (dist, t)
-    if not pairs:
-        empty = np.zeros((0, 2), np.float32)
+    near = cKDTree(b.keypoints).query_ball_point(proj, config.ransac_px)
+    q = np.repeat(np.arange(len(near)), [len(n) for n in near])
+    if not len(q):
         return empty, empty
-    q_idx = np.fromiter(pairs, dtype=np.int64)
-    t_idx = np.array([pairs[q][1] for q in q_idx], np.int64)
-    return a.keypoints[q_idx], b.keypoints[t_idx]
+    t = np.concatenate([np.asarray(n, np.int64) for n in near])
+    d = np.linalg.norm(a.descriptors[q] - b.descriptors[t], axis=1)
+    ok = d <= kth[q] + 1e-6
+    q, t, d = q[ok], t[ok], d[ok]
+    # nearest descriptor first, then one pair per render kp and per tile kp
+    order = np.argsort(d, kind="stable")
+    q, t = q[order], t[order]
+    _, first_q = np.unique(q, return_index=True)
+    q, t = q[np.sort(first_q)], t[np.sort(first_q)]
+    _, first_t = np.unique(t, return_index=True)
+    keep = np.sort(first_t)
+    return q[keep], t[keep]
 
 
 class TileFeatureCache:
