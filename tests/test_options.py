@@ -252,3 +252,24 @@ def test_version_prints_the_package_version() -> None:
 
     result = CliRunner().invoke(cli, ["--version"])
     assert result.exit_code == 0 and result.output.strip() == f"geoloc {version('geoloc')}"
+
+
+def test_stage_defaults_are_the_option_table() -> None:
+    # One source of defaults: a stage config built without arguments behaves as a job with no
+    # options, so a new call site cannot silently get the paper's values.
+    from dataclasses import fields
+
+    from worker.localize.matching_verification import MatchingConfig
+    from worker.localize.refinement import RefinementConfig
+
+    job = PipelineConfig.from_options({}).refinement()
+    stage = RefinementConfig()
+    for f in fields(RefinementConfig):
+        assert getattr(stage, f.name) == getattr(job, f.name), f.name
+    for f in fields(MatchingConfig):
+        assert getattr(stage.matching, f.name) == getattr(job.matching, f.name), f.name
+    # and every matching option of the table reaches the stage under its own name
+    names = {f.name for f in fields(MatchingConfig)}
+    for o in OPTIONS:
+        if o.name.startswith("match_"):
+            assert o.name.removeprefix("match_") in names, o.name

@@ -32,7 +32,7 @@ def test_picture_shows_the_inliers_of_a_true_match() -> None:
     assert pairs.inliers >= 15 and pairs.similarity is not None
     # Same thresholds as matching verification: its count is of the same size.
     ref = match_features(extract_local_features(render, None, cfg),
-                         extract_local_features(tile, None, cfg), cfg)
+                         extract_local_features(tile, None, cfg, tile=True), cfg)
     assert abs(pairs.inliers - ref.inliers) <= max(5, ref.inliers // 5)
     # The inlier pairs agree with the similarity: render points map onto tile points.
     proj = pairs.render_pts @ pairs.similarity[:, :2].T + pairs.similarity[:, 2]

@@ -75,7 +75,7 @@ def test_clahe_recovers_matches_across_a_flat_dark_exposure() -> None:
     # contrast before SIFT finds the structure the plain gray image hides.
     img = _texture(4, 384)
     dark = np.clip(img.astype(np.float32) * 0.18 + 8, 0, 255).astype(np.uint8)
-    plain, eq = MatchingConfig(), MatchingConfig(clahe=True)
+    plain, eq = MatchingConfig(clahe=False), MatchingConfig(clahe=True)
     m_plain = match_features(extract_local_features(dark, None, plain),
                              extract_local_features(img, None, plain), plain)  # fmt: skip
     m_eq = match_features(extract_local_features(dark, None, eq),

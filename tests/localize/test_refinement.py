@@ -25,10 +25,14 @@ from worker.localize.refinement import (
     verify_candidates,
     wider_views,
 )
+from worker.pipeline import PipelineConfig
 from worker.virtual_camera import VirtualCamera
 
 SIZE = 256
 EXTENT = 240.0
+# The paper's §IV-B stage settings (N_m = 50, no margin, plain SIFT matching): the tests below
+# that are about the loop's mechanics, not our matcher, pin them.
+PAPER_CFG = PipelineConfig.from_options({"preset": "paper"}).refinement()
 
 
 class IdealRenderer:
@@ -135,7 +139,7 @@ def test_candidates_below_n_m_are_rejected_and_the_camera_is_kept(world) -> None
     # Looking at a patch of town that no tile shows: nothing can verify.
     cam = VirtualCamera(np.eye(4), (-420.0, 20.0), 0.3, EXTENT, EXTENT, 100.0)
     state = _start(town, extractor, gallery, cam)
-    cfg = RefinementConfig(iterations=1, render_size=SIZE)
+    cfg = replace(PAPER_CFG, iterations=1, render_size=SIZE)
     checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
     assert len(checks) == 4 and all(v.camera is None for v in checks)
     assert all("N_m=50" in v.reason for v in checks)
@@ -209,7 +213,7 @@ def test_a_collapsed_similarity_is_rejected_not_raised(world, monkeypatch) -> No
     state = _start(town, extractor, gallery, cam)
     collapsed = MatchResult(60, 80, np.zeros((2, 3)), 1.0)
     monkeypatch.setattr(refinement, "match_features", lambda *a, **k: collapsed)
-    cfg = RefinementConfig(render_size=SIZE)
+    cfg = RefinementConfig(render_size=SIZE, margin=0.0)  # four equal counts: no margin veto
     checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
     assert checks and all(not v.verified and "degenerate" in v.reason for v in checks)
 
@@ -228,7 +232,7 @@ def test_companion_views_verify_what_a_blurred_render_cannot(world) -> None:  # 
     town, true_xy, gallery, extractor = world
     blurred, sharp = BlurredRenderer(town), IdealRenderer(town)
     cam = VirtualCamera(np.eye(4), (true_xy[0] + 20, true_xy[1] - 10), 0.4, EXTENT, EXTENT, 100.0)
-    cfg = RefinementConfig(iterations=1, render_size=SIZE)
+    cfg = replace(PAPER_CFG, iterations=1, render_size=SIZE)
     render = blurred.render(cam)
     feat = extractor.extract([render.image])[0]
     state = IterationState(0, cam, render, feat, gallery.search(feat[None], 10)[0])

@@ -15,38 +15,39 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from worker.options import PAPER
+from worker.options import DEFAULTS
 
 
 @dataclass(frozen=True)
 class MatchingConfig:
-    min_inliers: int = PAPER["min_inliers"]  # N_m of the paper (worker.options.PAPER)
+    # Defaults: the job defaults of worker.options (one table); the paper's are its PAPER preset.
+    min_inliers: int = DEFAULTS["min_inliers"]  # N_m
     max_features: int = 4000
-    ratio: float = PAPER["match_ratio"]  # Lowe's ratio test (1: none)
+    ratio: float = DEFAULTS["match_ratio"]  # Lowe's ratio test (1: none)
     ransac_px: float = 6.0  # reprojection threshold at the 384 px working size
     ransac_iters: int = 5000
     # Local contrast equalisation before SIFT (sun, season, soft renders); off in the paper.
-    clahe: bool = PAPER["match_clahe"]
+    clahe: bool = DEFAULTS["match_clahe"]
     # Keep only mutual nearest neighbours: without it many render keypoints can match one tile
     # keypoint, and a similarity that shrinks the render onto it counts each as an inlier.
-    mutual: bool = PAPER["match_mutual"]
+    mutual: bool = DEFAULTS["match_mutual"]
     # Gaussian blur (sigma in px at a 384 px tile) on the tile before SIFT: CPU splats render
     # soft, and a sharp tile's descriptors then differ from the render's at the same place
     # (bench/README.md, "Matching on real scenes"). 0: off, the paper.
-    tile_blur: float = PAPER["match_tile_blur"]
+    tile_blur: float = DEFAULTS["match_tile_blur"]
     # Fit one similarity from the scene's ground plane to the tile over the matches of every
     # view (splat renders and mosaics at every extent) instead of taking the best single view:
     # views of the right place agree on one alignment, random matches of a wrong tile do not.
-    pool_views: bool = PAPER["match_pool_views"]
+    pool_views: bool = DEFAULTS["match_pool_views"]
     # Guided matching: after the first similarity, each render keypoint may also match a tile
     # keypoint that lands within ``ransac_px`` of where the similarity puts it, if that one is
     # among its ``guided_k`` nearest descriptors (soft renders fail the ratio test, not the
     # neighbourhood); the similarity is then refitted. 0: off.
-    guided_k: int = PAPER["match_guided_k"]
+    guided_k: int = DEFAULTS["match_guided_k"]
     # Keypoint frames must agree with the similarity: a true pair's SIFT orientations differ
     # by its rotation and its scales by its scale (both images are nadir views), a random pair
     # rarely does. Inliers off by more than FRAME_ANGLE_DEG or FRAME_SCALE x are not counted.
-    frame_check: bool = PAPER["match_frame_check"]
+    frame_check: bool = DEFAULTS["match_frame_check"]
 
 
 FRAME_ANGLE_DEG = 30.0

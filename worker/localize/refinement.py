@@ -35,7 +35,7 @@ from worker.localize.matching_verification import (
     match_views_pooled,
 )
 from worker.localize.pose_verification import verify_pose
-from worker.options import PAPER
+from worker.options import DEFAULTS
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -74,25 +74,26 @@ class TileGallery(Protocol):
 
 @dataclass(frozen=True)
 class RefinementConfig:
-    # Defaults: the paper's §IV-B values, defined once in worker.options.PAPER.
-    iterations: int = PAPER["iterations"]  # T
-    top_k: int = PAPER["top_k"]  # K candidates verified per iteration
-    interpolation: float = PAPER["interpolation"]  # a of Eq. 9
-    lambda_s: float = PAPER["lambda_s"]  # λ_s of Eq. 11
-    fusion: FusionMode = PAPER["fusion"]
+    # Defaults: the job defaults, defined once in worker.options (the paper's §IV-B values are
+    # its PAPER preset: PipelineConfig.from_options({"preset": "paper"}).refinement()).
+    iterations: int = DEFAULTS["iterations"]  # T
+    top_k: int = DEFAULTS["top_k"]  # K candidates verified per iteration
+    interpolation: float = DEFAULTS["interpolation"]  # a of Eq. 9
+    lambda_s: float = DEFAULTS["lambda_s"]  # λ_s of Eq. 11
+    fusion: FusionMode = DEFAULTS["fusion"]
     max_offset: float = 0.75  # Δd threshold, in previous footprints
     max_angle_deg: float = 10.0  # Δθ threshold
     matching: MatchingConfig = field(default_factory=MatchingConfig)
-    render_size: int = PAPER["render_size"]
-    ranking_size: int = 100  # tiles kept in each reported ranking
-    # Our additions (the paper's behaviour at their defaults). SfM has no metric scale, so the
+    render_size: int = DEFAULTS["render_size"]
+    ranking_size: int = DEFAULTS["ranking_size"]  # tiles kept in each reported ranking
+    # Our additions (the paper: 1.0 alone, margin 0, no window). SfM has no metric scale, so the
     # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
     # multiples of its extent, each tile keeping the one it matches best.
-    extent_factors: tuple[float, ...] = PAPER["extent_factors"]
+    extent_factors: tuple[float, ...] = DEFAULTS["extent_factors"]
     # A tile verifies when it has >= N_m inliers and, with the tiles whose alignments put the
     # scene at the same ground position, >= margin x the most inliers of any alignment that
     # puts it elsewhere (0: the paper's fixed count alone).
-    margin: float = PAPER["margin"]
+    margin: float = DEFAULTS["margin"]
     # For galleries cut around their target (University-1652, SUES-200), declared by the
     # data-set layout: a verified tile must show the scene centre within this half-width of its
     # middle (fraction of the tile; 0.5 = anywhere inside it). None: not checked.
