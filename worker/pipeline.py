@@ -117,6 +117,7 @@ class GalleryTiles:
         self.gallery = gallery
         self.prior = prior
         self._images: dict[tuple[str, int], np.ndarray] = {}
+        self._refs: list[tuple[str, TileGeoRef]] | None = None
 
     def _near_prior(self, meta: dict[str, Any]) -> bool:
         p = self.prior
@@ -154,6 +155,18 @@ class GalleryTiles:
     def georef(self, tile_id: str) -> TileGeoRef | None:
         m = self.gallery.metadata(tile_id)
         return TileGeoRef.from_row(m.get("lat"), m.get("lon"), m.get("extent_m"), m.get("rotation"))
+
+    def containing(self, lat: float, lon: float) -> str | None:
+        """The tile whose footprint holds (lat, lon) nearest its middle, of the whole gallery
+        (or of the prior's area)."""
+        if self._refs is None:
+            self._refs = [
+                (t, ref) for t, m in self.gallery.all_metadata().items()
+                if (self.prior is None or self._near_prior(m))
+                and (ref := TileGeoRef.from_row(m.get("lat"), m.get("lon"), m.get("extent_m"),
+                                                m.get("rotation"))) is not None
+            ]
+        return containing_tile((lat, lon), self._refs)
 
 
 class SplatRenderer:
@@ -561,10 +574,14 @@ def _geofix(
              if v.view is not None and (ref := tiles.georef(v.tile_id)) is not None]
     if fixes:
         fix = combine([(f, v.match.inliers) for v, _, f in fixes])
-        top = containing_tile((fix.lat, fix.lon), [(v.tile_id, ref) for v, ref, _ in fixes])
-        top = top or fixes[0][0].tile_id
-        ranking = sorted(final.ranking, key=lambda h: h.tile_id != top)  # stable: top first
-        return fix, replace(final, ranking=ranking)
+        # The tile that holds the fix, whether or not it verified itself (the scene may show
+        # more of a neighbour); the strongest alignment's tile where the map has none.
+        top = tiles.containing(fix.lat, fix.lon) or fixes[0][0].tile_id
+        rest = [h for h in final.ranking if h.tile_id != top]
+        hit = next((h for h in final.ranking if h.tile_id == top), None)
+        if hit is None:
+            hit = Hit(top, float(tiles.vectors_of([top])[0] @ final.feature))
+        return fix, replace(final, ranking=[hit, *rest][: max(len(final.ranking), 1)])
     top_id = final.ranking[0].tile_id
     ref = tiles.georef(top_id)
     if ref is None:

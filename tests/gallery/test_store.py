@@ -74,6 +74,9 @@ def test_add_search_persist_reload(tmp_path: Path, db: str) -> None:
     assert again.search(vecs[8], k=1)[0][0].tile_id == "t00008"
     with pytest.raises(KeyError, match="nope"):
         again.vectors_of(["nope"])
+    every = again.all_metadata()
+    assert len(every) == 60 and every["t00042"]["lat"] == 42.0
+    assert every["t00042"] == again.metadata("t00042")
 
 
 def test_mixed_extractors_are_refused(tmp_path: Path, db: str) -> None:

@@ -296,6 +296,11 @@ class Gallery:
     def metadata(self, tile_id: str) -> dict[str, Any]:
         return self._metadata_by_row({int(self._rows([tile_id])[0])})[self._row_of[tile_id]]
 
+    def all_metadata(self) -> dict[str, dict[str, Any]]:
+        """tile_id -> metadata of every tile, in one read."""
+        by_row = self._metadata_by_row(set(self._row_of.values()))
+        return {t: by_row[r] for t, r in self._row_of.items() if r in by_row}
+
     def image_path(self, tile_id: str) -> Path:
         """The tile's image file (for local-feature verification of candidates): where it was
         indexed from, or the copy a fetched gallery snapshot holds (``tiles/<row><suffix>``)."""
