@@ -137,8 +137,8 @@ def test_guided_matching_recovers_what_the_ratio_test_drops_on_a_soft_render() -
     soft = cv2.GaussianBlur(world, (0, 0), 3.0)
     soft = np.clip(soft + np.random.default_rng(1).normal(0, 6, soft.shape), 0, 255)
     render = extract_local_features(soft.astype(np.uint8))
-    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True)
-    guided = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=5)
+    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=0, frame_check=False)
+    guided = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=5, frame_check=False)
     a, b = match_features(render, tile, plain), match_features(render, tile, guided)
     assert b.inliers >= 1.1 * a.inliers, (a.inliers, b.inliers)
     np.testing.assert_allclose(b.similarity, M, atol=1.5)
@@ -152,11 +152,29 @@ def test_frame_check_removes_random_inliers_and_keeps_true_ones() -> None:
     M = cv2.getRotationMatrix2D((300, 300), 20, 0.9)
     tile = extract_local_features(cv2.warpAffine(world, M, (600, 600)))
     render = extract_local_features(cv2.GaussianBlur(world, (0, 0), 3.0))
-    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True)
-    framed = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, frame_check=True)
+    plain = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=0, frame_check=False)
+    framed = MatchingConfig(min_inliers=8, ratio=0.95, mutual=True, guided_k=0, frame_check=True)
     a, b = match_features(render, tile, plain), match_features(render, tile, framed)
     assert b.inliers >= 0.95 * a.inliers and b.accepted(framed)
     others = [extract_local_features(_texture(s)) for s in (2, 3, 4, 5)]
     loose = [match_features(render, o, plain).inliers for o in others]
     strict = [match_features(render, o, framed).inliers for o in others]
     assert sum(strict) <= 0.3 * sum(loose) and max(strict) <= 2, (loose, strict)
+
+
+def test_nearest_neighbours_from_one_product_equal_brute_force() -> None:
+    # The kNN and the mutual check come from one descriptor product; they must be what
+    # OpenCV's exact brute-force matcher finds both ways.
+    from worker.localize.matching_verification import _knn
+
+    a = extract_local_features(cv2.GaussianBlur(_texture(0), (0, 0), 2.0))
+    b = extract_local_features(_texture(0))
+    knn = _knn(a, b, 3)
+    bf = cv2.BFMatcher(cv2.NORM_L2)
+    ref = bf.knnMatch(a.descriptors, b.descriptors, k=3)
+    same = np.array([[m.trainIdx for m in row] for row in ref]) == knn.index
+    assert same[:, 0].mean() > 0.999 and same.mean() > 0.995  # ties aside
+    np.testing.assert_allclose(knn.distance, [[m.distance for m in row] for row in ref],
+                               atol=2e-3)  # fmt: skip
+    back = np.array([m.trainIdx for m in bf.match(b.descriptors, a.descriptors)])
+    assert (knn.back == back).mean() > 0.999

@@ -158,14 +158,12 @@ def fit_similarity(
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return InlierPairs(empty, empty, 0, None)
     knn = _knn(a, b, max(2, config.guided_k))
-    good = _good_matches(a, b, config, knn)
-    if len(good) < 3:
-        return InlierPairs(empty, empty, len(good), None)
-    qi = np.array([m.queryIdx for m in good], np.int64)
-    ti = np.array([m.trainIdx for m in good], np.int64)
+    qi, ti = _good_matches(config, knn)
+    if len(qi) < 3:
+        return InlierPairs(empty, empty, len(qi), None)
     sim, keep = _ransac(a.keypoints[qi], b.keypoints[ti], config)
     if sim is None:
-        return InlierPairs(empty, empty, len(good), None)
+        return InlierPairs(empty, empty, len(qi), None)
     if config.frame_check:
         keep &= _frames_agree(a, b, qi, ti, sim)
     if config.guided_k and keep.sum() >= 3:
@@ -176,7 +174,7 @@ def fit_similarity(
                 gkeep &= _frames_agree(a, b, gq, gt, gsim)
             if gsim is not None and gkeep.sum() > keep.sum():
                 qi, ti, sim, keep = gq, gt, gsim, gkeep
-    return InlierPairs(a.keypoints[qi[keep]], b.keypoints[ti[keep]], len(good), sim)
+    return InlierPairs(a.keypoints[qi[keep]], b.keypoints[ti[keep]], knn.good, sim)
 
 
 def _frames_agree(a: LocalFeatures, b: LocalFeatures, qi: np.ndarray, ti: np.ndarray,
@@ -203,7 +201,7 @@ def _ransac(src: np.ndarray, dst: np.ndarray,
 
 
 def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
-                  knn: list[list[cv2.DMatch]],
+                  knn: Neighbours,
                   config: MatchingConfig) -> tuple[np.ndarray, np.ndarray]:
     """Index pairs (render kp, tile kp) where the tile kp lies within ``ransac_px`` of the render
     kp's image under ``sim`` and is no farther in descriptor space than the render kp's
@@ -212,8 +210,7 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
     from scipy.spatial import cKDTree
 
     empty = np.zeros(0, np.int64)
-    kth = np.array([row[min(config.guided_k, len(row)) - 1].distance if row else -1.0
-                    for row in knn], np.float32)
+    kth = knn.distance[:, min(config.guided_k, knn.distance.shape[1]) - 1]
     proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
     near = cKDTree(b.keypoints).query_ball_point(proj, config.ransac_px)
     q = np.repeat(np.arange(len(near)), [len(n) for n in near])
@@ -251,23 +248,50 @@ class TileFeatureCache:
         return feats
 
 
-def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> list[list[cv2.DMatch]]:
-    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
-        return []
-    return cv2.BFMatcher(cv2.NORM_L2).knnMatch(a.descriptors, b.descriptors, k=k)
+@dataclass
+class Neighbours:
+    """Render -> tile nearest descriptors, and each tile keypoint's nearest render keypoint."""
+
+    index: np.ndarray  # [N, k] tile keypoints, nearest first
+    distance: np.ndarray  # [N, k] their L2 descriptor distances
+    back: np.ndarray  # [M] nearest render keypoint of each tile keypoint
+    good: int = 0  # matches that passed the ratio (and mutual) test, set by _good_matches
 
 
-def _good_matches(a: LocalFeatures, b: LocalFeatures, config: MatchingConfig,
-                  knn: list[list[cv2.DMatch]] | None = None) -> list[cv2.DMatch]:
-    if len(a.keypoints) < 3 or len(b.keypoints) < 3:
-        return []
-    knn = _knn(a, b, 2) if knn is None else knn
-    good = [m[0] for m in knn if len(m) >= 2 and m[0].distance < config.ratio * m[1].distance]
-    if config.mutual and good:
-        back = cv2.BFMatcher(cv2.NORM_L2).match(b.descriptors, a.descriptors)
-        nearest = {m.queryIdx: m.trainIdx for m in back}
-        good = [m for m in good if nearest.get(m.trainIdx) == m.queryIdx]
-    return good
+def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
+    """Exact nearest neighbours both ways from one product: RootSIFT descriptors have unit L2
+    norm, so the distance is sqrt(2 - 2 a.b) and the nearest is the largest dot product (one
+    BLAS product instead of two brute-force passes, bench/profile_query.py)."""
+    n, m = len(a.keypoints), len(b.keypoints)
+    if n < 3 or m < 3:
+        return Neighbours(np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32),
+                          np.zeros(m, np.int64))
+    sim = a.descriptors @ b.descriptors.T
+    back = sim.argmax(axis=0)
+    k = min(k, m)
+    rows = np.arange(n)
+    index = np.empty((n, k), np.int64)
+    best = np.empty((n, k), np.float32)
+    for j in range(k):  # k is 2-10: k argmax passes beat a partition of the whole matrix
+        col = sim.argmax(axis=1)
+        index[:, j], best[:, j] = col, sim[rows, col]
+        sim[rows, col] = -np.inf
+    distance = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
+    return Neighbours(index, distance, back)
+
+
+def _good_matches(config: MatchingConfig, knn: Neighbours) -> tuple[np.ndarray, np.ndarray]:
+    """(render kp, tile kp) index pairs that pass Lowe's ratio test (and are mutual)."""
+    if knn.index.shape[1] < 2:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    ok = knn.distance[:, 0] < config.ratio * knn.distance[:, 1]
+    qi = np.flatnonzero(ok)
+    ti = knn.index[qi, 0]
+    if config.mutual:
+        mutual = knn.back[ti] == qi
+        qi, ti = qi[mutual], ti[mutual]
+    knn.good = len(qi)
+    return qi, ti
 
 
 @dataclass(frozen=True)
@@ -296,14 +320,14 @@ def match_views_pooled(
     to_ref = [(ref_inv @ np.vstack([a, [0.0, 0.0, 1.0]]))[:2] for _, a in views]
     src, dst, tile_idx, view_idx = [], [], [], []
     for k, (feats, _) in enumerate(views):
-        good = _good_matches(feats, tile, config)
-        if not good:
+        qi, ti = _good_matches(config, _knn(feats, tile, 2))
+        if not len(qi):
             continue
-        px = feats.keypoints[[m.queryIdx for m in good]].astype(np.float64)
+        px = feats.keypoints[qi].astype(np.float64)
         src.append(px @ to_ref[k][:, :2].T + to_ref[k][:, 2])
-        dst.append(tile.keypoints[[m.trainIdx for m in good]])
-        tile_idx += [m.trainIdx for m in good]
-        view_idx += [k] * len(good)
+        dst.append(tile.keypoints[ti])
+        tile_idx += ti.tolist()
+        view_idx += [k] * len(qi)
     none = PooledMatch(MatchResult(0, len(tile_idx), None, float("inf")), 0, (0,) * len(views))
     if len(tile_idx) < 3:
         return none
