@@ -112,7 +112,7 @@ def test_measured_configuration_is_the_default() -> None:
             cfg.match_mutual, cfg.match_ratio, cfg.match_tile_blur, cfg.match_frame_check,
             cfg.match_guided_k) == (
         "mean", (0.7, 1.0, 1.5, 2.0, 3.0, 4.0), 1.3, 0, True, "rrf", True, True, True, 0.95,
-        1.5, True, 3)
+        1.5, True, 10)
 
 
 def test_explicit_options_win_and_none_is_not_given() -> None:

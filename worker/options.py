@@ -294,7 +294,7 @@ OPTIONS: tuple[Option, ...] = (
     Option("match_pool_views", "bool", False,
            help="Verify a tile with one ground alignment fitted over the matches of every view "
                 "(distinct tile keypoints counted), not the best single view."),
-    Option("match_guided_k", "int", 3, min=2, max=50, special={0: "off"},
+    Option("match_guided_k", "int", 10, min=2, max=50, special={0: "off"},
            help="Guided matching: after the first alignment, also accept a tile keypoint "
                 "within the RANSAC radius of its predicted place among a render keypoint's "
                 "this many nearest descriptors, and refit."),
