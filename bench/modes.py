@@ -162,6 +162,7 @@ def _setting_gallery(out: Path, merged: Path, name: str, seed_set: str, extra: i
     root = out / "galleries" / name / "test"
     if (root / "gallery_satellite.csv").is_file():
         return root
+    shutil.rmtree(root, ignore_errors=True)  # a run stopped half-way through copying
     with open(merged / "gallery_satellite.csv", newline="") as f:
         rows = list(csv.reader(f))
     keep = [r for r in rows[1:] if r[0].split(".")[0] == name]
