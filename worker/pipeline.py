@@ -117,7 +117,8 @@ class GalleryTiles:
         self.gallery = gallery
         self.prior = prior
         self._images: dict[tuple[str, int], np.ndarray] = {}
-        self._refs: list[tuple[str, TileGeoRef]] | None = None
+        self._refs: dict[str, TileGeoRef | None] = {}
+        self._footprints: list[tuple[str, TileGeoRef]] | None = None
 
     def _near_prior(self, meta: dict[str, Any]) -> bool:
         p = self.prior
@@ -153,20 +154,25 @@ class GalleryTiles:
         return self._images[key]
 
     def georef(self, tile_id: str) -> TileGeoRef | None:
-        m = self.gallery.metadata(tile_id)
-        return TileGeoRef.from_row(m.get("lat"), m.get("lon"), m.get("extent_m"), m.get("rotation"))
+        # Verification asks for the same candidates at every iteration: one read each.
+        if tile_id not in self._refs:
+            self._refs[tile_id] = _georef(self.gallery.metadata(tile_id))
+        return self._refs[tile_id]
 
     def containing(self, lat: float, lon: float) -> str | None:
         """The tile whose footprint holds (lat, lon) nearest its middle, of the whole gallery
-        (or of the prior's area)."""
-        if self._refs is None:
-            self._refs = [
+        (or of the prior's area; read once per query)."""
+        if self._footprints is None:
+            self._footprints = [
                 (t, ref) for t, m in self.gallery.all_metadata().items()
-                if (self.prior is None or self._near_prior(m))
-                and (ref := TileGeoRef.from_row(m.get("lat"), m.get("lon"), m.get("extent_m"),
-                                                m.get("rotation"))) is not None
+                if (self.prior is None or self._near_prior(m)) and (ref := _georef(m))
             ]
-        return containing_tile((lat, lon), self._refs)
+        return containing_tile((lat, lon), self._footprints)
+
+
+def _georef(meta: dict[str, Any]) -> TileGeoRef | None:
+    return TileGeoRef.from_row(meta.get("lat"), meta.get("lon"), meta.get("extent_m"),
+                               meta.get("rotation"))
 
 
 class SplatRenderer:

@@ -74,10 +74,18 @@ def support(placements: Sequence[GroundPlacement | None], inliers: Sequence[int]
     """
     n = len(placements)
     agree = np.eye(n, dtype=bool)
-    for i in range(n):
-        for j in range(i + 1, n):
-            a, b = placements[i], placements[j]
-            agree[i, j] = agree[j, i] = a is not None and b is not None and a.agrees(b)
+    placed = [i for i, p in enumerate(placements) if p is not None]
+    ps = [p for p in placements if p is not None]
+    if ps:
+        centre = np.array([p.centre_en for p in ps])
+        probe = np.array([p.probe_en for p in ps])
+        tol = np.array([p.tol_m for p in ps])
+        tol = np.maximum(tol[:, None], tol[None, :])  # as GroundPlacement.agrees
+
+        def dist(x: np.ndarray) -> np.ndarray:
+            return np.linalg.norm(x[:, None] - x[None, :], axis=-1)
+
+        agree[np.ix_(placed, placed)] = (dist(centre) <= tol) & (dist(probe) <= tol)
     inl = np.asarray(inliers, dtype=np.int64)
     own = np.where(np.asarray(counted, bool), inl, 0)
     backing = [int(own[agree[i]].sum() + (0 if counted[i] else inl[i])) for i in range(n)]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from scipy.spatial import cKDTree
 
 from worker.options import DEFAULTS
 
@@ -58,8 +59,8 @@ FRAME_SCALE = 2.0
 class LocalFeatures:
     keypoints: np.ndarray  # [N, 2] float32 pixel coordinates
     descriptors: np.ndarray  # [N, 128] float32 RootSIFT
-    angles: np.ndarray | None = None  # [N] SIFT orientation, degrees (OpenCV's convention)
-    sizes: np.ndarray | None = None  # [N] SIFT keypoint diameter, px
+    angles: np.ndarray  # [N] SIFT orientation, degrees (OpenCV's convention)
+    sizes: np.ndarray  # [N] SIFT keypoint diameter, px
 
 
 @dataclass(frozen=True)
@@ -159,11 +160,12 @@ def fit_similarity(
         return InlierPairs(empty, empty, 0, None)
     knn = _knn(a, b, max(2, config.guided_k))
     qi, ti = _good_matches(config, knn)
-    if len(qi) < 3:
-        return InlierPairs(empty, empty, len(qi), None)
+    matches = len(qi)  # the guided pass adds pairs, not ratio-test matches
+    if matches < 3:
+        return InlierPairs(empty, empty, matches, None)
     sim, keep = _ransac(a.keypoints[qi], b.keypoints[ti], config)
     if sim is None:
-        return InlierPairs(empty, empty, len(qi), None)
+        return InlierPairs(empty, empty, matches, None)
     if config.frame_check:
         keep &= _frames_agree(a, b, qi, ti, sim)
     if config.guided_k and keep.sum() >= 3:
@@ -174,14 +176,12 @@ def fit_similarity(
                 gkeep &= _frames_agree(a, b, gq, gt, gsim)
             if gsim is not None and gkeep.sum() > keep.sum():
                 qi, ti, sim, keep = gq, gt, gsim, gkeep
-    return InlierPairs(a.keypoints[qi[keep]], b.keypoints[ti[keep]], knn.good, sim)
+    return InlierPairs(a.keypoints[qi[keep]], b.keypoints[ti[keep]], matches, sim)
 
 
 def _frames_agree(a: LocalFeatures, b: LocalFeatures, qi: np.ndarray, ti: np.ndarray,
                   sim: np.ndarray) -> np.ndarray:
     """Whether each pair's keypoint orientation and scale follow the similarity's."""
-    if a.angles is None or b.angles is None or a.sizes is None or b.sizes is None:
-        return np.ones(len(qi), bool)
     rot = np.degrees(np.arctan2(sim[1, 0], sim[0, 0]))
     scale = float(np.hypot(sim[0, 0], sim[1, 0]))
     turn = (b.angles[ti] - a.angles[qi] - rot + 180.0) % 360.0 - 180.0
@@ -207,8 +207,6 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
     kp's image under ``sim`` and is no farther in descriptor space than the render kp's
     ``guided_k``-th nearest tile descriptor; per render kp the nearest such descriptor, and each
     tile keypoint used once."""
-    from scipy.spatial import cKDTree
-
     empty = np.zeros(0, np.int64)
     kth = knn.distance[:, min(config.guided_k, knn.distance.shape[1]) - 1]
     proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
@@ -248,14 +246,13 @@ class TileFeatureCache:
         return feats
 
 
-@dataclass
+@dataclass(frozen=True)
 class Neighbours:
     """Render -> tile nearest descriptors, and each tile keypoint's nearest render keypoint."""
 
     index: np.ndarray  # [N, k] tile keypoints, nearest first
     distance: np.ndarray  # [N, k] their L2 descriptor distances
     back: np.ndarray  # [M] nearest render keypoint of each tile keypoint
-    good: int = 0  # matches that passed the ratio (and mutual) test, set by _good_matches
 
 
 def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
@@ -290,7 +287,6 @@ def _good_matches(config: MatchingConfig, knn: Neighbours) -> tuple[np.ndarray, 
     if config.mutual:
         mutual = knn.back[ti] == qi
         qi, ti = qi[mutual], ti[mutual]
-    knn.good = len(qi)
     return qi, ti
 
 
