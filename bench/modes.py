@@ -30,12 +30,15 @@ sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__)
 LAT_STEP = 0.05  # degrees between towns (~5.5 km)
 
 
-def _merge(out: Path, towns: list[tuple[str, Path]]) -> Path:
+def _merge(out: Path, towns: list[tuple[str, Path]], slots: list[int] | None = None) -> Path:
     """One University-1652 test split of several generated towns, placed LAT_STEP apart so one
-    gallery holds every town's tiles and metre errors stay honest."""
+    gallery holds every town's tiles and metre errors stay honest. ``slots`` fixes each town's
+    LAT_STEP multiple (default: its position), so a subset lands where the whole set would."""
     merged = out / "merged" / "test"
+    shutil.rmtree(merged, ignore_errors=True)  # a subset merged before is merged again
     rows, truth = [], {}
-    for i, (pre, src) in enumerate(towns):
+    for k, (pre, src) in enumerate(towns):
+        i = k if slots is None else slots[k]
         gt = json.loads((src / "test" / "ground_truth.json").read_text())
         for tid, t in gt["tiles"].items():
             d = merged / "gallery_satellite" / (pre + tid)
@@ -84,23 +87,31 @@ def build(out: Path, seeds: list[int], per_town: int, distractors: int, views: i
 
 
 def build_suite(out: Path, seed_set: str, settings: list[str]) -> Path:
-    """Every suite setting x every seed of ``seed_set``, merged into one gallery."""
+    """The towns of ``settings`` x every seed of ``seed_set``, merged into one split. Only
+    those towns are built; each keeps the latitude slot it has in the whole suite."""
     from worker.synth import make_dataset
     from worker.synth.suite import SEED_SETS, setting
 
     merged = out / "merged" / "test"
-    if (merged / "ground_truth.json").is_file():
+    truth = merged / "ground_truth.json"
+    have = set()
+    if truth.is_file():
+        have = {sid.split("_")[0] for sid in json.loads(truth.read_text())["scenes"]}
+    wanted = {f"{n}.{s}" for n in settings for s in SEED_SETS[seed_set]}
+    if have >= wanted:
         return merged
-    towns = []
-    for name in settings:
-        for seed in SEED_SETS[seed_set]:
-            src = out / "towns" / f"{name}-{seed}"
-            if not (src / "test" / "ground_truth.json").is_file():
-                t = time.perf_counter()
-                make_dataset(src, setting(name, seed))
-                print(f"town {name} seed {seed}: {time.perf_counter() - t:.0f} s", flush=True)
-            towns.append((f"{name}.{seed}_", src))
-    return _merge(out, towns)
+    all_names = [f"{n}.{s}" for n in _suite_order() for s in SEED_SETS[seed_set]]
+    towns, slots = [], []
+    for town in [t for t in all_names if t in wanted | have]:
+        name, seed = town.split(".")
+        src = out / "towns" / f"{name}-{seed}"
+        if not (src / "test" / "ground_truth.json").is_file():
+            t = time.perf_counter()
+            make_dataset(src, setting(name, int(seed)))
+            print(f"town {name} seed {seed}: {time.perf_counter() - t:.0f} s", flush=True)
+        towns.append((f"{town}_", src))
+        slots.append(all_names.index(town))  # the LAT_STEP slot it has in the whole suite
+    return _merge(out, towns, slots)
 
 
 SUITE_RUNS = {
@@ -205,7 +216,7 @@ def run_suite(args: argparse.Namespace) -> None:
     from worker.evaluate import run_scenes
     from worker.pipeline import localize_scene
 
-    merged = build_suite(out, args.seed_set, _suite_order())  # all: fixes each town's slot
+    merged = build_suite(out, args.seed_set, settings)
     ds = open_dataset(merged.parent, "university1652")
     runs = dict(SUITE_RUNS)
     for spec in args.run or []:
