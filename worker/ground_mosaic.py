@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from worker.localize.refinement import Render
+from worker.render_types import Render
 from worker.surface import SplatSurface
 from worker.virtual_camera import VirtualCamera
 

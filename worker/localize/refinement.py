@@ -36,19 +36,10 @@ from worker.localize.matching_verification import (
 )
 from worker.localize.pose_verification import verify_pose
 from worker.options import DEFAULTS
+from worker.render_types import Render, SceneRenderer
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class Render:
-    image: np.ndarray  # [H, W, 3] uint8 RGB
-    mask: np.ndarray  # [H, W] bool: pixels the scene actually covers
-
-
-class SceneRenderer(Protocol):
-    def render(self, camera: VirtualCamera) -> Render: ...
 
 
 class Extractor(Protocol):
