@@ -47,6 +47,11 @@ class Settings(BaseSettings):
             "stored in <data_dir>/weights, else the torch-hub or Hugging Face cache."
         ),
     )
+    tile_features: bool = Field(
+        True,
+        description="Store each gallery tile's local features when indexing (verification's "
+                    "tile side made once, not per query; about 0.1 MB a tile).",
+    )
     admin_token: str | None = Field(
         None, description="Bearer token for admin API routes; unset disables them."
     )

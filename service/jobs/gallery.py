@@ -17,6 +17,7 @@ from service.db import session_scope
 from worker.gallery.indexing import IndexSummary
 from worker.gallery.indexing import index_gallery as index_tiles
 from worker.gallery.ingest import Layout, TileRecord
+from worker.gallery.local_features import default_recipe
 from worker.gallery.store import Gallery
 
 
@@ -79,4 +80,5 @@ def index_gallery(
     if weights is None and name.startswith("dinov2"):  # GEOLOC_WEIGHTS is DINOv2's
         weights = settings.weights
     return index_tiles(gallery, path, layout, csv, name, device=settings.resolved_device,
-                       weights=weights, progress=progress, extractor_options=extractor_options)
+                       weights=weights, progress=progress, extractor_options=extractor_options,
+                       tile_features=default_recipe() if settings.tile_features else None)

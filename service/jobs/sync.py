@@ -3,9 +3,9 @@
 With these, API and workers share only the database and the broker: the API stores a job's
 images in SQL (``job_inputs``); the worker that claims the job writes them into its own data
 folder. A worker that changed the gallery (index / remove jobs) publishes its files as a new
-``gallery_snapshots`` version (one tar: vectors, FAISS index, manifest, extractor state and the
-tile images); every worker checks the version before a job and, when its copy is older, fetches
-the tar, verifies its SHA-256 and swaps it in atomically.
+``gallery_snapshots`` version (one tar: vectors, FAISS index, manifest, extractor state, the
+tiles' local features and the tile images); every worker checks the version before a job and,
+when its copy is older, fetches the tar, verifies its SHA-256 and swaps it in atomically.
 
 The jobs layer (like :mod:`service.jobs.runner`): it reads SQL and settings; pipeline stages
 never do.
@@ -32,6 +32,7 @@ from service.crud.gallery import snapshot_tiles
 from service.db import session_scope
 from worker.errors import ServiceError
 from worker.gallery.files import GALLERY_FILES, TILES_DIR, read_manifest
+from worker.gallery.local_features import LOCAL_FEATURES_DIR
 
 log = logging.getLogger(__name__)
 
@@ -89,6 +90,9 @@ def publish_gallery(settings: Settings) -> int:
         for name in GALLERY_FILES:
             if (gdir / name).is_file():
                 tar.add(gdir / name, arcname=name)
+        if (gdir / LOCAL_FEATURES_DIR).is_dir():  # an index run's half-written files stay
+            tar.add(gdir / LOCAL_FEATURES_DIR, arcname=LOCAL_FEATURES_DIR,
+                    filter=lambda m: None if m.name.endswith(".tmp") else m)
         for row, source in tiles:
             src = Path(source)
             local = gdir / TILES_DIR / f"{row}{src.suffix}"

@@ -19,6 +19,7 @@ import numpy as np
 
 from worker.features import FeatureExtractor, get_extractor
 from worker.gallery.ingest import Issue, Layout, TileRecord, scan_gallery
+from worker.gallery.local_features import TileRecipe
 from worker.gallery.store import Gallery, GalleryError
 
 log = logging.getLogger(__name__)
@@ -36,6 +37,7 @@ class IndexSummary:
     skipped: int = 0  # already in the gallery
     failed: int = 0  # unreadable images
     without_geo: int = 0  # indexed tiles that have no lat/lon
+    features_added: int = 0  # tiles indexed before that got their local features now
     issues: list[Issue] = field(default_factory=list)
     total_in_gallery: int = 0
 
@@ -45,6 +47,8 @@ class IndexSummary:
             f"skipped {self.skipped} already indexed, failed {self.failed}; "
             f"gallery now holds {self.total_in_gallery} tiles (extractor {self.extractor_id})"
         ]
+        if self.features_added:
+            out.append(f"local features added to {self.features_added} tiles indexed before")
         if self.without_geo:
             out.append(f"{self.without_geo} added tiles have no geo-reference (retrieval only)")
         if self.issues:
@@ -85,12 +89,15 @@ def index_gallery(
     weights: Path | str | None = None,
     progress: Callable[[int], Any] | None = None,
     extractor_options: dict[str, Any] | None = None,
+    tile_features: TileRecipe | None = None,
 ) -> IndexSummary:
     """Add the tiles under ``path`` to ``gallery``; returns what happened.
 
     ``extractor`` defaults to the gallery's own (it must match when the gallery has tiles);
-    ``progress(n)`` is called after each chunk of n tiles. Raises ``GalleryInputError`` for
-    unusable input, ``GalleryError`` / ``ExtractorError`` for a mismatched extractor.
+    ``tile_features``: also store each tile's local features by that recipe (verification's
+    tile side), for the new tiles and for tiles indexed before without them; ``progress(n)``
+    is called after each chunk of n tiles. Raises ``GalleryInputError`` for unusable input,
+    ``GalleryError`` / ``ExtractorError`` for a mismatched extractor.
     """
     scan = scan_gallery(path, layout, csv)
     name = extractor or gallery.extractor_name
@@ -116,6 +123,11 @@ def index_gallery(
     new = [t for t in scan.tiles if t.tile_id not in gallery]
     summary = IndexSummary(scan.root, scan.layout, "", found=len(scan.tiles), issues=issues)
     summary.skipped = len(scan.tiles) - len(new)
+    # Tiles indexed before this recipe's features existed get them now (an upgrade path).
+    backfill = [] if tile_features is None else [
+        t for t in scan.tiles if t.tile_id in gallery
+        and not gallery.has_tile_features(t.tile_id, tile_features)
+    ]
 
     if new and not ext.is_fitted:
         # Vocabulary from the tiles being indexed (the gallery is empty): a spread-out subset.
@@ -137,10 +149,19 @@ def index_gallery(
                 # dominate); vectors and rows are durable per chunk, so a crash only costs an
                 # index rebuild on the next open.
                 gallery.add(ok, vectors, ext, extractor_options, persist_index=False)
+                if tile_features is not None:
+                    gallery.add_tile_features(
+                        tile_features, {t.tile_id: im for t, im in zip(ok, images, strict=True)})
                 summary.added += len(ok)
                 summary.without_geo += sum(t.lat is None for t in ok)
             if progress is not None:
                 progress(len(chunk))
+        for i in range(0, len(backfill), CHUNK):
+            chunk = backfill[i : i + CHUNK]
+            ok, images = _read_chunk(chunk, issues)
+            assert tile_features is not None
+            summary.features_added += gallery.add_tile_features(
+                tile_features, {t.tile_id: im for t, im in zip(ok, images, strict=True)})
     finally:
         if summary.added:
             gallery.flush()

@@ -36,8 +36,10 @@ from worker.gallery.index import IndexParams, choose_params
 from worker.gallery.index import search as index_search
 from worker.gallery.ingest import TileRecord
 from worker.gallery.live_index import LiveIndex
+from worker.gallery.local_features import LocalFeatureStore, TileRecipe
 from worker.gallery.lock import writer_lock
 from worker.gallery.tiles import TileRepository
+from worker.localize.matching_verification import LocalFeatures
 
 __all__ = ["Gallery", "GalleryError", "SearchHit"]
 
@@ -61,6 +63,7 @@ class Gallery:
         self.manifest: dict[str, Any] = {}
         self._live = LiveIndex(self.dir)
         self._vectors = VectorFile(self.dir)
+        self._local = LocalFeatureStore(self.dir)
         self._row_of: dict[str, int] = {}
         self._tile_of: dict[int, str] = {}
         self._load()
@@ -253,7 +256,26 @@ class Gallery:
                 self._write_index()
             else:
                 self._rebuild()  # HNSW cannot delete
+            self._local.discard([int(r) for r in rows])
         return len(tile_ids)
+
+    def add_tile_features(self, recipe: TileRecipe, images: dict[str, np.ndarray]) -> int:
+        """Store the local features of indexed tiles (tile_id -> full RGB image) by
+        ``recipe``; returns how many. Tiles not in the gallery are an error."""
+        rows = self._rows(list(images))
+        for (_, rgb), row in zip(images.items(), rows, strict=True):
+            self._local.write(recipe, int(row), recipe.extract(rgb))
+        return len(rows)
+
+    def has_tile_features(self, tile_id: str, recipe: TileRecipe) -> bool:
+        return self._local.has(recipe, self._row_of[tile_id])
+
+    def tile_features(self, tile_id: str, recipe: TileRecipe) -> LocalFeatures | None:
+        """The features made at index time by ``recipe``; None when there are none."""
+        return self._local.read(recipe, int(self._rows([tile_id])[0]))
+
+    def feature_recipes(self) -> list[dict[str, Any]]:
+        return self._local.recipes()
 
     # -- reading ------------------------------------------------------------------------------
     def search(self, vectors: np.ndarray, k: int = 10) -> list[list[SearchHit]]:

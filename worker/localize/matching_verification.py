@@ -10,6 +10,7 @@ when at least N_m inliers support the fit.
 from __future__ import annotations
 
 from collections import OrderedDict
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import cv2
@@ -95,11 +96,28 @@ def _gray(image: np.ndarray) -> np.ndarray:
 BLUR_REFERENCE_PX = 384  # the tile size at which ``tile_blur`` is given
 
 
-def extract_local_features(
+@dataclass(frozen=True)
+class SiftKeypoints:
+    """SIFT as OpenCV gives it: the descriptors are integers 0..255 (stored as uint8 by the
+    gallery's index-time features, bit-exact), RootSIFT is taken when matching needs it."""
+
+    keypoints: np.ndarray  # [N, 2] float32
+    raw: np.ndarray  # [N, 128] uint8
+    angles: np.ndarray  # [N] float32
+    sizes: np.ndarray  # [N] float32
+
+    def features(self) -> LocalFeatures:
+        desc = self.raw.astype(np.float32)
+        desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
+        desc = np.sqrt(desc).astype(np.float32)  # RootSIFT: Hellinger kernel as L2
+        return LocalFeatures(self.keypoints, desc, self.angles, self.sizes)
+
+
+def detect_sift(
     image: np.ndarray, mask: np.ndarray | None = None, config: MatchingConfig | None = None,
     *, tile: bool = False,
-) -> LocalFeatures:
-    """RootSIFT on an RGB (uint8 or float 0..1) or gray image.
+) -> SiftKeypoints:
+    """SIFT on an RGB (uint8 or float 0..1) or gray image.
 
     ``mask`` excludes the empty (unrendered) areas of a render; ``tile``: the image is a
     satellite tile (``config.tile_blur`` applies).
@@ -115,13 +133,27 @@ def extract_local_features(
         gray = cv2.createCLAHE(clipLimit=2.0, tileGridSize=(8, 8)).apply(gray)
     kps, desc = sift.detectAndCompute(gray, m)
     if desc is None or len(kps) == 0:
-        return LocalFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32),
+        return SiftKeypoints(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.uint8),
                              np.zeros(0, np.float32), np.zeros(0, np.float32))
-    desc = desc / (np.abs(desc).sum(axis=1, keepdims=True) + 1e-7)
-    desc = np.sqrt(desc).astype(np.float32)  # RootSIFT: Hellinger kernel as L2
-    pts = np.array([k.pt for k in kps], dtype=np.float32)
-    return LocalFeatures(pts, desc, np.array([k.angle for k in kps], np.float32),
-                         np.array([k.size for k in kps], np.float32))
+    return SiftKeypoints(
+        np.array([k.pt for k in kps], dtype=np.float32),
+        np.clip(np.rint(desc), 0, 255).astype(np.uint8),  # already whole numbers
+        np.array([k.angle for k in kps], np.float32),
+        np.array([k.size for k in kps], np.float32),
+    )
+
+
+def extract_local_features(
+    image: np.ndarray, mask: np.ndarray | None = None, config: MatchingConfig | None = None,
+    *, tile: bool = False,
+) -> LocalFeatures:
+    """RootSIFT of :func:`detect_sift`."""
+    return detect_sift(image, mask, config, tile=tile).features()
+
+
+def tile_view(rgb: np.ndarray, size: int) -> np.ndarray:
+    """A gallery tile as verification sees it (the index and the query share this step)."""
+    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
 
 def match_features(
@@ -235,11 +267,11 @@ class TileFeatureCache:
         self.capacity = capacity
         self._items: OrderedDict[str, LocalFeatures] = OrderedDict()
 
-    def get(self, key: str, image_loader, config: MatchingConfig) -> LocalFeatures:  # type: ignore[no-untyped-def]
+    def get(self, key: str, make: Callable[[], LocalFeatures]) -> LocalFeatures:
         if key in self._items:
             self._items.move_to_end(key)
             return self._items[key]
-        feats = extract_local_features(image_loader(), None, config, tile=True)
+        feats = make()
         self._items[key] = feats
         if len(self._items) > self.capacity:
             self._items.popitem(last=False)

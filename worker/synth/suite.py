@@ -88,6 +88,13 @@ SETTINGS: dict[str, SynthConfig] = {
     # Satellite imagery from another year (the real 1518 case): 40 % of buildings a
     # construction site or re-roofed, trees gone over 40 % of the area, in a drier season.
     "other-year": replace(_BASE, satellite_changes=0.4, satellite_season=0.3),
+    # A 3 km town cut every half tile (~550 tiles a town, over 1000 a seed set, as
+    # University-1652's gallery): the K verified candidates are 1 % of the map, and retrieval
+    # meets a neighbourhood of near-duplicate overlapping tiles.
+    "grid-large": replace(
+        _BASE, layout="grid", grid_stride=0.5, target_region=0.5,
+        town=TownConfig(size_m=3000.0, urban_half_m=1100.0),
+    ),
 }
 
 
