@@ -35,7 +35,7 @@ SUBSTAGES: list[tuple[str, str, str]] = [
     ("SfM: mapping", "worker/sfm.py", "_map"),
     ("training", "worker/splat/trainer.py", "_train"),
     ("  render + loss + backward", "worker/splat/trainer.py", "_render_loss"),
-    ("  densify and prune", "worker/splat/trainer.py", "_densify_and_prune"),
+    ("  densify and prune", "worker/splat/density.py", "densify_and_prune"),
     ("  rasterizer forward (projection + compositing)", "worker/splat/_cpu.py", "forward"),
     ("  rasterizer backward", "worker/splat/_cpu.py", "backward"),
     ("drone images' global features", "worker/pipeline.py", "_drone_features"),

@@ -151,13 +151,13 @@ def test_ply_round_trip(tmp_path, degree):
 
 def test_fused_adam_matches_torch_arithmetic():
     """The numba Adam step (float32 CPU tensors) against the torch ops (float64 path)."""
-    from worker.splat.trainer import _Adam
+    from worker.splat.density import Adam
 
     gen = torch.Generator().manual_seed(0)
     p0 = {"a": torch.randn(1000, 3, generator=gen), "b": torch.randn(1000, 15, 3, generator=gen)}
     lrs = {"a": 1e-2, "b": 3e-3}
-    fused = _Adam({k: v.clone().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
-    ref = _Adam({k: v.double().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
+    fused = Adam({k: v.clone().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
+    ref = Adam({k: v.double().requires_grad_(True) for k, v in p0.items()}, dict(lrs))
     for _ in range(5):
         grads = {k: torch.randn(v.shape, generator=gen) for k, v in p0.items()}
         for opt, dt in ((fused, torch.float32), (ref, torch.float64)):
