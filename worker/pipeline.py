@@ -24,6 +24,7 @@ import cv2
 import numpy as np
 
 from worker.errors import ReconstructionError, StageError
+from worker.gallery.local_features import TileRecipe
 from worker.geo import distance_m
 from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.ingest import IngestConfig, IngestError, ingest_images
@@ -31,10 +32,12 @@ from worker.localize.geofix import TileGeoRef, combine, convergence_point, locat
 from worker.localize.ground_consensus import containing_tile
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.matching_verification import (
+    LocalFeatures,
     MatchingConfig,
     TileFeatureCache,
     extract_local_features,
     match_features,
+    tile_view,
 )
 from worker.localize.refinement import (
     Hit,
@@ -148,10 +151,15 @@ class GalleryTiles:
             bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
             if bgr is None:
                 raise PipelineError(f"gallery tile {tile_id}: cannot read {path}")
-            self._images[key] = cv2.resize(
-                bgr[..., ::-1], (size, size), interpolation=cv2.INTER_AREA
-            )
+            self._images[key] = tile_view(bgr[..., ::-1], size)
         return self._images[key]
+
+    def tile_features(self, tile_id: str, size: int, config: MatchingConfig) -> LocalFeatures:
+        # Made once by `geoloc index-gallery` when the gallery holds this recipe's, else now.
+        stored = self.gallery.tile_features(tile_id, TileRecipe.of(size, config))
+        if stored is not None:
+            return stored
+        return extract_local_features(self.tile_image(tile_id, size), None, config, tile=True)
 
     def georef(self, tile_id: str) -> TileGeoRef | None:
         # Verification asks for the same candidates at every iteration: one read each.

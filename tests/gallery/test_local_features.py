@@ -116,3 +116,29 @@ def test_a_damaged_feature_file_is_ignored_not_trusted(
         assert gallery.tile_features(tid, recipe) is None
     assert "unreadable tile features" in caplog.text
     assert gallery.tile_features(gallery.tile_ids()[1], recipe) is not None
+
+
+def test_verification_reads_the_stored_features_and_extracts_the_rest(
+    tmp_path: Path, settings: Settings, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from worker.localize import adapters
+
+    root = _big_tiles(tmp_path / "ds", 2)
+    index_gallery(root, "university1652", settings=settings)
+    tiles = adapters.GalleryTiles(open_gallery(settings))
+    recipe = default_recipe()
+    tid = tiles.gallery.tile_ids()[0]
+    calls: list[int] = []
+    real = adapters.extract_local_features
+    monkeypatch.setattr(adapters, "extract_local_features",
+                        lambda *a, **k: calls.append(1) or real(*a, **k))
+    stored = tiles.tile_features(tid, recipe.size, recipe.matching())
+    assert calls == []  # no SIFT pass for a tile the index described
+    fresh = _query_side(tiles.gallery.image_path(tid), recipe)
+    assert np.array_equal(stored.descriptors, fresh.descriptors)
+    # Another working size has no stored features: extracted, and equal to the query path.
+    other = replace(recipe, size=recipe.size // 2)
+    made = tiles.tile_features(tid, other.size, other.matching())
+    assert calls == [1]
+    assert np.array_equal(made.keypoints, _query_side(tiles.gallery.image_path(tid),
+                                                      other).keypoints)

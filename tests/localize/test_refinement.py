@@ -14,7 +14,12 @@ import numpy as np
 import pytest
 
 from worker.localize.geofix import TileGeoRef
-from worker.localize.matching_verification import MatchingConfig, TileFeatureCache
+from worker.localize.matching_verification import (
+    LocalFeatures,
+    MatchingConfig,
+    TileFeatureCache,
+    extract_local_features,
+)
 from worker.localize.refinement import (
     Hit,
     IterationState,
@@ -76,9 +81,9 @@ class MemoryGallery:
     def vectors_of(self, tile_ids: Sequence[str]) -> np.ndarray:
         return self.vectors[[self.ids.index(t) for t in tile_ids]]
 
-    def tile_image(self, tile_id: str, size: int) -> np.ndarray:
+    def tile_features(self, tile_id: str, size: int, config: MatchingConfig) -> LocalFeatures:
         assert size == SIZE
-        return self.images[tile_id]
+        return extract_local_features(self.images[tile_id], None, config, tile=True)
 
 
 @pytest.fixture(scope="module")

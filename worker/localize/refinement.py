@@ -27,6 +27,7 @@ from worker.localize.consistency_fusion import FusionMode, fuse
 from worker.localize.geofix import TileGeoRef
 from worker.localize.ground_consensus import GroundPlacement, place, support
 from worker.localize.matching_verification import (
+    LocalFeatures,
     MatchingConfig,
     MatchResult,
     TileFeatureCache,
@@ -57,7 +58,9 @@ class TileGallery(Protocol):
 
     def vectors_of(self, tile_ids: Sequence[str]) -> np.ndarray: ...
 
-    def tile_image(self, tile_id: str, size: int) -> np.ndarray: ...
+    # The tile's local features as verification matches them at ``size`` (made at index time
+    # when the gallery holds them for this recipe, else extracted now).
+    def tile_features(self, tile_id: str, size: int, config: MatchingConfig) -> LocalFeatures: ...
 
     # None: the tile has no geo-reference; its alignments then agree with no other tile's.
     def georef(self, tile_id: str) -> TileGeoRef | None: ...
@@ -162,8 +165,7 @@ def verify_candidates(
     for hit in state.candidates(config.top_k):
         tile_feats = cache.get(
             f"{hit.tile_id}@{size}",
-            lambda tid=hit.tile_id: gallery.tile_image(tid, size),
-            config.matching,
+            lambda tid=hit.tile_id: gallery.tile_features(tid, size, config.matching),
         )
         if config.matching.pool_views:
             pooled = match_views_pooled([(f, c.pixel_to_plane_affine(size, size))
