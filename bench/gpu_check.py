@@ -314,6 +314,7 @@ def end_to_end(views: int = 24, tiles: int = 20, extractor: str = "offline") -> 
     from service.db import upgrade_database
     from service.jobs.gallery import index_gallery, open_gallery
     from worker import pipeline
+    from worker.localize import reconstruction
     from worker.synth import SynthConfig, make_dataset
 
     get_settings.cache_clear()
@@ -329,18 +330,18 @@ def end_to_end(views: int = 24, tiles: int = 20, extractor: str = "offline") -> 
     images = root / "ds" / "test" / "query_drone" / scene.scene_id
     torch.cuda.reset_peak_memory_stats()
     t = time.perf_counter()
-    res = pipeline.localize_scene(images, root / "work", {"preset": "paper", "views": views},
-                                  gallery=gallery, extractor=ext)  # fmt: skip
+    cfg = pipeline.PipelineConfig.from_options({"preset": "paper", "views": views})
+    res = pipeline.localize_scene(images, root / "work", cfg, gallery=gallery, extractor=ext)
     secs = time.perf_counter() - t
     rank = next((i + 1 for i, r in enumerate(res.ranking) if r.tile_id == scene.scene_id), None)
-    wired = "device" in inspect.getsource(pipeline._train_splats)
+    wired = "device" in inspect.getsource(reconstruction.train_splats)
     return [{
         # ok: the splat path ran (SfM + training, not a fallback) and a ranking came out.
         "check": "e2e paper preset", "ok": "train_s" in res.timings and bool(res.ranking),
         "seconds": secs, "setup_s": t - t0, "true_tile_rank": rank, "tiles": tiles,
         "timings": res.timings, "notes": res.notes, "extractor": f"{ext.name} on {ext.device}",
         "splat_training": "CUDA (pipeline passes TrainConfig.device)" if wired else
-        "CPU: worker/pipeline.py does not pass TrainConfig.device yet",
+        "CPU: worker/localize/reconstruction.py does not pass TrainConfig.device yet",
         "peak_cuda_mib": torch.cuda.max_memory_allocated() / 2**20,
     }]  # fmt: skip
 

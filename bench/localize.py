@@ -36,7 +36,7 @@ def main() -> None:
         from service.config import get_settings
         from service.db import upgrade_database
         from service.jobs.gallery import index_gallery, open_gallery
-        from worker.pipeline import localize_scene
+        from worker.pipeline import PipelineConfig, localize_scene
         from worker.synth import SynthConfig, make_dataset
 
         settings = get_settings()
@@ -62,7 +62,8 @@ def main() -> None:
                 opts["splat_iterations"] = args.splat_iterations
             t = time.perf_counter()
             res = localize_scene(
-                images, root / "work" / mode, opts, gallery=gallery, extractor=extractor
+                images, root / "work" / mode, PipelineConfig.from_options(opts),
+                gallery=gallery, extractor=extractor,
             )
             total = time.perf_counter() - t
             rank = next(

@@ -214,7 +214,7 @@ def run_suite(args: argparse.Namespace) -> None:
     from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
     from worker.evaluate import run_scenes
-    from worker.pipeline import localize_scene
+    from worker.pipeline import PipelineConfig, localize_scene
 
     merged = build_suite(out, args.seed_set, settings)
     ds = open_dataset(merged.parent, "university1652")
@@ -248,7 +248,7 @@ def run_suite(args: argparse.Namespace) -> None:
                 return localize_scene(
                     scene.images[0].parent,
                     out / "work" / scene.scene_id / _work_key(opts),
-                    opts,
+                    PipelineConfig.from_options(opts),
                     gallery=gallery,
                     extractor=extractor,
                 )
@@ -338,7 +338,7 @@ def main() -> None:
     from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
     from worker.evaluate import run_scenes, write_report
-    from worker.pipeline import localize_scene
+    from worker.pipeline import PipelineConfig, localize_scene
 
     merged = build(args.out, args.seeds, args.scenes_per_town, args.distractors, args.views)
     settings = get_settings()
@@ -363,7 +363,7 @@ def main() -> None:
             return localize_scene(
                 scene.images[0].parent,
                 args.out / "work" / scene.scene_id,
-                opts,
+                PipelineConfig.from_options(opts),
                 gallery=gallery,
                 extractor=extractor,
             )

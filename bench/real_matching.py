@@ -33,17 +33,18 @@ VARIANTS: dict[str, dict[str, Any]] = {"defaults": {}}
 
 
 def _views(record: Any, model: Any, variant: dict[str, Any]) -> list[tuple[str, Any, Any]]:
-    from worker.pipeline import SplatRenderer, _ground_mosaic
+    from worker.localize.adapters import SplatRenderer
+    from worker.localize.steps import ground_mosaic
 
     size = variant["size"]
     out = []
     renderers = {"splat": SplatRenderer(model, size)}
     if "mosaic" in variant["views"]:
-        renderers["mosaic"] = _ground_mosaic(record, size)
+        renderers["mosaic"] = ground_mosaic(record, size)
     if "ortho" in variant["views"]:
         from worker.surface import SplatSurface
 
-        renderers["ortho"] = _ground_mosaic(record, size, SplatSurface(model, record.camera.frame))
+        renderers["ortho"] = ground_mosaic(record, size, SplatSurface(model, record.camera.frame))
     cam0 = record.camera
     for kind in variant["views"]:
         for f in variant["factors"]:
@@ -92,10 +93,11 @@ def evaluate_variant(record: Any, model: Any, tiles: Any, candidates: list[str],
 
 
 def _candidates(record: Any, gallery: Any, extractor: Any, n: int, true_tile: str) -> list[str]:
-    from worker.pipeline import _read_rgb, _unit
+    from worker.localize.run import read_rgb
+    from worker.localize.steps import unit
 
-    feats = extractor.extract([_read_rgb(v.path) for v in record.views])
-    hits = gallery.search(_unit(feats.mean(axis=0))[None], n)[0]
+    feats = extractor.extract([read_rgb(v.path) for v in record.views])
+    hits = gallery.search(unit(feats.mean(axis=0))[None], n)[0]
     ids = [h.tile_id for h in hits]
     return ids if true_tile in ids else [true_tile, *ids[: n - 1]]
 

@@ -150,7 +150,7 @@ def main() -> None:
     from service.db import upgrade_database
     from service.jobs.gallery import index_gallery, open_gallery
     from worker.datasets import open_dataset
-    from worker.pipeline import localize_scene
+    from worker.pipeline import PipelineConfig, localize_scene
 
     folder = build_gallery_folder(args.dataset, args.distractor_maps / "map.csv", args.out,
                                   args.map_extents, args.map_stride, 512, args.tile_extent_m)
@@ -175,7 +175,8 @@ def main() -> None:
             t0 = time.perf_counter()
             result = localize_scene(scene.images[0].parent,
                                     args.out / "work" / scene.scene_id / f"v{opts['views']}",
-                                    opts, gallery=gallery, extractor=extractor)
+                                    PipelineConfig.from_options(opts), gallery=gallery,
+                                    extractor=extractor)
             rows.append(scene_row(scene, result, time.perf_counter() - t0, gallery))
             print(f"{name} {scene.scene_id}: {json.dumps(rows[-1])}", flush=True)
         (args.out / f"{name}.json").write_text(json.dumps(rows, indent=1))

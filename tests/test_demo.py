@@ -17,7 +17,7 @@ from service.db import upgrade_database
 from service.jobs.gallery import index_gallery, open_gallery
 from worker.datasets import open_dataset
 from worker.evaluate import scene_record
-from worker.pipeline import localize_scene
+from worker.pipeline import PipelineConfig, localize_scene
 from worker.synth import make_dataset
 
 
@@ -31,7 +31,8 @@ def test_demo_scene_with_the_defaults_is_rank_1(tmp_path: Path) -> None:
     gallery = open_gallery(settings)
     scene = ds.scenes[0]
 
-    result = localize_scene(scene.images[0].parent, tmp_path / "job", {"views": DEMO_VIEWS},
+    result = localize_scene(scene.images[0].parent, tmp_path / "job",
+                            PipelineConfig.from_options({"views": DEMO_VIEWS}),
                             gallery=gallery, extractor=gallery.load_extractor())
 
     def tile_geo(tile_id: str) -> tuple[float, float] | None:

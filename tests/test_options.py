@@ -7,7 +7,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, get_type_hints
 
 import click
 import pytest
@@ -35,10 +35,19 @@ def _params(command: click.Command) -> dict[str, click.Parameter]:
     return {p.name: p for p in command.params if p.name is not None}
 
 
+def _field_defaults(cls: type) -> dict[str, Any]:
+    return {f.name: f.default_factory() if f.default_factory is not dataclasses.MISSING
+            else f.default for f in dataclasses.fields(cls)}
+
+
 def test_pipeline_config_is_the_table() -> None:
-    fields = {f.name: f.default for f in dataclasses.fields(PipelineConfig)}
-    assert list(fields) == [o.name for o in OPTIONS]
+    """PipelineConfig's fields are written out (for readers and type checkers): each must be a
+    row of OPTIONS, with its default and type, and every row a field (order aside)."""
+    fields = _field_defaults(PipelineConfig)
+    assert set(fields) == {o.name for o in OPTIONS}
     assert fields == options.DEFAULTS
+    hints = get_type_hints(PipelineConfig)
+    assert {name: hints[name] for name in fields} == {o.name: o.python_type for o in OPTIONS}
     assert dataclasses.asdict(PipelineConfig.from_options({})) == options.DEFAULTS
 
 

@@ -76,16 +76,16 @@ def command(
         # Options left unset stay unset: the preset's values, then the defaults, apply.
         options = {**given, "mode": m}
         try:
-            PipelineConfig.from_options(options)
+            cfg = PipelineConfig.from_options(options)
         except ValueError as exc:  # before any scene runs, not once per scene
             raise click.BadParameter(str(exc)) from exc
         bar = tqdm(total=len(scenes), desc=m, unit="scene")
 
-        def localize(scene, options=options):  # type: ignore[no-untyped-def]
+        def localize(scene, cfg=cfg):  # type: ignore[no-untyped-def]
             # One work dir per scene: modes after the first reuse its reconstruction and splats.
             work = out_dir / "work" / scene.scene_id
             return localize_scene(
-                scene.images[0].parent, work, options, gallery=gallery, extractor=extractor,
+                scene.images[0].parent, work, cfg, gallery=gallery, extractor=extractor,
                 device=settings.resolved_device,
             )
 

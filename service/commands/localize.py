@@ -86,7 +86,7 @@ def command(
     **_: Any,  # the job options, read with given_options
 ) -> None:
     """Localize the drone images of SCENE (a folder or a zip) in GEOLOC_DATA_DIR's gallery."""
-    from worker.pipeline import localize_scene
+    from worker.pipeline import PipelineConfig, localize_scene
 
     settings: Settings = ctx.obj
     options = given_options(ctx, "localize")
@@ -98,8 +98,8 @@ def command(
     try:  # a project error ends the command as one line (service.cli)
         extractor = gallery.load_extractor(settings.resolved_device, settings.weights)
         result = localize_scene(
-            scene, work_dir, options, progress, gallery=gallery, extractor=extractor,
-            device=settings.resolved_device,
+            scene, work_dir, PipelineConfig.from_options(options), progress, gallery=gallery,
+            extractor=extractor, device=settings.resolved_device,
         )
     finally:
         progress.close()

@@ -145,7 +145,8 @@ def _localize(
 ) -> tuple[JobResult, dict[int, bytes]]:
     # The job directory is the pipeline's work dir: render paths are relative to it.
     result = localize_scene(
-        job_dir / "images", job_dir, options, progress, **_gallery_and_extractor(settings),
+        job_dir / "images", job_dir, PipelineConfig.from_options(options), progress,
+        **_gallery_and_extractor(settings),
         device=settings.resolved_device, threads=worker_threads(),
     )
     result = _annotate(result, job_dir, options, settings)
@@ -327,7 +328,8 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
     work_dir = settings.data_dir / "evaluations" / claim.evaluation_id / claim.scene_id
     work_dir.mkdir(parents=True, exist_ok=True)
     result = localize_scene(
-        images_dir, work_dir, scene_options(claim.options), lambda *_: None,
+        images_dir, work_dir, PipelineConfig.from_options(scene_options(claim.options)),
+        lambda *_: None,
         **_gallery_and_extractor(settings), device=settings.resolved_device,
         threads=worker_threads(),
     )

@@ -15,7 +15,7 @@ from click.testing import CliRunner
 from service.cli import cli
 from service.config import get_settings
 from service.jobs.gallery import open_gallery
-from worker.pipeline import localize_scene
+from worker.pipeline import PipelineConfig, localize_scene
 from worker.synth import SynthConfig, TownConfig, generate
 from worker.synth.geometry import latlon_to_xy
 from worker.synth.geotiff import write_town_geotiff
@@ -53,8 +53,8 @@ def test_a_scene_across_tile_borders_is_located_through_a_geotiff(tmp_path: Path
     true = min(offsets, key=offsets.__getitem__)
     assert len(ids) >= 9 and offsets[true] > 0.3 * TILE_M  # far from any tile's middle
 
-    result = localize_scene(scene_dir, tmp_path / "job", {"views": 24}, gallery=gallery,
-                            extractor=gallery.load_extractor())
+    result = localize_scene(scene_dir, tmp_path / "job", PipelineConfig.from_options({"views": 24}),
+                            gallery=gallery, extractor=gallery.load_extractor())
     assert result.mode == "full", result.notes
     assert result.location is not None
     fix = latlon_to_xy(result.location.lat, result.location.lon)

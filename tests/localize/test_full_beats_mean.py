@@ -10,7 +10,7 @@ import pytest
 from service.config import get_settings
 from service.db import upgrade_database
 from worker.localize.metrics import rank_of, summarize
-from worker.pipeline import localize_scene
+from worker.pipeline import PipelineConfig, localize_scene
 
 
 @pytest.mark.slow
@@ -35,7 +35,7 @@ def test_full_mode_beats_the_mean_baseline(tmp_path: Path) -> None:
             res = localize_scene(
                 scene.images[0].parent,
                 tmp_path / "work" / scene.scene_id,
-                opts,
+                PipelineConfig.from_options(opts),
                 gallery=gallery,
                 extractor=extractor,
             )

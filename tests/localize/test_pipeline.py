@@ -59,8 +59,8 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
         _scene_dir(town),
         tmp_path / "job",
         # The paper's setting (K = 10, fused-cosine order): the default re-ranks by inliers.
-        {"preset": "paper", "mode": "full", "views": 20, "iterations": 1,
-         "splat_iterations": 150},
+        PipelineConfig.from_options({"preset": "paper", "mode": "full", "views": 20,
+                                     "iterations": 1, "splat_iterations": 150}),
         lambda stage, fraction, detail: stages.append(stage),
         gallery=g,
         extractor=extractor,
@@ -84,7 +84,8 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     again = localize_scene(
         _scene_dir(town),
         tmp_path / "job",
-        {"preset": "paper", "mode": "render", "views": 20, "splat_iterations": 150},
+        PipelineConfig.from_options({"preset": "paper", "mode": "render", "views": 20,
+                                     "splat_iterations": 150}),
         gallery=g,
         extractor=extractor,
     )
@@ -94,8 +95,9 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     # The orthophoto and pooled verification on the same splats: they run and verify.
     ortho = localize_scene(
         _scene_dir(town), tmp_path / "job",
-        {"mode": "full", "views": 20, "splat_iterations": 150, "iterations": 1,
-         "extent_factors": [1.0, 2.0], "orthophoto": True, "match_pool_views": True},
+        PipelineConfig.from_options({
+            "mode": "full", "views": 20, "splat_iterations": 150, "iterations": 1,
+            "extent_factors": [1.0, 2.0], "orthophoto": True, "match_pool_views": True}),
         gallery=g, extractor=extractor,
     )
     mosaic = cv2.imread(str(tmp_path / "job" / "renders" / "T0_mosaic.png"))
@@ -111,12 +113,14 @@ def test_two_images_fall_back_to_the_drone_images(town: Path, gallery, tmp_path:
     for p in sorted(_scene_dir(town).iterdir())[:2]:
         (src / p.name).write_bytes(p.read_bytes())
     # Defaults: f0 is the drone images' mean, and so is the fallback without a reconstruction.
-    result = localize_scene(src, tmp_path / "job", {"mode": "full"}, gallery=g, extractor=extractor)
+    result = localize_scene(src, tmp_path / "job", PipelineConfig.from_options({"mode": "full"}),
+                            gallery=g, extractor=extractor)
     assert result.mode == "mean"
     assert any("drone images alone" in n for n in result.notes)
     assert len(result.ranking) == 6 and len(result.iterations) == 1
     # The paper's f0 is one drone image: its fallback is the single-image path.
-    paper = localize_scene(src, tmp_path / "job2", {"mode": "full", "preset": "paper"},
+    paper = localize_scene(src, tmp_path / "job2",
+                           PipelineConfig.from_options({"mode": "full", "preset": "paper"}),
                            gallery=g, extractor=extractor)  # fmt: skip
     assert paper.mode == "single"
 
@@ -126,7 +130,7 @@ def test_mean_baseline_needs_no_reconstruction(town: Path, gallery, tmp_path: Pa
     result = localize_scene(
         _scene_dir(town),
         tmp_path / "job",
-        {"mode": "mean", "views": 8},
+        PipelineConfig.from_options({"mode": "mean", "views": 8}),
         gallery=g,
         extractor=extractor,
     )
@@ -144,7 +148,7 @@ def test_bad_options_and_inputs_are_explained(town: Path, gallery, tmp_path: Pat
     junk.mkdir()
     (junk / "a.jpg").write_bytes(b"not an image")
     with pytest.raises(PipelineError):
-        localize_scene(junk, tmp_path / "job", {}, gallery=g, extractor=extractor)
+        localize_scene(junk, tmp_path / "job", PipelineConfig(), gallery=g, extractor=extractor)
 
 
 def test_empty_gallery_is_refused(tmp_path: Path) -> None:
@@ -153,7 +157,8 @@ def test_empty_gallery_is_refused(tmp_path: Path) -> None:
     settings = get_settings()
     upgrade_database(settings.resolved_database_url)
     with pytest.raises(PipelineError, match="gallery is empty"):
-        localize_scene(tmp_path, tmp_path / "job", {}, gallery=open_gallery(settings))
+        localize_scene(tmp_path, tmp_path / "job", PipelineConfig(),
+                       gallery=open_gallery(settings))
 
 
 def test_options_round_trip_paper_preset_matches_paper() -> None:
@@ -181,3 +186,13 @@ def test_unset_options_keep_the_preset_and_budget_is_validated() -> None:
     assert PipelineConfig.from_options({"splat_max_gaussians": 20000}).splat_max_gaussians == 20000
     with pytest.raises(ValueError, match="splat_max_gaussians"):
         PipelineConfig.from_options({"splat_max_gaussians": 10})
+
+
+def test_localize_scene_takes_a_config_and_each_mode_has_a_plan(tmp_path: Path) -> None:
+    from worker.localize.run import MODE_PLANS
+    from worker.options import MODES
+
+    with pytest.raises(TypeError, match="PipelineConfig"):
+        localize_scene(tmp_path, tmp_path / "job", {}, gallery=None)  # type: ignore[arg-type]
+    assert list(MODE_PLANS) == list(MODES)
+    assert all(plan.name == mode for mode, plan in MODE_PLANS.items())

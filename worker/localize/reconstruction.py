@@ -1,0 +1,153 @@
+"""Stage 1 of ``localize_scene`` and its splats: ingest → SfM → ground plane → T_0 (Eq. 7) →
+3DGS training, or the reconstruction and splats of an earlier identical run (same stamp)."""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from worker.errors import ReconstructionError
+from worker.ingest import IngestConfig, IngestError, ingest_images
+from worker.localize.run import PipelineError, Progress, Run, read_rgb
+from worker.localize.run_config import PipelineConfig
+from worker.scene import SPLATS_RELPATH, SceneRecord, reconstruct_scene
+from worker.sfm import SfMConfig, SfMFailure
+
+if TYPE_CHECKING:
+    from worker.splat.model import GaussianModel
+
+log = logging.getLogger(__name__)
+
+STAMP_NAME = "pipeline_stamp.json"
+UNBOUNDED_GAUSSIANS = 2**62  # the trainer's cap when splat_max_gaussians is 0 ("no budget")
+
+
+def reconstruct(
+    run: Run, images_dir: Path, stamp: dict[str, Any], sfm_cfg: SfMConfig
+) -> tuple[SceneRecord | None, GaussianModel | None, list[Path]]:
+    """Stage 1 (ingest → SfM → ground plane → T_0, Eq. 7): the scene record, the splats of an
+    earlier identical run, and the working images. Without a scene (modes ``single`` /
+    ``mean``, or a reconstruction that failed) the record is None and only the images remain.
+    """
+    cfg, recon_dir = run.cfg, run.work_dir / "recon"
+    ingest_cfg = IngestConfig(n_views=cfg.views, max_size=cfg.work_size)
+    t0 = time.perf_counter()
+    run.report("reconstructing", 0.0, {})
+    record: SceneRecord | None = None
+    model: GaussianModel | None = None
+    if run.plan.reconstructs and cfg.reuse:
+        record, model = reuse(recon_dir, stamp)
+        if record is not None:
+            run.notes.append("reused the reconstruction and splats of an earlier run")
+    if run.plan.reconstructs and record is None:
+        (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
+        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes)
+    try:
+        images = ([v.path for v in record.views] if record is not None
+                  else ingest_images(images_dir, recon_dir, ingest_cfg).images)
+    except IngestError as exc:
+        raise PipelineError(str(exc)) from exc
+    run.timings["reconstruct_s"] = time.perf_counter() - t0
+    run.report("reconstructing", 1.0, {"images": len(images)})
+    return record, model, images
+
+
+def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig,
+                              sfm_cfg: SfMConfig, notes: list[str]) -> SceneRecord | None:
+    """The scene record, or None with a note when the scene cannot be reconstructed (SfM, the
+    ground plane or the virtual camera failed): the paper's single-image path takes over."""
+    try:
+        return reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg)
+    except ReconstructionError as exc:
+        what = "SfM" if isinstance(exc, SfMFailure) else type(exc).__name__
+        notes.append(f"{what} failed ({exc}); retrieval from the drone images alone")
+        log.warning("%s failed for %s: %s; falling back to one image", what, images_dir, exc)
+        return None
+    except IngestError as exc:
+        raise PipelineError(str(exc)) from exc
+
+
+def stamp_of(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
+             device: str = "cpu") -> dict[str, Any]:
+    """What the reconstruction and splats depend on: same stamp, same result."""
+    src = Path(images_dir).resolve()
+    files = sorted(p for p in src.rglob("*") if p.is_file()) if src.is_dir() else [src]
+    return {
+        "source": str(src),
+        "files": [[p.name, p.stat().st_size, int(p.stat().st_mtime)] for p in files],
+        "views": cfg.views,
+        "work_size": cfg.work_size,
+        "splat_iterations": cfg.splat_iterations,
+        "splat_max_gaussians": cfg.splat_max_gaussians,
+        # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
+        # (threads change the speed, not the model)
+        "sfm": json.loads(json.dumps({k: v for k, v in asdict(sfm_cfg).items()
+                                      if k != "num_threads"})),
+        **({} if device == "cpu" else {"device": device}),  # GPU splats differ numerically
+    }
+
+
+def reuse(recon_dir: Path,
+          stamp: dict[str, Any]) -> tuple[SceneRecord | None, GaussianModel | None]:
+    from worker.splat.model import GaussianModel
+
+    path = recon_dir / STAMP_NAME
+    splats = recon_dir / SPLATS_RELPATH
+    try:
+        if not path.is_file() or json.loads(path.read_text()) != stamp or not splats.is_file():
+            return None, None
+        return SceneRecord.load(recon_dir), GaussianModel.load_ply(splats)
+    except (OSError, ValueError, KeyError) as exc:  # a half-written earlier run: redo it
+        log.warning("cannot reuse %s (%s); reconstructing again", recon_dir, exc)
+        return None, None
+
+
+def train_splats(
+    record: SceneRecord, cfg: PipelineConfig, report: Progress, timings: dict[str, float],
+    device: str = "cpu",
+) -> GaussianModel:
+    import torch
+
+    from worker.splat.model import GaussianModel
+    from worker.splat.trainer import TrainConfig, TrainView, train
+
+    t0 = time.perf_counter()
+    views = [
+        TrainView(
+            image=read_rgb(v.path).astype(np.float32) / 255.0,
+            viewmat=torch.tensor(v.viewmat, dtype=torch.float32),
+            K=torch.tensor(v.K, dtype=torch.float32),
+            width=v.width,
+            height=v.height,
+        )
+        for v in record.views
+    ]
+    # splat_max_gaussians: None is the trainer's per-pixel budget, 0 no budget at all.
+    budget = cfg.splat_max_gaussians
+    tcfg = TrainConfig(max_gaussians=UNBOUNDED_GAUSSIANS if budget == 0 else budget, device=device)
+    if cfg.splat_iterations is not None:
+        tcfg = replace(tcfg, iterations=cfg.splat_iterations)
+    total = tcfg.iterations
+    tcfg = replace(tcfg, log_every=max(1, total // 50))
+    report("training", 0.0, {"iterations": total})
+    init = GaussianModel.from_points(record.xyz, record.rgb)
+    model = train(
+        views,
+        init,
+        tcfg,
+        lambda it, loss, n: report(
+            "training", it / total, {"iteration": it, "loss": float(loss), "gaussians": n}
+        ),
+    )
+    path = record.job_dir / SPLATS_RELPATH
+    path.parent.mkdir(parents=True, exist_ok=True)
+    model.save_ply(path)
+    timings["train_s"] = time.perf_counter() - t0
+    report("training", 1.0, {"gaussians": model.num_gaussians})
+    return model

@@ -1,0 +1,167 @@
+"""The retrieval steps of ``localize_scene``: the drone images' features, the T=0 state (Eq. 8),
+iterative refinement (Eq. 9–11) and the final ranking; or, without a scene, retrieval from the
+drone images alone. What each does for the run's mode is its ``ModePlan``'s."""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Sequence
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+
+from worker.ground_mosaic import GroundMosaic, MosaicView
+from worker.localize.adapters import GalleryTiles, SplatRenderer
+from worker.localize.geofix import locate
+from worker.localize.initial_feature import initial_scene_feature
+from worker.localize.matching_verification import TileFeatureCache
+from worker.localize.refinement import (
+    Extractor,
+    Hit,
+    IterationState,
+    Verification,
+    fuse_rankings,
+    refine,
+    rerank_by_inliers,
+    wider_views,
+)
+from worker.localize.run import Run, read_rgb, save_png, scores
+from worker.localize.scene_fix import scene_centre
+from worker.render_types import SceneRenderer
+from worker.result import IterationRecord, LocalizationResult
+from worker.scene import SceneRecord
+from worker.surface import SplatSurface
+
+
+def unit(v: np.ndarray) -> np.ndarray:
+    return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
+
+
+def drone_features(run: Run, extractor: Extractor,
+                   images: list[Path]) -> tuple[np.ndarray, np.ndarray | None]:
+    """f_0 (one drone image, drawn with the seed, or their mean) and the drone images' mean
+    feature when a mode or the fusion needs it."""
+    cfg, plan = run.cfg, run.plan
+    t0 = time.perf_counter()
+    f0_index = int(np.random.default_rng(cfg.seed).integers(len(images)))
+    drone_mean = None
+    if plan.mean_query or (
+        plan.reconstructs and (cfg.initial == "mean" or cfg.drone_candidates
+                               or cfg.fallback == "rrf")
+    ):
+        drone_mean = unit(extractor.extract([read_rgb(p) for p in images]).mean(axis=0))
+    if drone_mean is not None and (plan.mean_query or cfg.initial == "mean"):
+        query = drone_mean
+    else:
+        query = extractor.extract([read_rgb(images[f0_index])])[0]
+    run.timings["drone_features_s"] = time.perf_counter() - t0
+    return query, drone_mean
+
+
+def retrieve_from_drone_images(run: Run, tiles: GalleryTiles, query: np.ndarray,
+                               drone_mean: np.ndarray | None) -> LocalizationResult:
+    """Retrieval with f_0 alone; the fix is the top tile's centre."""
+    cfg = run.cfg
+    # Without a reconstruction the drone images are all the evidence: their mean when f0 is.
+    fallback_mode = "mean" if drone_mean is not None and query is drone_mean else "single"
+    mode = fallback_mode if run.plan.reconstructs else run.plan.name
+    run.report("retrieving", 0.0, {"iteration": 0})
+    hits = tiles.search(query[None], cfg.ranking_size)[0]
+    run.iterations.append(IterationRecord(0, scores(hits)))
+    location = None
+    if hits and (ref := tiles.georef(hits[0].tile_id)) is not None:
+        location = locate((0.0, 0.0), None, ref, (cfg.render_size, cfg.render_size))
+    run.report("retrieving", 1.0, {"iteration": 0})
+    return run.result(mode, hits, location)
+
+
+def initial_state(
+    run: Run, record: SceneRecord, renderer: SplatRenderer, extractor: Extractor,
+    tiles: GalleryTiles, query: np.ndarray, drone_mean: np.ndarray | None,
+) -> tuple[IterationState, list[Hit], list[GroundMosaic]]:
+    """Render at T_0, e_0 (Eq. 8) and its ranking: the refinement's state 0; also the drone
+    images' own ranking (candidates and fusion) and the companion renderers (the ground
+    mosaic) whose views are verified beside the splats'."""
+    cfg = run.cfg
+    render0 = renderer.render(record.camera)
+    save_png(run.work_dir / "renders" / "T0.png", render0.image)
+    fr = extractor.extract([render0.image])[0]
+    e0 = initial_scene_feature(query, fr)
+    ranking0 = tiles.search(e0[None], cfg.ranking_size)[0]
+    drone_ranking = (
+        tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
+    )
+    full = run.plan.verifies  # only refinement and its re-rank verify the T=0 state
+    factors = cfg.refinement().extent_factors
+    companions = []
+    if full and cfg.ground_mosaic:
+        surface = SplatSurface(renderer.model, record.camera.frame) if cfg.orthophoto else None
+        companions = [ground_mosaic(record, cfg.render_size, surface)]
+    views = wider_views(record.camera, renderer, factors) if full else []
+    for mosaic in companions:
+        m0 = mosaic.render(record.camera)
+        save_png(run.work_dir / "renders" / "T0_mosaic.png", m0.image)
+        views += [(record.camera, m0), *wider_views(record.camera, mosaic, factors)]
+    state0 = IterationState(
+        0, record.camera, render0, e0, ranking0,
+        views=views,
+        extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
+        centre_xy=record.camera.world_to_plane(scene_centre(record)[0][None])[0, :2],
+    )  # fmt: skip
+    run.iterations.append(
+        IterationRecord(0, scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
+    )
+    return state0, drone_ranking, companions
+
+
+def refine_scene(run: Run, state0: IterationState, renderer: SplatRenderer,
+                 extractor: Extractor, tiles: GalleryTiles, cache: TileFeatureCache,
+                 companions: Sequence[SceneRenderer] = ()) -> IterationState:
+    """Iterative refinement (Eq. 9–11) in ``full`` mode; each iteration's render is saved and
+    recorded. Returns the last state."""
+    cfg = run.cfg
+    if not run.plan.verifies or cfg.iterations <= 0:
+        return state0
+
+    def on_iteration(state: IterationState) -> None:
+        path = f"renders/T{state.iteration}.png"
+        save_png(run.work_dir / path, state.render.image)
+        run.iterations.append(IterationRecord(
+            state.iteration, scores(state.ranking), state.inliers, state.camera.to_json(),
+            path, accepted=list(state.accepted),
+        ))
+        run.report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
+
+    states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration,
+                    companions)
+    return states[-1]
+
+
+def final_ranking(run: Run, final: IterationState, tiles: GalleryTiles,
+                  cache: TileFeatureCache,
+                  drone_ranking: list[Hit]) -> tuple[IterationState, list[Verification]]:
+    """The last state's ranking, re-ranked by verified inliers (``full`` mode) or fused with
+    the drone images' ranking (``fallback="rrf"``); the verifications it made."""
+    cfg = run.cfg
+    checks: list[Verification] = []
+    fallback = (
+        fuse_rankings([final.ranking, drone_ranking])
+        if cfg.fallback == "rrf" and drone_ranking
+        else None
+    )
+    if run.plan.verifies and cfg.rerank == "inliers":
+        ranking, inl, checks = rerank_by_inliers(final, tiles, cache, cfg.refinement(), fallback)
+        final = replace(final, ranking=ranking, inliers=inl)
+        run.notes.append("final ranking: tiles verified against the last render first (by inliers)")
+    elif fallback is not None:
+        final = replace(final, ranking=fallback[: cfg.ranking_size])
+    return final, checks
+
+
+def ground_mosaic(record: SceneRecord, size: int,
+                  surface: SplatSurface | None = None) -> GroundMosaic:
+    return GroundMosaic(
+        [MosaicView(read_rgb(v.path), v.viewmat, v.K) for v in record.views], size,
+        surface=surface,
+    )
