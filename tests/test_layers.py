@@ -167,3 +167,96 @@ def test_only_the_rasterizer_reaches_the_torch_twin() -> None:
              if any(t == "worker.splat._torch_impl" for _, t in
                     imported(ast.parse(p.read_text()), module_name(p), p.name == "__init__.py"))]
     assert users == ["worker.splat.rasterization"]
+
+
+# Import circles that exist and are owned elsewhere, allowed until they are untangled (issue 25
+# item 4: the jobs layer's app, thread environment, job logging and reaper in their own modules).
+# Each entry is one circle's modules; a new circle, or a listed one that grew, fails the test.
+KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset({
+    # runner imports celery_app.worker_threads; celery_app's reaper imports runner.STALE_AFTER
+    # (lazily, inside the function).
+    frozenset({"service.jobs.celery_app", "service.jobs.runner"}),
+})
+# Circles inside the splat package are its own business (the numba kernels and their loaders).
+CYCLES_ALLOWED_WITHIN = "worker.splat"
+MAX_MODULE_LINES = 400
+LONG_MODULES = frozenset({"worker/splat/_kernels.py"})  # numba kernels: one loop nest each
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Project module -> the project modules it imports, lazy imports inside functions
+    included, ``if TYPE_CHECKING:`` ones not."""
+    paths = {module_name(p): p for p in project_modules()}
+    graph: dict[str, set[str]] = {}
+    for name, path in paths.items():
+        targets = imported(ast.parse(path.read_text()), name, path.name == "__init__.py")
+        graph[name] = {t for _, t in targets if t in paths and t != name}
+    return graph
+
+
+def cycles(graph: dict[str, set[str]]) -> list[frozenset[str]]:
+    """The strongly connected components of more than one module (Tarjan, iterative)."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    out: list[frozenset[str]] = []
+    for root in sorted(graph):
+        if root in index:
+            continue
+        work = [(root, iter(sorted(graph[root])))]
+        index[root] = low[root] = len(index)
+        stack.append(root)
+        on_stack.add(root)
+        while work:
+            node, children = work[-1]
+            child = next(children, None)
+            if child is not None:
+                if child not in index:
+                    index[child] = low[child] = len(index)
+                    stack.append(child)
+                    on_stack.add(child)
+                    work.append((child, iter(sorted(graph[child]))))
+                elif child in on_stack:
+                    low[node] = min(low[node], index[child])
+                continue
+            work.pop()
+            if work:
+                low[work[-1][0]] = min(low[work[-1][0]], low[node])
+            if low[node] == index[node]:
+                component = set()
+                while True:
+                    member = stack.pop()
+                    on_stack.discard(member)
+                    component.add(member)
+                    if member == node:
+                        break
+                if len(component) > 1:
+                    out.append(frozenset(component))
+    return out
+
+
+def test_no_import_cycle_outside_the_splat_package() -> None:
+    found = {c for c in cycles(import_graph())
+             if not all(_within(m, CYCLES_ALLOWED_WITHIN) for m in c)}
+    new = sorted(sorted(c) for c in found - KNOWN_CYCLES)
+    assert not new, "import circles:\n" + "\n".join(" <-> ".join(c) for c in new)
+    gone = sorted(sorted(c) for c in KNOWN_CYCLES - found)
+    assert not gone, f"untangled, drop them from KNOWN_CYCLES: {gone}"
+
+
+def test_the_cycle_check_finds_a_lazy_circle() -> None:
+    graph = {"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}, "e": set()}
+    assert cycles(graph) == [frozenset({"a", "b", "c"})]
+    tree = ast.parse("from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                     "    from worker.pipeline import PipelineConfig\n"
+                     "def f():\n    from worker.scene import SceneRecord\n")
+    assert [t for _, t in imported(tree, "worker.x", False)] == ["typing", "worker.scene"]
+
+
+def test_no_module_is_too_long() -> None:
+    """Past MAX_MODULE_LINES a module holds more than one room; the numba kernels are exempt."""
+    long = [f"{rel} ({n} lines)" for p in project_modules()
+            if (rel := p.relative_to(ROOT).as_posix()) not in LONG_MODULES
+            and (n := len(p.read_text().splitlines())) > MAX_MODULE_LINES]
+    assert not long, f"modules over {MAX_MODULE_LINES} lines:\n" + "\n".join(long)
