@@ -146,6 +146,39 @@ def fail_scene(*, session: Session, claim: SceneClaim, error: str) -> None:
         state=SCENE_FAILED, error=error, finished_at=utcnow()))
 
 
+def release_stale_scenes(*, session: Session, stale_after: timedelta,
+                         max_attempts: int) -> list[int]:
+    """Scenes whose worker stopped beating: released to pending, their pks returned to be
+    re-sent (the broker would redeliver only after its visibility timeout, hours later); a
+    scene that has taken ``max_attempts`` workers down is failed with that reason instead.
+    The conditional UPDATE makes only one of several workers' reapers act on each scene."""
+    cutoff = utcnow() - stale_after
+    stale = session.execute(select(
+        EvaluationScene.id, EvaluationScene.claim_token, EvaluationScene.attempts,
+        EvaluationScene.evaluation_id,
+    ).where(EvaluationScene.state == SCENE_RUNNING, EvaluationScene.heartbeat_at < cutoff)).all()
+    resend = []
+    for pk, token, attempts, evaluation_id in stale:
+        give_up = attempts >= max_attempts
+        values: dict[str, Any] = (
+            {"state": SCENE_FAILED, "finished_at": utcnow(),
+             "error": f"its worker stopped {attempts} times (killed or out of memory) "
+                      f"in {attempts} attempts; not retried"}
+            if give_up else {"state": SCENE_PENDING}
+        )
+        res = session.execute(update(EvaluationScene).where(
+            EvaluationScene.id == pk, EvaluationScene.claim_token == token,
+            EvaluationScene.state == SCENE_RUNNING, EvaluationScene.heartbeat_at < cutoff,
+        ).values(claim_token=None, **values))
+        if res.rowcount != 1:
+            continue
+        if give_up:
+            maybe_finish_evaluation(session=session, evaluation_id=evaluation_id)
+        else:
+            resend.append(int(pk))
+    return resend
+
+
 def maybe_finish_evaluation(*, session: Session, evaluation_id: str) -> None:
     """Mark the evaluation finished once no scene is pending or running (no chord needed)."""
     open_count = session.scalar(select(func.count()).select_from(EvaluationScene).where(

@@ -20,6 +20,7 @@ from service.config import Settings, get_settings
 from service.db import SQLITE_BUSY_TIMEOUT_S
 from service.jobs import (
     DEFAULT_QUEUE,
+    TASK_EVALUATE_SCENE,
     TASK_INDEX_GALLERY,
     TASK_LOCALIZE,
     TASK_REMOVE_TILES,
@@ -186,11 +187,12 @@ def _task_finished(task_id: str | None = None, **_: Any) -> None:
 
 
 def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event:
-    """In a worker's main process: every REAP_EVERY_S, release jobs whose worker stopped beating
-    and re-send them. Returns the event that stops it."""
+    """In a worker's main process: every REAP_EVERY_S, release the jobs and evaluation scenes
+    whose worker stopped beating and re-send them. Returns the event that stops it."""
+    from service.crud.evaluations import release_stale_scenes
     from service.crud.jobs import release_stale_jobs
     from service.db import session_scope
-    from service.jobs.runner import STALE_AFTER
+    from service.jobs.runner import MAX_ATTEMPTS, STALE_AFTER
 
     stop = threading.Event()
 
@@ -199,9 +201,14 @@ def start_reaper(app: Celery, settings: Settings, queue: str) -> threading.Event
             try:
                 with session_scope(settings.resolved_database_url) as s:
                     released = release_stale_jobs(session=s, stale_after=STALE_AFTER)
+                    scenes = release_stale_scenes(session=s, stale_after=STALE_AFTER,
+                                                  max_attempts=MAX_ATTEMPTS)
                 for job_id, kind in released:
                     log.warning("job %s: worker stopped beating, re-sending", job_id)
                     app.send_task(TASK_FOR_KIND[kind], args=[job_id], queue=queue)
+                for pk in scenes:
+                    log.warning("evaluation scene %d: worker stopped beating, re-sending", pk)
+                    app.send_task(TASK_EVALUATE_SCENE, args=[pk], queue=queue)
             except Exception:
                 log.warning("reaper pass failed", exc_info=True)
 
