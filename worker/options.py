@@ -206,6 +206,7 @@ PAPER: dict[str, Any] = {
     "margin": 0.0,
     "centre_window": 0,
     "drone_candidates": False,
+    "render_candidates": False,
     "match_clahe": False,
     "ground_mosaic": False,
     "match_mutual": False,
@@ -306,6 +307,10 @@ OPTIONS: tuple[Option, ...] = (
                 "the ground plane: a true orthophoto."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
+    Option("render_candidates", "bool", False,
+           help="Also verify the top-K tiles of the T=0 render's own feature (Eq. 8's e_0 "
+                "mixes in the oblique drone images, which rank satellite tiles worse on a "
+                "large gallery)."),
     Option("fallback", "choice", "rrf", choices=("fused", "rrf"),
            help="Order of the tiles nothing verified: fused cosine, or reciprocal-rank fusion "
                 "with the drone images' mean."),

@@ -54,6 +54,7 @@ class PipelineConfig:
     match_frame_check: bool = DEFAULTS["match_frame_check"]
     orthophoto: bool = DEFAULTS["orthophoto"]
     drone_candidates: bool = DEFAULTS["drone_candidates"]
+    render_candidates: bool = DEFAULTS["render_candidates"]
     fallback: str = DEFAULTS["fallback"]
     reuse: bool = DEFAULTS["reuse"]
 

@@ -93,6 +93,9 @@ def initial_state(
         tiles.search(drone_mean[None], cfg.ranking_size)[0] if drone_mean is not None else []
     )
     full = run.plan.verifies  # only refinement and its re-rank verify the T=0 state
+    extra = drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else []
+    if full and cfg.render_candidates:
+        extra += tiles.search(unit(fr)[None], cfg.top_k)[0]
     factors = cfg.refinement().extent_factors
     companions = []
     if full and cfg.ground_mosaic:
@@ -106,7 +109,7 @@ def initial_state(
     state0 = IterationState(
         0, record.camera, render0, e0, ranking0,
         views=views,
-        extra=drone_ranking[: cfg.top_k] if full and cfg.drone_candidates else [],
+        extra=extra,
         centre_xy=record.camera.world_to_plane(scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
     run.iterations.append(
