@@ -78,6 +78,30 @@ def _read_chunk(tiles: list[TileRecord], issues: list[Issue]) -> tuple[list, lis
     return ok, images
 
 
+def _extractor(gallery: Gallery, name: str, device: str, weights: Path | str | None,
+               options: dict[str, Any]) -> FeatureExtractor:
+    """The gallery's own extractor, or a new one for an empty gallery; never a mix."""
+    if gallery.extractor_name is None:
+        return get_extractor(name, weights, device, weights_dir=gallery.weights_dir, **options)
+    if name != gallery.extractor_name:
+        raise GalleryError(
+            f"this gallery was indexed with extractor {gallery.extractor_name!r}; refusing to "
+            f"mix in {name!r} vectors (remove {gallery.dir} and its tiles to re-index)"
+        )
+    return gallery.load_extractor(device=device, weights=weights, **options)
+
+
+def _backfill(gallery: Gallery, tiles: list[TileRecord], recipe: TileRecipe,
+              issues: list[Issue]) -> int:
+    """Local features for tiles indexed before ``recipe``'s existed; returns how many."""
+    added = 0
+    for i in range(0, len(tiles), CHUNK):
+        ok, images = _read_chunk(tiles[i : i + CHUNK], issues)
+        added += gallery.add_tile_features(
+            recipe, {t.tile_id: im for t, im in zip(ok, images, strict=True)})
+    return added
+
+
 def index_gallery(
     gallery: Gallery,
     path: Path | str,
@@ -106,18 +130,7 @@ def index_gallery(
     log.info(
         "index %s (%s, csv=%s) with %s on %s", scan.root, scan.layout, scan.csv_path, name, device
     )
-    ext: FeatureExtractor
-    if gallery.extractor_name is not None:
-        if name != gallery.extractor_name:
-            raise GalleryError(
-                f"this gallery was indexed with extractor {gallery.extractor_name!r}; refusing to "
-                f"mix in {name!r} vectors (remove {gallery.dir} and its tiles to re-index)"
-            )
-        ext = gallery.load_extractor(device=device, weights=weights, **(extractor_options or {}))
-    else:
-        ext = get_extractor(
-            name, weights, device, weights_dir=gallery.weights_dir, **(extractor_options or {})
-        )
+    ext = _extractor(gallery, name, device, weights, extractor_options or {})
 
     issues = list(scan.issues)
     new = [t for t in scan.tiles if t.tile_id not in gallery]
@@ -156,12 +169,8 @@ def index_gallery(
                 summary.without_geo += sum(t.lat is None for t in ok)
             if progress is not None:
                 progress(len(chunk))
-        for i in range(0, len(backfill), CHUNK):
-            chunk = backfill[i : i + CHUNK]
-            ok, images = _read_chunk(chunk, issues)
-            assert tile_features is not None
-            summary.features_added += gallery.add_tile_features(
-                tile_features, {t.tile_id: im for t, im in zip(ok, images, strict=True)})
+        if tile_features is not None:
+            summary.features_added = _backfill(gallery, backfill, tile_features, issues)
     finally:
         if summary.added:
             gallery.flush()
