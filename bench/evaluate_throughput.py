@@ -63,7 +63,8 @@ def _run(n_workers: int, template: Path, dataset: Path, tmp: Path,
     from service.config import Settings
     from service.crud import evaluations as eval_crud
     from service.db import session_scope
-    from service.jobs.celery_app import make_celery, threads_per_worker
+    from service.jobs.celery_app import make_celery
+    from service.jobs.threads import threads_per_worker
 
     data = tmp / f"data-{n_workers}"
     shutil.copytree(template, data)

@@ -79,7 +79,7 @@ def build_gallery_folder(dataset: Path, maps_csv: Path, out: Path, extents: list
 def scene_row(scene: Any, result: Any, seconds: float, gallery: Any) -> dict[str, Any]:
     """Rank, verified inliers (true vs best wrong, most over every iteration), fix error."""
     from worker.geo import distance_m
-    from worker.localize.metrics import rank_of
+    from worker.metrics import rank_of
 
     best: dict[str, int] = {}
     for it in result.iterations:

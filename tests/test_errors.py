@@ -15,7 +15,8 @@ from worker import errors
 from worker.archive import ArchiveError, ArchiveStoreError, ArchiveTooLarge, NotAZip
 from worker.datasets import DatasetError
 from worker.features.base import ExtractorError
-from worker.gallery import GalleryError, GalleryInputError
+from worker.gallery.files import GalleryError
+from worker.gallery.ingest import GalleryInputError
 from worker.ground_plane import PlaneFitError
 from worker.ingest import IngestError
 from worker.options import OptionError

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 VOCABULARY = frozenset({
     "worker", "worker.errors", "worker.options", "worker.result", "worker.geo",
     "worker.geojson", "worker.archive", "worker.images", "worker.gallery",
-    "worker.gallery.files", "worker.localize", "worker.localize.metrics",
+    "worker.gallery.files", "worker.localize", "worker.metrics",
 })
 GROUND = ("service.config", "service.db", "service.models", "service.crud", "service.migrations")
 API = ("service.api", "service.uploads")
@@ -137,7 +137,7 @@ def test_the_check_catches_each_kind_of_reach() -> None:
     """The rules themselves: a stage reading settings, the ground importing a stage, the API
     importing the pipeline or the runner, a lazy import inside a function."""
     assert violations("from service.config import Settings\n", "worker.gallery.store")
-    assert violations("from worker.localize import metrics\n", "service.crud.evaluations")
+    assert violations("from worker.localize import refinement\n", "service.crud.evaluations")
     assert violations("def f():\n    from worker.pipeline import localize_scene\n",
                       "service.api.routes.ui")
     assert violations("from service.jobs.runner import run_job\n", "service.api.main")
@@ -169,14 +169,10 @@ def test_only_the_rasterizer_reaches_the_torch_twin() -> None:
     assert users == ["worker.splat.rasterization"]
 
 
-# Import circles that exist and are owned elsewhere, allowed until they are untangled (issue 25
-# item 4: the jobs layer's app, thread environment, job logging and reaper in their own modules).
-# Each entry is one circle's modules; a new circle, or a listed one that grew, fails the test.
-KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset({
-    # runner imports celery_app.worker_threads; celery_app's reaper imports runner.STALE_AFTER
-    # (lazily, inside the function).
-    frozenset({"service.jobs.celery_app", "service.jobs.runner"}),
-})
+# Import circles allowed outside the splat package: none (the jobs layer's app, thread
+# environment, job logging and reaper have their own modules). Each entry would be one circle's
+# modules; a new circle, or a listed one that grew, fails the test.
+KNOWN_CYCLES: frozenset[frozenset[str]] = frozenset()
 # Circles inside the splat package are its own business (the numba kernels and their loaders).
 CYCLES_ALLOWED_WITHIN = "worker.splat"
 MAX_MODULE_LINES = 400

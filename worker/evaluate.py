@@ -2,7 +2,7 @@
 
 Per-scene records are written as they finish (``<out>/scenes/<mode>/<scene_id>.json``), so an
 interrupted run continues where it stopped and a queue of workers can share one output folder.
-Metrics: R@1/5/10 and AP (University-1652's definition, see ``worker.localize.metrics``), the
+Metrics: R@1/5/10 and AP (University-1652's definition, see ``worker.metrics``), the
 metre error of the top-1 tile's centre and of our metric fix when ground truth has coordinates,
 and R@1 after each refinement iteration.
 """
@@ -22,7 +22,7 @@ import numpy as np
 
 from worker.datasets import Scene
 from worker.geo import distance_m
-from worker.localize.metrics import average_precision, rank_of, summarize
+from worker.metrics import average_precision, rank_of, summarize
 from worker.result import LocalizationResult
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,7 @@ from service.models.evaluations import (
     SCENE_SUCCEEDED,
     Evaluation,
 )
-from worker.localize.metrics import summarize as retrieval_summary
+from worker.metrics import summarize as retrieval_summary
 
 
 def summarize(ev: Evaluation) -> dict[str, Any]:

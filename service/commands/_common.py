@@ -119,7 +119,7 @@ def ready_gallery(settings: Settings, index_hint: str = "PATH") -> Any:
 
     from service.db import upgrade_database
     from service.jobs.gallery import open_gallery
-    from worker.gallery import GalleryError
+    from worker.gallery.files import GalleryError
 
     try:
         upgrade_database(settings.resolved_database_url)

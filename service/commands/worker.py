@@ -41,7 +41,7 @@ def lower_priority(niceness: int, idle: bool) -> None:
 def command(settings: Settings, concurrency: int, queues: str, loglevel: str,
             workers_on_host: int, niceness: int, idle: bool) -> None:
     """Run jobs from the queue (runs `alembic upgrade head` first)."""
-    from service.jobs.celery_app import set_worker_threads, threads_per_worker
+    from service.jobs.threads import set_worker_threads, threads_per_worker
 
     # Before torch, numba or OpenCV is imported here: their pools read the environment once.
     set_worker_threads(threads_per_worker(workers_on_host * concurrency))
@@ -50,7 +50,8 @@ def command(settings: Settings, concurrency: int, queues: str, loglevel: str,
     from celery.signals import worker_ready
 
     from service.db import upgrade_database
-    from service.jobs.celery_app import make_celery, start_reaper
+    from service.jobs.celery_app import make_celery
+    from service.jobs.reaper import start_reaper
 
     upgrade_database(settings.resolved_database_url)
     first = queues.split(",")[0]

@@ -4,9 +4,12 @@
 Importing this package loads nothing (names only): the API sends tasks by these names and
 never loads the runner or the stages. Submodules:
 
-* :mod:`service.jobs.celery_app`  the app (the API builds it only to send), the reaper;
+* :mod:`service.jobs.celery_app`  the app (the API builds it only to send);
 * :mod:`service.jobs.tasks`       one line per task into :mod:`service.jobs.runner`;
 * :mod:`service.jobs.runner`      one job or evaluation scene, start to finish, state in SQL;
+* :mod:`service.jobs.reaper`      work whose worker stopped beating, released and re-sent;
+* :mod:`service.jobs.threads`     the host's cores shared among its worker processes;
+* :mod:`service.jobs.job_logging` every log line of a task names its job;
 * :mod:`service.jobs.sync`        job inputs and gallery snapshots fetched from SQL;
 * :mod:`service.jobs.gallery`     the gallery opened with its tile rows in SQL.
 """

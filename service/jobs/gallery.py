@@ -14,8 +14,8 @@ from typing import Any
 from service.config import Settings, get_settings
 from service.crud import gallery as crud
 from service.db import session_scope
+from worker.gallery import indexing
 from worker.gallery.indexing import IndexSummary
-from worker.gallery.indexing import index_gallery as index_tiles
 from worker.gallery.ingest import Layout, TileRecord
 from worker.gallery.local_features import default_recipe
 from worker.gallery.store import Gallery
@@ -48,16 +48,11 @@ class SqlTiles:
             return crud.tiles_by_row(session=s, rows=rows)
 
 
-def open_gallery(settings: Settings | Path | str, db_url: str | None = None) -> Gallery:
-    """The gallery of ``settings`` (its ``gallery_dir`` and database), or of a data directory
-    plus ``db_url``. The schema must exist (``service.db.upgrade_database``)."""
-    if isinstance(settings, Settings):
-        return Gallery(settings.gallery_dir, SqlTiles(db_url or settings.resolved_database_url),
-                       settings.weights_dir)
-    data_dir = Path(settings)
-    if db_url is None:
-        db_url = f"sqlite:///{(data_dir / 'geoloc.sqlite3').resolve()}"
-    return Gallery(data_dir / "gallery", SqlTiles(db_url), data_dir / "weights")
+def open_gallery(settings: Settings) -> Gallery:
+    """The gallery of ``settings``: its ``gallery_dir``, tile rows in its database, fetched
+    weights in its ``weights_dir``. The schema must exist (``service.db.upgrade_database``)."""
+    return Gallery(settings.gallery_dir, SqlTiles(settings.resolved_database_url),
+                   settings.weights_dir)
 
 
 def index_gallery(
@@ -79,6 +74,7 @@ def index_gallery(
     name = extractor or gallery.extractor_name or settings.extractor
     if weights is None and name.startswith("dinov2"):  # GEOLOC_WEIGHTS is DINOv2's
         weights = settings.weights
-    return index_tiles(gallery, path, layout, csv, name, device=settings.resolved_device,
-                       weights=weights, progress=progress, extractor_options=extractor_options,
-                       tile_features=default_recipe() if settings.tile_features else None)
+    return indexing.index_gallery(
+        gallery, path, layout, csv, name, device=settings.resolved_device, weights=weights,
+        progress=progress, extractor_options=extractor_options,
+        tile_features=default_recipe() if settings.tile_features else None)

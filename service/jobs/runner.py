@@ -29,8 +29,8 @@ from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
 from service.db import session_scope
 from service.jobs import sync as job_io
-from service.jobs.celery_app import worker_threads
 from service.jobs.gallery import index_gallery, open_gallery
+from service.jobs.threads import worker_threads
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
 from worker.datasets import DatasetError, Scene, open_dataset
 from worker.evaluate import scene_record
@@ -112,7 +112,7 @@ def run_job(job_id: str, settings: Settings | None = None) -> str:
                 job_io.ensure_inputs(settings, job_id)
                 result, renders = _localize(job_dir, claim.options, progress, settings)
             elif claim.kind == KIND_INDEX_GALLERY:
-                result, renders = _index_gallery(claim.options, settings, progress), {}
+                result, renders = _index_job(claim.options, settings, progress), {}
                 job_io.publish_gallery(settings)
             elif claim.kind == KIND_REMOVE_TILES:
                 result, renders = _remove_tiles(claim.options, settings, progress), {}
@@ -214,7 +214,7 @@ def _artefacts(job_dir: Path) -> dict[str, str]:
     return out
 
 
-def _index_gallery(
+def _index_job(
     options: dict[str, Any], settings: Settings, progress: Callable[..., None]
 ) -> JobResult:
     progress("indexing", 0.0, {"path": options["path"]})

@@ -1,4 +1,5 @@
-"""Celery tasks: each is one call into :mod:`service.jobs.runner`. The API sends them by name.
+"""Celery tasks: each is one call into :mod:`service.jobs.runner`. The API sends them by name
+(the functions carry ``_task`` so that each action has one verb per layer).
 
 All are acks_late with reject_on_worker_lost (set app-wide in service.jobs.celery_app): a message is
 acknowledged only after its job reached a terminal state in SQL, so a crash redelivers it, and
@@ -20,30 +21,30 @@ from service.jobs import runner as job_runner
 
 
 @shared_task(name=TASK_LOCALIZE)
-def localize(job_id: str) -> str:
+def localize_task(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
 @shared_task(name=TASK_INDEX_GALLERY)
-def index_gallery(job_id: str) -> str:
+def index_gallery_task(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
 @shared_task(name=TASK_REMOVE_TILES)
-def remove_tiles(job_id: str) -> str:
+def remove_tiles_task(job_id: str) -> str:
     return job_runner.run_job(job_id)
 
 
 @shared_task(name=TASK_PLAN_EVALUATION)
-def plan_evaluation(evaluation_id: str) -> int:
+def plan_evaluation_task(evaluation_id: str) -> int:
     # Fan-out without a chord: each scene task stores its own row and the last one to finish
     # closes the evaluation, so no result backend is needed.
     todo = job_runner.plan_evaluation(evaluation_id)
     if todo:
-        group(evaluate_scene.s(pk) for pk in todo).apply_async()
+        group(evaluate_scene_task.s(pk) for pk in todo).apply_async()
     return len(todo)
 
 
 @shared_task(name=TASK_EVALUATE_SCENE)
-def evaluate_scene(scene_pk: int) -> str:
+def evaluate_scene_task(scene_pk: int) -> str:
     return job_runner.run_scene(scene_pk)

@@ -9,8 +9,8 @@ import pytest
 
 from worker.localize.consistency_fusion import consistency_scores, fuse
 from worker.localize.initial_feature import initial_scene_feature
-from worker.localize.metrics import average_precision, rank_of, summarize
 from worker.localize.pose_verification import verify_pose
+from worker.metrics import average_precision, rank_of, summarize
 
 
 def test_eq8_initial_feature_by_hand() -> None:

@@ -9,7 +9,7 @@ import pytest
 
 from service.config import get_settings
 from service.db import upgrade_database
-from worker.localize.metrics import rank_of, summarize
+from worker.metrics import rank_of, summarize
 from worker.pipeline import PipelineConfig, localize_scene
 
 

@@ -19,7 +19,8 @@ from service.config import Settings
 from service.crud import evaluations as eval_crud
 from service.crud.jobs import ClaimLost
 from service.db import session_scope, upgrade_database
-from service.jobs.celery_app import REAP_EVERY_S, make_celery
+from service.jobs.celery_app import make_celery
+from service.jobs.reaper import REAP_EVERY_S
 from service.jobs.runner import MAX_ATTEMPTS, STALE_AFTER
 from service.models.base import utcnow
 from service.models.evaluations import EvaluationScene

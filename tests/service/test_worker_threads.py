@@ -9,7 +9,7 @@ import sys
 
 import pytest
 
-from service.jobs.celery_app import threads_per_worker
+from service.jobs.threads import threads_per_worker
 
 
 def test_threads_per_worker_divides_the_cores() -> None:
@@ -25,11 +25,11 @@ def test_a_job_process_gets_the_thread_counts() -> None:
     """What `geoloc worker --workers-on-host N` sets up, then what Celery's job process runs
     on start (worker_process_init), seen by torch, numba and OpenCV in a fresh process."""
     code = (
-        "from service.jobs.celery_app import set_worker_threads, _apply_threads\n"
+        "from service.jobs.threads import set_worker_threads, _apply_threads\n"
         "set_worker_threads(1)\n"
         "import cv2, numba, torch, json\n"
         "_apply_threads()\n"
-        "from service.jobs.celery_app import worker_threads\n"
+        "from service.jobs.threads import worker_threads\n"
         "print(json.dumps([torch.get_num_threads(), numba.get_num_threads(),"
         " cv2.getNumThreads(), worker_threads()]))\n"
     )

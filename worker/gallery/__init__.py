@@ -1,49 +1,7 @@
-"""The geo-tagged satellite tile gallery: ingest of dataset layouts, vectors and FAISS index on
-disk, tile metadata behind a repository (``tiles.TileRepository``; the service's is SQL).
+"""The geo-tagged satellite tile gallery: ingest of dataset layouts (``ingest``), vectors and
+FAISS index on disk (``store``, ``files``, ``index``, ``live_index``), tile metadata behind a
+repository (``tiles.TileRepository``; the service's is SQL), the tiles' local features
+(``local_features``), map cutting (``map_tiles``) and the indexing stage (``indexing``).
 
-Importing the package is cheap; FAISS and OpenCV load with the submodules.
+Importing the package loads nothing; import from the submodule that defines a name.
 """
-
-from __future__ import annotations
-
-from typing import TYPE_CHECKING, Any
-
-if TYPE_CHECKING:
-    from worker.gallery.files import GalleryError
-    from worker.gallery.indexing import IndexSummary, index_gallery
-    from worker.gallery.ingest import GalleryInputError, TileRecord, scan_gallery
-    from worker.gallery.store import Gallery, SearchHit
-    from worker.gallery.tiles import TileRepository
-
-_EXPORTS = {
-    "Gallery": "store",
-    "GalleryError": "files",
-    "TileRepository": "tiles",
-    "SearchHit": "store",
-    "GalleryInputError": "ingest",
-    "TileRecord": "ingest",
-    "scan_gallery": "ingest",
-    "IndexSummary": "indexing",
-    "index_gallery": "indexing",
-}
-
-
-def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        import importlib
-
-        return getattr(importlib.import_module(f"worker.gallery.{_EXPORTS[name]}"), name)
-    raise AttributeError(name)
-
-
-__all__ = [
-    "Gallery",
-    "GalleryError",
-    "GalleryInputError",
-    "IndexSummary",
-    "SearchHit",
-    "TileRecord",
-    "TileRepository",
-    "index_gallery",
-    "scan_gallery",
-]
