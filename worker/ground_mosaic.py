@@ -110,7 +110,7 @@ class GroundMosaic:
         mask = wsum > 0
         out = np.zeros((s, s, 3), np.float32)
         out[mask] = acc[mask] / wsum[mask, None]
-        return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask)
+        return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask, "mosaic")
 
 
     def _render_on_surface(self, camera: VirtualCamera, surface: SplatSurface) -> Render:
@@ -165,7 +165,7 @@ class GroundMosaic:
         out = np.zeros((s * s, 3), np.float32)
         out[mask] = acc[mask] / wsum[mask, None]
         img = np.clip(out + 0.5, 0, 255).astype(np.uint8).reshape(s, s, 3)
-        return Render(img, mask.reshape(s, s))
+        return Render(img, mask.reshape(s, s), "mosaic")
 
 
 def _pyramid(image: np.ndarray, levels: int = 5) -> list[np.ndarray]:

@@ -33,6 +33,7 @@ from worker.localize.steps import (
     drone_features,
     final_ranking,
     initial_state,
+    match_pictures,
     refine_scene,
     retrieve_from_drone_images,
 )
@@ -92,9 +93,10 @@ def localize_scene(
     state0, drone_ranking, companions = initial_state(run, record, renderer, extractor, tiles,
                                                       query, drone_mean)
     cache = TileFeatureCache()
-    final = refine_scene(run, state0, renderer, extractor, tiles, cache, companions)
+    states = refine_scene(run, state0, renderer, extractor, tiles, cache, companions)
     run.timings["retrieve_s"] = time.perf_counter() - t0
-    final, checks = final_ranking(run, final, tiles, cache, drone_ranking)
+    final, checks = final_ranking(run, states[-1], tiles, cache, drone_ranking)
+    match_pictures(run, [*states[:-1], final], tiles)
     location, final = fix_scene(record, final, tiles, cfg, checks)
     run.report("retrieving", 1.0, {"iteration": final.iteration})
     return run.result(run.plan.name, final.ranking, location)

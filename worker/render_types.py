@@ -19,6 +19,7 @@ from worker.virtual_camera import VirtualCamera
 class Render:
     image: np.ndarray  # [H, W, 3] uint8 RGB
     mask: np.ndarray  # [H, W] bool: pixels the scene actually covers
+    source: str = "splat"  # what drew it: "splat" or "mosaic" (named in match pictures)
 
 
 class SceneRenderer(Protocol):

@@ -42,17 +42,23 @@ class IterationRecord:
     render_path: str | None = None  # 384x384 PNG of the selected render, relative to the job dir
     # tiles whose candidate camera survived matching and pose verification at this iteration
     accepted: list[str] = field(default_factory=list)
-    # tile_id -> PNG of this iteration's render beside the tile with the inlier lines (relative to
-    # the job dir), for the top candidates; made after the run by worker.localize.match_picture
+    # tile_id -> PNG of the verification of this iteration's views against the tile, with its
+    # inlier lines (relative to the job dir), for the top candidates and the best-verified tile
+    # (worker.localize.match_picture.verification_pictures)
     match_pictures: dict[str, str] = field(default_factory=dict)
+    # tile_id -> what that picture shows: inliers, matches, view ("splat" / "mosaic"),
+    # extent_factor, verified, accepted, verdict (the very verification the run made)
+    match_views: dict[str, dict[str, Any]] = field(default_factory=dict)
+    mosaic_path: str | None = None  # the ground mosaic at this iteration's camera, if made
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
 
 
 # Version of the JSON form: 2 added the tiles' coordinates, accepted tiles, match pictures and
-# the provenance fields below (1: results stored before, which load with those empty).
-SCHEMA_VERSION = 2
+# the provenance fields below (1: results stored before, which load with those empty); 3 the
+# match pictures' views (match_views) and the per-iteration ground mosaic.
+SCHEMA_VERSION = 3
 
 
 @dataclass
@@ -87,6 +93,8 @@ class LocalizationResult:
                     render_path=it.get("render_path"),
                     accepted=list(it.get("accepted", [])),
                     match_pictures=dict(it.get("match_pictures", {})),
+                    match_views=dict(it.get("match_views", {})),
+                    mosaic_path=it.get("mosaic_path"),
                 )
                 for it in data["iterations"]
             ],

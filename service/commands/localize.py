@@ -133,23 +133,17 @@ def _run_name(scene: Path) -> str:
 
 
 def _annotate(result, gallery, options, work_dir: Path, geojson_path: Path | None):  # type: ignore[no-untyped-def]
-    """Ranked tiles with their coordinates, what produced the result, match pictures in the run
-    folder; the GeoJSON file written when asked for."""
+    """Ranked tiles with their coordinates and what produced the result (the match pictures
+    are the pipeline's own); the GeoJSON file written when asked for."""
     from dataclasses import asdict
 
     from worker.geojson import feature_collection
-    from worker.localize.match_picture import add_match_pictures
     from worker.pipeline import GalleryTiles, PipelineConfig
     from worker.result import with_provenance, with_tile_geo
 
     cfg = PipelineConfig.from_options(options)
     result = with_tile_geo(result, GalleryTiles(gallery).georef)
     result = with_provenance(result, asdict(cfg), gallery.extractor_id)
-    wanted = {t.tile_id for it in result.iterations for t in it.ranking[:3]}
-    result = add_match_pictures(
-        result, work_dir, {t: gallery.image_path(t) for t in wanted if t in gallery},
-        cfg.refinement().matching,
-    )
     if geojson_path is not None:
         try:
             geojson_path.write_text(json.dumps(feature_collection(result), indent=1) + "\n")

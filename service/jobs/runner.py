@@ -36,7 +36,6 @@ from worker.datasets import DatasetError, Scene, open_dataset
 from worker.evaluate import scene_record
 from worker.images import image_files
 from worker.localize.geofix import TileGeoRef
-from worker.localize.match_picture import add_match_pictures
 from worker.pipeline import PipelineConfig, localize_scene
 from worker.result import LocalizationResult, with_provenance, with_tile_geo
 
@@ -149,7 +148,7 @@ def _localize(
         **_gallery_and_extractor(settings),
         device=settings.resolved_device, threads=worker_threads(),
     )
-    result = _annotate(result, job_dir, options, settings)
+    result = _annotate(result, options, settings)
     renders = {
         it.iteration: (job_dir / it.render_path).read_bytes()
         for it in result.iterations if it.render_path
@@ -164,7 +163,6 @@ def _localize(
     ), renders
 
 
-MATCH_PICTURES_PER_ITERATION = 3  # top candidates of each iteration's render
 
 
 def _gallery_and_extractor(settings: Settings) -> dict[str, Any]:
@@ -176,32 +174,23 @@ def _gallery_and_extractor(settings: Settings) -> dict[str, Any]:
     return {"gallery": gallery, "extractor": extractor}
 
 
-def _annotate(result: LocalizationResult, job_dir: Path, options: dict[str, Any],
+def _annotate(result: LocalizationResult, options: dict[str, Any],
               settings: Settings) -> LocalizationResult:
-    """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table, what
-    produced the result (options, extractor, versions), and a match picture of each iteration's
-    render against its top candidates, under ``matches/``."""
+    """The ranked tiles' coordinates (for the map and GeoJSON) from the gallery table and what
+    produced the result (options, extractor, versions); the match pictures are the pipeline's."""
     ids = {t.tile_id for t in result.ranking}
     ids |= {t.tile_id for it in result.iterations for t in it.ranking}
     with session_scope(settings.resolved_database_url) as s:
         rows = list(gallery_crud.tiles_by_id(session=s, tile_ids=ids).values())
-        meta = {r.tile_id: (r.lat, r.lon, r.extent_m, r.rotation, r.source_path) for r in rows}
+        meta = {r.tile_id: (r.lat, r.lon, r.extent_m, r.rotation) for r in rows}
         extractor = next((r.extractor_id for r in rows), None)
 
     def georef(tile_id: str) -> TileGeoRef | None:
-        lat, lon, extent, rotation, _ = meta.get(tile_id, (None,) * 5)
+        lat, lon, extent, rotation = meta.get(tile_id, (None,) * 4)
         return TileGeoRef.from_row(lat, lon, extent, rotation)
 
     cfg = PipelineConfig.from_options(options)
-    result = with_provenance(with_tile_geo(result, georef), asdict(cfg), extractor)
-    try:
-        return add_match_pictures(result, job_dir, {t: Path(m[4]) for t, m in meta.items()},
-                                  cfg.refinement().matching,
-                                  MATCH_PICTURES_PER_ITERATION)
-    except Exception as exc:  # an illustration: the localization itself stands without it
-        log.warning("match pictures failed", exc_info=True)
-        result.notes.append(f"match pictures not made: {type(exc).__name__}: {exc}")
-        return result
+    return with_provenance(with_tile_geo(result, georef), asdict(cfg), extractor)
 
 
 def _artefacts(job_dir: Path) -> dict[str, str]:

@@ -167,6 +167,31 @@ def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
             assert kinds["/views/"] == 20 and kinds["/renders/"] >= 2
             assert kinds["/gallery/tiles/"] >= 3 and kinds["/artefacts/match-"] >= 3
 
+            # Each match picture is the verification itself: the count its caption prints is
+            # the result's for that tile (what the next iteration, or the final re-rank, used).
+            job = page.request.get(f"{base}/jobs/{job_id}").json()
+            its = job["result"]["iterations"]
+            shown = page.evaluate("""() => Array.from(
+                document.querySelectorAll('.iteration')).map(it => ({
+                    t: Number(it.dataset.iteration),
+                    pics: Array.from(it.querySelectorAll('figure.match')).map(f => ({
+                        tile: f.dataset.tile,
+                        printed: Number(f.querySelector('.inliers').textContent),
+                        alt: f.querySelector('img').alt}))}))""")
+            checked = 0
+            for row in shown:
+                record = its[row["t"]]
+                for pic in row["pics"]:
+                    seen = record["match_views"][pic["tile"]]
+                    assert pic["printed"] == seen["inliers"], (row["t"], pic, seen)
+                    if row["t"] + 1 < len(its):  # the inliers the refinement acted on
+                        nxt = its[row["t"] + 1]["inliers"]
+                        assert pic["printed"] == nxt[pic["tile"]], (row["t"], pic, nxt)
+                    assert seen["view"] in ("splat", "mosaic") and seen["extent_factor"] > 0
+                    checked += 1
+            assert checked >= 3, shown
+            assert page.locator("img[alt^='ground mosaic T0']").count() == 1
+
             fix = page.locator("#map #fix")
             assert fix.count() == 1 and fix.is_visible()
             fb, mb = fix.bounding_box(), page.locator("#map").bounding_box()

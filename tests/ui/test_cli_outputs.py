@@ -34,13 +34,14 @@ def test_localize_keeps_its_run_folder_and_writes_geojson(tmp_path: Path, indexe
     # Every path the result names exists after the command has exited.
     for it in out["iterations"]:
         assert (work / it["render_path"]).is_file()
-        for rel in it["match_pictures"].values():
+        for tile, rel in it["match_pictures"].items():
             assert (work / rel).is_file()
+            assert it["match_views"][tile]["inliers"] >= 0  # what the picture shows
     assert out["iterations"][-1]["match_pictures"]
     assert json.loads((work / "result.json").read_text())["ranking"] == out["ranking"]
     # Ranked tiles carry their geo-reference; the result says what produced it.
     assert all(t["lat"] is not None and t["extent_m"] > 0 for t in out["ranking"])
-    assert out["schema_version"] == 2 and out["extractor_id"]
+    assert out["schema_version"] == 3 and out["extractor_id"]
     assert out["options"]["views"] == 20 and out["options"]["splat_iterations"] == 60
     doc = json.loads(geojson.read_text())
     validate_rfc7946(doc)

@@ -1,7 +1,8 @@
 """The /ui pages and the read-only artefact routes on a stored job (no browser, no worker).
 
 The stored job is what the job runner keeps: a LocalizationResult post-processed by the runner's
-own ``_annotate`` (tile coordinates from the gallery table, match pictures), its renders and files.
+own ``_annotate`` (tile coordinates from the gallery table) over the pipeline's match pictures,
+its renders and files.
 """
 
 from __future__ import annotations
@@ -88,14 +89,15 @@ def stored_job(ui_settings: Settings, tmp_path: Path, images: dict[str, np.ndarr
         (model / n).write_bytes(n.encode() * 3)
     ranking = [TileScore("t0", 0.91), TileScore("t2", 0.74), TileScore("t1", 0.70),
                TileScore("t3", 0.52), TileScore("gone", 0.3)]
+    options = {"views": 3, "iterations": 1, "min_inliers": 15}
+    last = _verified_record(
+        IterationRecord(1, ranking, {}, {}, "renders/T1.png", accepted=["t0"]),
+        images, job_dir, min_inliers=15)
     result = LocalizationResult(
         "full", ranking, GeoFix(LAT0 - 0.00008, LON0 + 0.00015, 6.5),
         [IterationRecord(0, [ranking[i] for i in (3, 0, 4, 1, 2)], {}, {}, "renders/T0.png"),
-         IterationRecord(1, ranking, {"t3": 4, "gone": 0, "t0": 48}, {}, "renders/T1.png",
-                         accepted=["t0"])],
-        {"train_s": 1.0}, ["a note"])
-    options = {"views": 3, "iterations": 1, "min_inliers": 15}
-    result = _annotate(result, job_dir, options, ui_settings)
+         last], {"train_s": 1.0}, ["a note"])
+    result = _annotate(result, options, ui_settings)
     with session_scope(ui_settings.resolved_database_url) as s:
         crud.create_job(session=s, job_id=job_id, kind="localize", options=options, images=names)
     with session_scope(ui_settings.resolved_database_url) as s:
@@ -110,6 +112,37 @@ def stored_job(ui_settings: Settings, tmp_path: Path, images: dict[str, np.ndarr
     return job_id
 
 
+def _verified_record(record: IterationRecord, images: dict[str, np.ndarray], job_dir: Path,
+                     min_inliers: int) -> IterationRecord:
+    """The record after the pipeline's verification of its render against t0-t3 (real SIFT
+    matches) and the pictures of that verification, as ``localize_scene`` leaves it."""
+    from dataclasses import replace
+
+    from worker.localize.match_picture import verification_pictures
+    from worker.localize.matching_verification import (
+        MatchingConfig,
+        extract_local_features,
+        match_features,
+    )
+    from worker.localize.refinement import IterationState, Verification
+    from worker.render_types import Render
+    from worker.virtual_camera import VirtualCamera
+
+    cfg = MatchingConfig(min_inliers=min_inliers)
+    cam = VirtualCamera(np.eye(4), (0.0, 0.0), 0.0, 240.0, 240.0, 100.0)
+    render = Render(images["T1"], np.ones(images["T1"].shape[:2], bool))
+    feats = extract_local_features(render.image, render.mask, cfg)
+    checks = []
+    for tid in ("t0", "t2", "t1", "t3"):
+        m = match_features(feats, extract_local_features(images[tid], None, cfg, tile=True), cfg)
+        ok = m.accepted(cfg)
+        checks.append(Verification(tid, m, camera=cam if tid == "t0" and ok else None,
+                                   view=cam, verified=ok))
+    state = IterationState(1, cam, render, np.zeros(4, np.float32), [], checks=checks)
+    record = replace(record, inliers={**{v.tile_id: v.match.inliers for v in checks}, "gone": 0})
+    return verification_pictures(state, record, lambda t: images[t], job_dir, cfg)
+
+
 def test_runner_annotation_stores_coordinates_and_match_pictures(
     stored_job: str, ui_client: TestClient, ui_settings: Settings
 ) -> None:
@@ -120,10 +153,15 @@ def test_runner_annotation_stores_coordinates_and_match_pictures(
     by_id = {t["tile_id"]: t for t in job["result"]["ranking"]}
     assert by_id["t1"]["rotation_deg"] == 15.0 and by_id["gone"]["lat"] is None
     stored = LocalizationResult.from_json(_payload(ui_settings, stored_job))
-    pics = stored.iterations[1].match_pictures
+    it = stored.iterations[1]
+    pics = it.match_pictures
     assert sorted(pics) == ["t0", "t1", "t2"]  # the top 3 of that iteration's ranking
     img = cv2.imread(str(ui_settings.jobs_dir / stored_job / pics["t0"]))
     assert img is not None and img.shape[1] > 500
+    # What each picture shows is the verification's own count, view and extent.
+    assert it.match_views["t0"]["inliers"] == it.inliers["t0"] >= 15
+    assert it.match_views["t0"] | {"view": "splat", "extent_factor": 1.0, "accepted": True} \
+        == it.match_views["t0"]
 
 
 def _payload(settings: Settings, job_id: str) -> dict:
@@ -139,7 +177,7 @@ def test_geojson_route(stored_job: str, ui_client: TestClient) -> None:
     fix, *tiles = doc["features"]
     assert fix["geometry"]["coordinates"] == pytest.approx([LON0 + 0.00015, LAT0 - 0.00008])
     assert [t["properties"]["tile_id"] for t in tiles] == ["t0", "t2", "t1", "t3"]
-    assert tiles[0]["properties"]["inliers"] == 48 and tiles[0]["properties"]["accepted"]
+    assert tiles[0]["properties"]["inliers"] >= 15 and tiles[0]["properties"]["accepted"]
     assert doc["omitted_tiles"] == [{"tile_id": "gone", "reason": "no geo-reference"}]
 
 
@@ -252,7 +290,7 @@ def test_evaluation_page(ui_client: TestClient, ui_settings: Settings) -> None:
 
 def test_result_says_what_produced_it(stored_job: str, ui_settings: Settings) -> None:
     stored = LocalizationResult.from_json(_payload(ui_settings, stored_job))
-    assert stored.schema_version == 2 and stored.extractor_id == "offline-test"
+    assert stored.schema_version == 3 and stored.extractor_id == "offline-test"
     assert stored.options["min_inliers"] == 15 and stored.options["views"] == 3
     from worker.options import DEFAULTS
 

@@ -1,18 +1,15 @@
 """Match pictures: a render beside a satellite tile with the verified inlier matches drawn.
 
-What a person looks at to see why a candidate was accepted or rejected. The keypoints and
-descriptors are those of matching verification
-(:func:`~worker.localize.matching_verification.extract_local_features`); the matching is
-verification's own step (:func:`~worker.localize.matching_verification.fit_similarity`), re-run
-here to get the inlier pairs themselves, so the count drawn can differ by a few from the one the
-pipeline recorded: RANSAC is randomised.
-:func:`match_picture` is pure (arrays in, arrays out); :func:`add_match_pictures` writes them
-for a finished result into its work dir.
+What a person looks at to see why a candidate was accepted or rejected.
+:func:`verification_pictures` draws what verification itself matched (the view that matched
+best, splat render or ground mosaic, at its extent, and its very inlier pairs), so the count on
+the picture is the one the result records; :func:`match_picture` matches a render and a tile
+anew (arrays in, arrays out), for benches and tools.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Callable
 from dataclasses import replace
 from pathlib import Path
 
@@ -25,7 +22,8 @@ from worker.localize.matching_verification import (
     extract_local_features,
     fit_similarity,
 )
-from worker.result import LocalizationResult
+from worker.localize.refinement import IterationState
+from worker.result import IterationRecord
 
 GAP_PX = 8
 HEADER_PX = 28
@@ -106,35 +104,52 @@ def match_picture(
     return draw_match_picture(r, t, pairs, title, accepted), pairs
 
 
-def add_match_pictures(
-    result: LocalizationResult,
+PICTURES_PER_ITERATION = 3  # the top tiles of each iteration's ranking (and what decided)
+
+
+def verification_pictures(
+    state: IterationState,
+    record: IterationRecord,
+    tile_image: Callable[[str], np.ndarray],
     work_dir: Path,
-    tile_images: Mapping[str, Path],
     config: MatchingConfig,
-    per_iteration: int = 3,
-) -> LocalizationResult:
-    """Write ``matches/match-T<t>-<rank>.png`` under ``work_dir`` for the top ``per_iteration``
-    tiles of every iteration that has a render, and return the result with each iteration's
-    ``match_pictures`` (tile id -> path relative to ``work_dir``). Tiles without an image in
-    ``tile_images`` are left out."""
-    work_dir = Path(work_dir)
-    (work_dir / "matches").mkdir(parents=True, exist_ok=True)
-    iterations = []
-    for it in result.iterations:
-        bgr = cv2.imread(str(work_dir / it.render_path)) if it.render_path else None
-        pictures: dict[str, str] = {}
-        for rank, tile in enumerate(it.ranking[:per_iteration], start=1):
-            path = tile_images.get(tile.tile_id)
-            tile_bgr = cv2.imread(str(path)) if bgr is not None and path is not None else None
-            if bgr is None or tile_bgr is None:
-                continue
-            render = bgr[..., ::-1]
-            # The stored PNG has no alpha: what the splats did not cover is black.
-            picture, _ = match_picture(render, tile_bgr[..., ::-1], render.max(axis=2) > 0,
-                                       config, f"T{it.iteration} #{rank} {tile.tile_id}")
-            rel = f"matches/match-T{it.iteration}-{rank}.png"
-            if not cv2.imwrite(str(work_dir / rel), picture[..., ::-1]):
-                raise OSError(f"cannot write {work_dir / rel}")
-            pictures[tile.tile_id] = rel
-        iterations.append(replace(it, match_pictures=pictures))
-    return replace(result, iterations=iterations)
+    per_iteration: int = PICTURES_PER_ITERATION,
+) -> IterationRecord:
+    """The record of ``state`` with a picture of each of its shown tiles' verification: the
+    very match the verification made (its view, splat render or ground mosaic, at its extent,
+    and its inlier pairs), written to ``matches/match-T<t>-<n>.png`` under ``work_dir``, and
+    what the picture shows in ``match_views``. Shown: the top ``per_iteration`` tiles of the
+    record's ranking and the verification's most-inlier tile. A state never verified (the
+    ``render`` mode) gets none."""
+    if not state.checks:
+        return record
+    by_tile = {v.tile_id: v for v in state.checks}
+    shown = [t.tile_id for t in record.ranking[:per_iteration] if t.tile_id in by_tile]
+    best = max(state.checks, key=lambda v: v.match.inliers)
+    if best.tile_id not in shown:
+        shown.append(best.tile_id)
+    views = state.all_views()
+    (Path(work_dir) / "matches").mkdir(parents=True, exist_ok=True)
+    pictures, described = {}, {}
+    for n, tile_id in enumerate(shown, start=1):
+        v = by_tile[tile_id]
+        cam, render = views[v.view_index]
+        factor = cam.extent_w / state.camera.extent_w
+        verdict = ("accepted" if v.camera is not None else "verified" if v.verified
+                   else (v.reason or f"< N_m={config.min_inliers}"))
+        described[tile_id] = {
+            "inliers": v.match.inliers, "matches": v.match.matches, "view": render.source,
+            "extent_factor": round(factor, 3), "verified": v.verified,
+            "accepted": v.camera is not None, "verdict": verdict,
+        }
+        pairs = v.match.pairs or InlierPairs(np.zeros((0, 2)), np.zeros((0, 2)),
+                                             v.match.matches, v.match.similarity)
+        title = (f"T{state.iteration} {tile_id}  {v.match.inliers} inliers / "
+                 f"{v.match.matches} matches, {render.source} x{factor:g} ({verdict})")
+        picture = draw_match_picture(render.image, tile_image(tile_id), pairs, title,
+                                     v.verified)
+        rel = f"matches/match-T{state.iteration}-{n}.png"
+        if not cv2.imwrite(str(Path(work_dir) / rel), picture[..., ::-1]):
+            raise OSError(f"cannot write {Path(work_dir) / rel}")
+        pictures[tile_id] = rel
+    return replace(record, match_pictures=pictures, match_views=described)

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 from collections import OrderedDict
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
@@ -70,6 +70,9 @@ class MatchResult:
     matches: int
     similarity: np.ndarray | None  # [2, 3] maps render pixels to tile pixels
     rms_px: float  # residual of the inliers, in tile pixels
+    # The inlier pairs themselves (single-view matching), so a match picture shows this very
+    # match and not a re-run of it.
+    pairs: InlierPairs | None = field(default=None, repr=False, compare=False)
 
     @property
     def scale(self) -> float:
@@ -162,11 +165,11 @@ def match_features(
     """Fit the similarity mapping ``a``'s pixels onto ``b``'s and count its inliers."""
     pairs = fit_similarity(a, b, config)
     if pairs.similarity is None or pairs.inliers == 0:
-        return MatchResult(0, pairs.matches, None, float("inf"))
+        return MatchResult(0, pairs.matches, None, float("inf"), pairs)
     sim = pairs.similarity
     proj = pairs.render_pts @ sim[:, :2].T + sim[:, 2]
     rms = float(np.sqrt(np.mean(np.sum((proj - pairs.tile_pts) ** 2, axis=1))))
-    return MatchResult(pairs.inliers, pairs.matches, sim, rms)
+    return MatchResult(pairs.inliers, pairs.matches, sim, rms, pairs)
 
 
 @dataclass(frozen=True)

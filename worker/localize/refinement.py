@@ -131,6 +131,7 @@ class Verification:
     camera: VirtualCamera | None = None  # candidate camera, when both verifications passed
     reason: str = ""
     view: VirtualCamera | None = None  # the camera of the render that matched best
+    view_index: int = 0  # that render's place in the verified state's all_views()
     verified: bool = False  # matching verification passed (count and margin)
     placement: GroundPlacement | None = None  # where the alignment puts the scene
     backing: int = 0  # inliers of the alignments that agree with it, its own included
@@ -170,15 +171,17 @@ def verify_candidates(
         if config.matching.pool_views:
             pooled = match_views_pooled([(f, c.pixel_to_plane_affine(size, size))
                                          for c, f in views], tile_feats, config.matching)
-            out.append(Verification(hit.tile_id, pooled.result, view=views[pooled.view][0]))
+            out.append(Verification(hit.tile_id, pooled.result, view=views[pooled.view][0],
+                                    view_index=pooled.view))
             continue
-        best: tuple[MatchResult, VirtualCamera] | None = None
-        for cam, feats in views:
+        best: tuple[MatchResult, int] | None = None
+        for k, (_, feats) in enumerate(views):
             m = match_features(feats, tile_feats, config.matching)
             if best is None or m.inliers > best[0].inliers:
-                best = (m, cam)
+                best = (m, k)
         assert best is not None
-        out.append(Verification(hit.tile_id, best[0], view=best[1]))
+        out.append(Verification(hit.tile_id, best[0], view=views[best[1]][0],
+                                view_index=best[1]))
     # The scene-centre window (an option a data-set layout may declare) first; then each tile
     # is weighed against the alignments that put the scene elsewhere on the ground, while those
     # that agree with it (neighbour tiles of a grid sharing the scene) back it.
@@ -283,9 +286,9 @@ def refine(
     states = [initial]
     prev = initial
     for t in range(1, config.iterations + 1):
-        checks = prev.checks if prev.checks is not None else verify_candidates(
-            prev, gallery, cache, config
-        )
+        if prev.checks is None:  # kept on the state: what its match pictures show
+            prev.checks = verify_candidates(prev, gallery, cache, config)
+        checks = prev.checks
         inliers = {v.tile_id: v.match.inliers for v in checks}
         survivors = [v for v in checks if v.camera is not None]
         if not survivors:
@@ -344,10 +347,9 @@ def rerank_by_inliers(
     descriptors without training often leave the true tile a few ranks down while its verified
     inliers stand far above every wrong tile's.
     """
-    checks = (
-        state.checks if state.checks is not None
-        else verify_candidates(state, gallery, cache, config)
-    )  # fmt: skip
+    if state.checks is None:
+        state.checks = verify_candidates(state, gallery, cache, config)
+    checks = state.checks
     inliers = {v.tile_id: v.match.inliers for v in checks}
     verified = sorted((v for v in checks if v.verified), key=lambda v: -v.match.inliers)
     front = {v.tile_id for v in verified}

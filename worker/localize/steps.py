@@ -15,6 +15,7 @@ from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.localize.adapters import GalleryTiles, SplatRenderer
 from worker.localize.geofix import locate
 from worker.localize.initial_feature import initial_scene_feature
+from worker.localize.match_picture import verification_pictures
 from worker.localize.matching_verification import TileFeatureCache
 from worker.localize.refinement import (
     Extractor,
@@ -102,9 +103,11 @@ def initial_state(
         surface = SplatSurface(renderer.model, record.camera.frame) if cfg.orthophoto else None
         companions = [ground_mosaic(record, cfg.render_size, surface)]
     views = wider_views(record.camera, renderer, factors) if full else []
+    mosaic_path = None
     for mosaic in companions:
         m0 = mosaic.render(record.camera)
-        save_png(run.work_dir / "renders" / "T0_mosaic.png", m0.image)
+        mosaic_path = "renders/T0_mosaic.png"
+        save_png(run.work_dir / mosaic_path, m0.image)
         views += [(record.camera, m0), *wider_views(record.camera, mosaic, factors)]
     state0 = IterationState(
         0, record.camera, render0, e0, ranking0,
@@ -112,33 +115,49 @@ def initial_state(
         extra=extra,
         centre_xy=record.camera.world_to_plane(scene_centre(record)[0][None])[0, :2],
     )  # fmt: skip
-    run.iterations.append(
-        IterationRecord(0, scores(ranking0), {}, record.camera.to_json(), "renders/T0.png")
-    )
+    run.iterations.append(IterationRecord(0, scores(ranking0), {}, record.camera.to_json(),
+                                          "renders/T0.png", mosaic_path=mosaic_path))
     return state0, drone_ranking, companions
 
 
 def refine_scene(run: Run, state0: IterationState, renderer: SplatRenderer,
                  extractor: Extractor, tiles: GalleryTiles, cache: TileFeatureCache,
-                 companions: Sequence[SceneRenderer] = ()) -> IterationState:
-    """Iterative refinement (Eq. 9–11) in ``full`` mode; each iteration's render is saved and
-    recorded. Returns the last state."""
+                 companions: Sequence[SceneRenderer] = ()) -> list[IterationState]:
+    """Iterative refinement (Eq. 9–11) in ``full`` mode; each iteration's render (and ground
+    mosaic) is saved and recorded. Returns every state, T=0 first."""
     cfg = run.cfg
     if not run.plan.verifies or cfg.iterations <= 0:
-        return state0
+        return [state0]
 
     def on_iteration(state: IterationState) -> None:
         path = f"renders/T{state.iteration}.png"
         save_png(run.work_dir / path, state.render.image)
+        mosaic = next((r for c, r in state.views if r.source == "mosaic" and c is state.camera),
+                      None)
+        mosaic_path = None
+        if mosaic is not None:
+            mosaic_path = f"renders/T{state.iteration}_mosaic.png"
+            save_png(run.work_dir / mosaic_path, mosaic.image)
         run.iterations.append(IterationRecord(
             state.iteration, scores(state.ranking), state.inliers, state.camera.to_json(),
-            path, accepted=list(state.accepted),
+            path, accepted=list(state.accepted), mosaic_path=mosaic_path,
         ))
         run.report("retrieving", state.iteration / cfg.iterations, {"iteration": state.iteration})
 
-    states = refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration,
-                    companions)
-    return states[-1]
+    return refine(state0, renderer, extractor, tiles, cfg.refinement(), cache, on_iteration,
+                  companions)
+
+
+def match_pictures(run: Run, states: Sequence[IterationState], tiles: GalleryTiles) -> None:
+    """Each recorded iteration's verification drawn (:func:`verification_pictures`)."""
+    size = run.cfg.render_size
+    matching = run.cfg.refinement().matching
+    for state in states:
+        k = state.iteration
+        if k < len(run.iterations) and run.iterations[k].iteration == k:
+            run.iterations[k] = verification_pictures(
+                state, run.iterations[k], lambda t: tiles.tile_image(t, size), run.work_dir,
+                matching)
 
 
 def final_ranking(run: Run, final: IterationState, tiles: GalleryTiles,

@@ -75,6 +75,8 @@ def catalogue(job: Job, settings: Settings) -> dict[str, str]:
     for it in (r.payload or {}).get("iterations", []):
         if it.get("render_path"):
             out[f"render-T{int(it['iteration'])}.png"] = it["render_path"]
+        if it.get("mosaic_path"):
+            out[f"mosaic-T{int(it['iteration'])}.png"] = it["mosaic_path"]
         for rel in (it.get("match_pictures") or {}).values():
             out[Path(rel).stem + ".png"] = rel
     return {name: rel for name, rel in out.items() if re.match(ARTEFACT_NAME, name)}

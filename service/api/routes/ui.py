@@ -110,28 +110,39 @@ def _min_inliers(options: dict[str, Any]) -> int | None:
 
 def _iterations(job_id: str, result: Any, rendered: set[int],
                 min_inliers: int | None) -> list[dict[str, Any]]:
-    """Each iteration's render and its top candidates. The candidates of iteration t's render are
-    verified at iteration t+1 (inliers, accepted), or by the final re-ranking after the last."""
+    """Each iteration's render (and ground mosaic), its top candidates, and the pictures of
+    their verification against this iteration's views (the very matches that decided: which
+    view, which extent, how many inliers). Results stored before the pictures were drawn from
+    the verification (schema < 3) read the inliers of the next iteration instead."""
     its = result.iterations
     out = []
     for k, it in enumerate(its):
         nxt = its[k + 1] if k + 1 < len(its) else None
+        own = it.match_views or {}
         cands = []
         for rank, tile in enumerate(it.ranking[:CANDIDATES], start=1):
-            inl = nxt.inliers.get(tile.tile_id) if nxt is not None else None
-            pic = it.match_pictures.get(tile.tile_id)
-            cands.append({
-                "rank": rank, "tile_id": tile.tile_id, "score": tile.score, "inliers": inl,
-                "accepted": nxt is not None and tile.tile_id in nxt.accepted,
-                "verified": inl is not None and min_inliers is not None and inl >= min_inliers,
-                "match": f"/jobs/{job_id}/artefacts/{Path(pic).stem}.png" if pic else None,
-            })
+            seen = own.get(tile.tile_id)
+            inl = seen["inliers"] if seen else (nxt.inliers.get(tile.tile_id) if nxt else None)
+            accepted = seen["accepted"] if seen else (
+                nxt is not None and tile.tile_id in nxt.accepted)
+            verified = seen["verified"] if seen else (
+                inl is not None and min_inliers is not None and inl >= min_inliers)
+            cands.append({"rank": rank, "tile_id": tile.tile_id, "score": tile.score,
+                          "inliers": inl, "accepted": accepted, "verified": verified})
+        matches = [{
+            "tile_id": tile_id,
+            "src": f"/jobs/{job_id}/artefacts/{Path(rel).stem}.png",
+            **own.get(tile_id, {}),
+        } for tile_id, rel in it.match_pictures.items()]
         out.append({
             "iteration": it.iteration,
             "render": f"/jobs/{job_id}/renders/{it.iteration}" if it.iteration in rendered
             else None,
+            "mosaic": f"/jobs/{job_id}/artefacts/mosaic-T{it.iteration}.png"
+            if it.mosaic_path else None,
             "candidates": cands,
-            "verified_next": nxt is not None,
+            "matches": matches,
+            "verified_next": bool(own) or nxt is not None,
         })
     return out
 
