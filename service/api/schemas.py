@@ -107,6 +107,13 @@ class IterationPublic(BaseModel):
     ranking: list[dict[str, Any]]
     inliers: dict[str, int]
     render_url: str | None
+    accepted: list[str] = Field(default_factory=list, description=(
+        "Tiles whose candidate camera passed matching and pose verification."))
+    match_views: dict[str, dict[str, Any]] = Field(default_factory=dict, description=(
+        "Tile id -> the verification of this iteration's views its match picture shows: "
+        "inliers, matches, view (splat or mosaic), extent_factor, verified, accepted, verdict."))
+    match_pictures: dict[str, str] = Field(default_factory=dict, description=(
+        "Tile id -> URL of that match picture."))
 
 
 class JobResultPublic(BaseModel):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import PurePosixPath
 from typing import Annotated
 
 from fastapi import APIRouter, HTTPException, Path, Query, Request, Response
@@ -161,6 +162,7 @@ def _result_public(kind: str, r: JobResult, render_root: str,
                    rendered: set[int]) -> schemas.JobResultPublic:
     p = r.payload or {}
     is_localization = kind == KIND_LOCALIZE
+    artefact_root = render_root.rsplit("/", 1)[0] + "/artefacts"
     location = None
     if r.lat is not None and r.lon is not None:
         location = schemas.GeoFixPublic(lat=r.lat, lon=r.lon, uncertainty_m=r.uncertainty_m)
@@ -169,7 +171,10 @@ def _result_public(kind: str, r: JobResult, render_root: str,
             iteration=it["iteration"], ranking=it.get("ranking", [])[:10],
             inliers=it.get("inliers", {}),
             render_url=f"{render_root}/{it['iteration']}" if it["iteration"] in rendered
-            else None)
+            else None,
+            accepted=it.get("accepted", []), match_views=it.get("match_views", {}),
+            match_pictures={t: f"{artefact_root}/{PurePosixPath(rel).stem}.png"
+                            for t, rel in (it.get("match_pictures") or {}).items()})
         for it in (p.get("iterations", []) if is_localization else [])
     ]
     return schemas.JobResultPublic(
