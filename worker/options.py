@@ -307,7 +307,7 @@ OPTIONS: tuple[Option, ...] = (
                 "the ground plane: a true orthophoto."),
     Option("drone_candidates", "bool", True,
            help="Also verify the drone images' own top-K tiles."),
-    Option("render_candidates", "bool", False,
+    Option("render_candidates", "bool", True,
            help="Also verify the top-K tiles of the T=0 render's own feature (Eq. 8's e_0 "
                 "mixes in the oblique drone images, which rank satellite tiles worse on a "
                 "large gallery)."),
