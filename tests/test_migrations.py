@@ -43,3 +43,47 @@ def test_the_comparison_sees_a_column_the_migrations_lack(tmp_path: Path) -> Non
     assert "not_migrated" in jobs.c
     drift = _drift(url, extra)
     assert [d[0] for d in drift] == ["add_column"] and drift[0][3].name == "not_migrated"
+
+
+def _migrate_in_processes(url: str, n: int = 4) -> list[int]:
+    """``n`` processes (as the API and workers started together) migrating one database."""
+    import subprocess
+    import sys
+
+    code = "import sys; from service.db import upgrade_database; upgrade_database(sys.argv[1])"
+    procs = [subprocess.Popen([sys.executable, "-c", code, url], stderr=subprocess.PIPE)
+             for _ in range(n)]
+    codes = []
+    for p in procs:
+        _, err = p.communicate(timeout=120)
+        assert p.returncode == 0, err.decode()[-2000:]
+        codes.append(p.returncode)
+    return codes
+
+
+def test_processes_started_together_migrate_a_fresh_sqlite_file_once(tmp_path: Path) -> None:
+    url = f"sqlite:///{tmp_path / 'fresh.sqlite3'}"
+    assert _migrate_in_processes(url) == [0, 0, 0, 0]
+    assert _drift(url) == []
+
+
+def test_processes_started_together_migrate_a_fresh_postgresql_database_once() -> None:
+    import uuid
+
+    from sqlalchemy import create_engine, text
+
+    name = f"geoloc_mig_{uuid.uuid4().hex[:12]}"
+    admin = create_engine("postgresql+psycopg://postgres@127.0.0.1:5432/postgres",
+                          isolation_level="AUTOCOMMIT")
+    with admin.connect() as conn:
+        conn.execute(text(f'CREATE DATABASE "{name}"'))
+    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
+    try:
+        assert _migrate_in_processes(url) == [0, 0, 0, 0]
+        assert _drift(url) == []
+    finally:
+        get_engine(url).dispose()
+        get_engine.cache_clear()
+        with admin.connect() as conn:
+            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
+        admin.dispose()

@@ -17,8 +17,6 @@ from service.jobs import (
     TASK_REMOVE_TILES,
     WORKER_CONCURRENCY,
 )
-from service.jobs import threads as _threads  # noqa: F401 - connects worker_process_init
-from service.jobs.job_logging import install_job_log_context
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES
 
 # Longest expected job (SfM + splat training + refinement of a 54-view scene on 2 cores) is well
@@ -71,6 +69,5 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
     if settings.task_time_limit_s >= VISIBILITY_TIMEOUT_S:
         raise ValueError(f"task_time_limit_s must stay below the broker's visibility timeout "
                          f"({VISIBILITY_TIMEOUT_S} s)")
-    install_job_log_context()
     app.autodiscover_tasks(["service.jobs"], related_name="tasks", force=False)
     return app

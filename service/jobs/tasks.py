@@ -16,8 +16,14 @@ from service.jobs import (
     TASK_LOCALIZE,
     TASK_PLAN_EVALUATION,
     TASK_REMOVE_TILES,
+    job_logging,
 )
 from service.jobs import runner as job_runner
+from service.jobs import threads as _threads  # noqa: F401 - connects worker_process_init
+
+# Loaded by workers only (autodiscovery; the API sends by name and never imports this): their
+# signal handlers (threads per job process, the job's name on every log line) come with it.
+job_logging.install_job_log_context()
 
 
 @shared_task(name=TASK_LOCALIZE)
