@@ -67,23 +67,8 @@ def test_processes_started_together_migrate_a_fresh_sqlite_file_once(tmp_path: P
     assert _drift(url) == []
 
 
-def test_processes_started_together_migrate_a_fresh_postgresql_database_once() -> None:
-    import uuid
-
-    from sqlalchemy import create_engine, text
-
-    name = f"geoloc_mig_{uuid.uuid4().hex[:12]}"
-    admin = create_engine("postgresql+psycopg://postgres@127.0.0.1:5432/postgres",
-                          isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
-    try:
-        assert _migrate_in_processes(url) == [0, 0, 0, 0]
-        assert _drift(url) == []
-    finally:
-        get_engine(url).dispose()
-        get_engine.cache_clear()
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
+def test_processes_started_together_migrate_a_fresh_postgresql_database_once(
+    fresh_pg_url: str,
+) -> None:
+    assert _migrate_in_processes(fresh_pg_url) == [0, 0, 0, 0]
+    assert _drift(fresh_pg_url) == []

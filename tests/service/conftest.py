@@ -15,13 +15,12 @@ from pathlib import Path
 
 import pytest
 from fastapi.testclient import TestClient
-from sqlalchemy import create_engine, text
 
 from service.api.deps import TaskQueue
 from service.api.main import create_app
 from service.commands._process import stop_group
 from service.config import Settings
-from service.db import get_engine, upgrade_database
+from service.db import upgrade_database
 
 # Under --import-mode=importlib test modules cannot import each other; the helpers module is
 # made importable by putting this folder on sys.path.
@@ -29,24 +28,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 REDIS_URL = "redis://127.0.0.1:6379"
-
-
-@pytest.fixture
-def fresh_pg_url() -> Iterator[str]:
-    """A PostgreSQL database of this test's own (the shared pg_url one outlives tests)."""
-    name = f"geoloc_svc_{uuid.uuid4().hex[:12]}"
-    admin = create_engine(PG_ADMIN_URL, isolation_level="AUTOCOMMIT")
-    with admin.connect() as conn:
-        conn.execute(text(f'CREATE DATABASE "{name}"'))
-    url = f"postgresql+psycopg://postgres@127.0.0.1:5432/{name}"
-    try:
-        yield url
-    finally:
-        get_engine(url).dispose()
-        get_engine.cache_clear()
-        with admin.connect() as conn:
-            conn.execute(text(f'DROP DATABASE IF EXISTS "{name}" WITH (FORCE)'))
-        admin.dispose()
 
 
 @pytest.fixture(params=["sqlite", "postgresql"])
