@@ -26,7 +26,6 @@ from service.db import upgrade_database
 # made importable by putting this folder on sys.path.
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-PG_ADMIN_URL = "postgresql+psycopg://postgres@127.0.0.1:5432/postgres"
 REDIS_URL = "redis://127.0.0.1:6379"
 
 
