@@ -100,7 +100,11 @@ def _synth_query(args: argparse.Namespace) -> tuple[Path, Any]:
     from worker.synth.suite import setting
 
     cfg = replace(setting(args.setting, args.seed), scenes=1)
-    root = args.out / f"{args.setting}-{args.seed}"
+    if args.size:
+        cfg = replace(cfg, size=args.size)
+    if args.views:
+        cfg = replace(cfg, views=args.views)
+    root = args.out / f"{args.setting}-{args.seed}-{cfg.size}px-{cfg.views}v"
     data = root / "dataset"
     if not (data / "test" / "ground_truth.json").is_file():
         make_dataset(data, cfg)
@@ -129,6 +133,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=301, help="--setting: the town seed")
     ap.add_argument("--data-dir", type=Path, help="--scene: an indexed gallery's data folder")
     ap.add_argument("--views", type=int, default=None)
+    ap.add_argument("--size", type=int, default=None,
+                    help="--setting: drone image side in px (default: the setting's)")
     ap.add_argument("--run", default="{}", help="job options as JSON (default: the defaults)")
     ap.add_argument("--reuse", action="store_true", help="keep an earlier run's SfM and splats")
     ap.add_argument("--out", type=Path, required=True)
@@ -140,7 +146,7 @@ def main() -> None:
 
     if args.setting:
         scene, gallery = _synth_query(args)
-        name = f"{args.setting}-{args.seed}"
+        name = scene.parent.parent.parent.parent.name
     else:
         if args.data_dir is None:
             ap.error("--scene needs --data-dir (an indexed gallery)")

@@ -21,7 +21,7 @@ from worker.sfm import SfMConfig, SfMFailure, run_sfm
 # COLMAP's own values for the options SfMConfig sets (pycolmap 4.2.1).
 COLMAP = SfMConfig(
     sift_peak_threshold=0.02 / 3,
-    guided_matching=False,
+    guided_matching="never",
     init_min_num_inliers=100,
     init_min_tri_angle_deg=16.0,
     abs_pose_min_num_inliers=30,
@@ -32,6 +32,15 @@ VARIANTS = {
     "mapper": replace(COLMAP, init_min_num_inliers=50, init_min_tri_angle_deg=8.0,
                       abs_pose_min_num_inliers=15, min_num_matches=10),  # fmt: skip
     "default": SfMConfig(),
+    # Feature budget and guided matching at larger images (issue: a full query in 30 s): the
+    # exhaustive CPU matcher's cost grows with the square of the features per image.
+    "f8192-noguided": SfMConfig(max_num_features=8192, guided_matching="never"),
+    "always-guided": SfMConfig(guided_matching="always"),
+    "f4096": SfMConfig(max_num_features=4096, guided_matching="always"),
+    "f4096-noguided": SfMConfig(max_num_features=4096, guided_matching="never"),
+    "f2048": SfMConfig(max_num_features=2048, guided_matching="always"),
+    "f2048-noguided": SfMConfig(max_num_features=2048, guided_matching="never"),
+    "f1024": SfMConfig(max_num_features=1024, guided_matching="always"),
 }
 
 

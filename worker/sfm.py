@@ -58,7 +58,12 @@ class SfMConfig:
     # >= 100 inliers at >= 16 deg, 30 inliers per new image) register too few of their views;
     # these values register them all (bench/modes.py --suite: bench/README.md, "SfM").
     sift_peak_threshold: float = 0.003  # weaker SIFT peaks kept: more features on small images
-    guided_matching: bool = True  # re-match along the verified two-view geometry
+    # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
+    # unguided, and only if that model leaves a view unregistered match again guided and map
+    # anew). On CPU guided matching is a brute-force pass per pair: at 512 px (8192 features)
+    # it was 146 of a 177 s SfM, while small images need it to register every view
+    # (bench/sfm_options.py; bench/README.md "SfM").
+    guided_matching: Literal["always", "never", "retry"] = "retry"
     init_min_num_inliers: int = 50  # initial image pair
     init_min_tri_angle_deg: float = 8.0  # initial image pair
     abs_pose_min_num_inliers: int = 15  # to register a further image
@@ -152,9 +157,25 @@ def _run_sfm(
         )
     db, sparse = _fresh_workspace(work_dir)
     _extract(pycolmap, db, image_dir, names, cfg)
-    matcher = _match(pycolmap, db, len(names), cfg)
-    models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
-    best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+    guided = cfg.guided_matching == "always"
+    matcher = _match(pycolmap, db, len(names), cfg, guided)
+    try:
+        models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
+        best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+        complete = rec.num_reg_images() == len(names)
+    except SfMFailure:
+        if cfg.guided_matching != "retry":
+            raise
+        complete = False
+    if not complete and cfg.guided_matching == "retry":
+        log.info("sfm: unguided matching left views unregistered; matching again guided")
+        _clear_matches(pycolmap, db)
+        shutil.rmtree(sparse)
+        sparse.mkdir()
+        guided = True
+        matcher = _match(pycolmap, db, len(names), cfg, guided)
+        models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
+        best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
     _check_model(rec, len(names), cfg)
     model_dir = _keep_model(rec, work_dir, sparse)
     res = SfMResult(
@@ -164,7 +185,7 @@ def _run_sfm(
         total=len(names),
         num_points=rec.num_points3D(),
         mean_reproj_error=float(rec.compute_mean_reprojection_error()),
-        matcher=matcher,
+        matcher=matcher + (" guided" if guided else ""),
         elapsed_s=time.perf_counter() - t0,
         reconstruction=rec,
     )
@@ -204,11 +225,11 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
     )
 
 
-def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig) -> str:
+def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool) -> str:
     """Feature matches (exhaustive, or sequential in the given image order); the matcher."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
-    matching.guided_matching = cfg.guided_matching
+    matching.guided_matching = guided
     matcher = choose_matcher(n_images, cfg)
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
@@ -220,6 +241,16 @@ def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig) -> str:
             db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
         )
     return matcher
+
+
+def _clear_matches(pycolmap: Any, db: Path) -> None:
+    """Drop the matches and two-view geometries (COLMAP skips pairs it has matched)."""
+    database = pycolmap.Database.open(str(db))
+    try:
+        database.clear_two_view_geometries()
+        database.clear_matches()
+    finally:
+        database.close()
 
 
 def _map(pycolmap: Any, db: Path, image_dir: Path, sparse: Path, n_images: int,

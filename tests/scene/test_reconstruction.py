@@ -112,6 +112,28 @@ def test_unrelated_images_fail_with_a_reason(tmp_path: Path) -> None:
     assert e.value.reason
 
 
+@pytest.mark.slow
+def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
+                                                                  tmp_path: Path) -> None:
+    import cv2
+
+    folder, _ = synth_scene
+    d = tmp_path / "views"
+    d.mkdir()
+    for p in sorted(folder.iterdir())[:8]:
+        shutil.copy(p, d / p.name)
+    complete = run_sfm(d, tmp_path / "a", SfMConfig())
+    assert complete.registered == 8 and complete.matcher == "exhaustive"
+    # An image of nothing in the scene stays unregistered: matched again with guidance.
+    rng = np.random.default_rng(0)
+    cv2.imwrite(str(d / "zz_noise.png"),
+                cv2.resize(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), (256, 256)))
+    retried = run_sfm(d, tmp_path / "b", SfMConfig())
+    assert retried.matcher == "exhaustive guided" and retried.registered == 8
+    never = run_sfm(d, tmp_path / "c", SfMConfig(guided_matching="never"))
+    assert never.matcher == "exhaustive" and never.registered == 8
+
+
 def test_missing_record_is_explained(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="scene.json"):
         SceneRecord.load(tmp_path)
