@@ -2,7 +2,7 @@
 two brute-force passes (the baseline, in the same run), on real SIFT features of a synthetic
 render and tile pair at the 384 px working size. Prints ms per matching and the ratio.
 
-    python bench/matching_speed.py [--reps 20] [--k 3]
+    python bench/matching_speed.py [--reps 20] [--k 10]
 """
 
 from __future__ import annotations
@@ -29,7 +29,7 @@ def main() -> None:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--reps", type=int, default=20)
-    ap.add_argument("--k", type=int, default=3, help="neighbours per render keypoint")
+    ap.add_argument("--k", type=int, default=10, help="neighbours per render keypoint")
     args = ap.parse_args()
     town = make_town(301)
     cfg = MatchingConfig()
@@ -49,10 +49,23 @@ def main() -> None:
     def ours() -> int:
         return len(_good_matches(cfg, _knn(render, tile, args.k))[0])
 
+    def previous() -> int:  # the release before: numpy's strided argmax over axis 0
+        import worker.localize.matching_verification as mv
+
+        fast = mv._column_argmax
+        mv._column_argmax = lambda sim: sim.argmax(axis=0)
+        try:
+            return ours()
+        finally:
+            mv._column_argmax = fast
+
     assert abs(baseline() - ours()) <= 2, (baseline(), ours())
-    times: dict[str, list[float]] = {"opencv brute force, both ways": [], "one product": []}
-    for _ in range(args.reps):  # interleaved, so machine load hits both alike
-        for name, fn in zip(times, (baseline, ours), strict=True):
+    assert previous() == ours()
+    times: dict[str, list[float]] = {"opencv brute force, both ways": [],
+                                     "one product, argmax over axis 0 (previous)": [],
+                                     "one product, column maxima": []}
+    for _ in range(args.reps):  # interleaved, so machine load hits all alike
+        for name, fn in zip(times, (baseline, previous, ours), strict=True):
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)
@@ -61,8 +74,9 @@ def main() -> None:
     med = {n: float(np.median(v)) * 1000 for n, v in times.items()}
     for n, v in med.items():
         print(f"| {n} | {v:.1f} ms |")
-    base, new = med.values()
-    print(f"| ratio (baseline / ours) | {base / new:.2f}x |")
+    base, prev, new = med.values()
+    print(f"| ratio (opencv / ours) | {base / new:.2f}x |")
+    print(f"| ratio (previous / ours) | {prev / new:.2f}x |")
 
 
 if __name__ == "__main__":

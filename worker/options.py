@@ -200,6 +200,7 @@ PAPER: dict[str, Any] = {
     "rerank": "none",
     "splat_iterations": "auto",
     "splat_max_gaussians": "auto",
+    "splat_train_size": 0,
     # Not in the paper (ours, bench/modes.py --suite); these values are its behaviour.
     "initial": "single",
     "extent_factors": (1.0,),
@@ -262,6 +263,10 @@ OPTIONS: tuple[Option, ...] = (
            help="3DGS Gaussian budget."),
     Option("work_size", "int", 512, min=64, max=8192,
            help="Drone images are downscaled to this side for SfM and training, px."),
+    Option("splat_train_size", "int", 0, min=64, max=8192,
+           special={0: "the working images' size"},
+           help="3DGS trains on the working images downscaled to at most this side, px (the "
+                "renders it must serve are top-down views of the whole scene)."),
     Option("seed", "int", 0, min=0, max=2**31 - 1, help="Picks the drone image behind f_0."),
     Option("ranking_size", "int", 100, min=1, max=1000, help="Tiles kept in each ranking."),
     Option("extractor", "str", None, max_length=100, none_means="the gallery's",

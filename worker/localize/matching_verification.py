@@ -299,7 +299,10 @@ def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
         return Neighbours(np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32),
                           np.zeros(m, np.int64))
     sim = a.descriptors @ b.descriptors.T
-    back = sim.argmax(axis=0)
+    # Each tile keypoint's nearest render keypoint from the column maxima: numpy's argmax over
+    # axis 0 of a row-major matrix is a strided scan (88 ms at 2500 x 4000 against 5 ms for
+    # the maxima, bench/matching_speed.py); the row attaining it is found only where asked.
+    back = _column_argmax(sim)
     k = min(k, m)
     rows = np.arange(n)
     index = np.empty((n, k), np.int64)
@@ -310,6 +313,14 @@ def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
         sim[rows, col] = -np.inf
     distance = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
     return Neighbours(index, distance, back)
+
+
+def _column_argmax(sim: np.ndarray) -> np.ndarray:
+    """``sim.argmax(axis=0)``, exact, from a vectorised column maximum and one row scan."""
+    rows, cols = np.divmod(np.flatnonzero(sim == sim.max(axis=0)), sim.shape[1])
+    back = np.zeros(sim.shape[1], np.int64)  # row-major order: rows ascending
+    back[cols[::-1]] = rows[::-1]  # the last write wins: a tie keeps its first row
+    return back
 
 
 def _good_matches(config: MatchingConfig, knn: Neighbours) -> tuple[np.ndarray, np.ndarray]:

@@ -85,6 +85,7 @@ def stamp_of(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
         "work_size": cfg.work_size,
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
+        "splat_train_size": cfg.splat_train_size,
         # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
         # (threads change the speed, not the model)
         "sfm": json.loads(json.dumps({k: v for k, v in asdict(sfm_cfg).items()
@@ -108,6 +109,21 @@ def reuse(recon_dir: Path,
         return None, None
 
 
+def training_image(rgb: np.ndarray, K: np.ndarray,
+                   max_side: int) -> tuple[np.ndarray, np.ndarray]:
+    """The image downscaled so its longer side is at most ``max_side`` (0: unchanged) and its
+    intrinsics to match (pixel centres at +0.5, so the pixel grid scales as a whole)."""
+    import cv2
+
+    h, w = rgb.shape[:2]
+    if not max_side or max(h, w) <= max_side:
+        return rgb, K
+    s = max_side / max(h, w)
+    nw, nh = max(1, round(w * s)), max(1, round(h * s))
+    small = cv2.resize(rgb, (nw, nh), interpolation=cv2.INTER_AREA)
+    return small, np.diag([nw / w, nh / h, 1.0]) @ np.asarray(K, np.float64)
+
+
 def train_splats(
     record: SceneRecord, cfg: PipelineConfig, report: Progress, timings: dict[str, float],
     device: str = "cpu",
@@ -118,16 +134,16 @@ def train_splats(
     from worker.splat.trainer import TrainConfig, TrainView, train
 
     t0 = time.perf_counter()
-    views = [
-        TrainView(
-            image=read_rgb(v.path).astype(np.float32) / 255.0,
+    views = []
+    for v in record.views:
+        image, K = training_image(read_rgb(v.path), v.K, cfg.splat_train_size)
+        views.append(TrainView(
+            image=image.astype(np.float32) / 255.0,
             viewmat=torch.tensor(v.viewmat, dtype=torch.float32),
-            K=torch.tensor(v.K, dtype=torch.float32),
-            width=v.width,
-            height=v.height,
-        )
-        for v in record.views
-    ]
+            K=torch.tensor(K, dtype=torch.float32),
+            width=image.shape[1],
+            height=image.shape[0],
+        ))
     # splat_max_gaussians: None is the trainer's per-pixel budget, 0 no budget at all.
     budget = cfg.splat_max_gaussians
     tcfg = TrainConfig(max_gaussians=UNBOUNDED_GAUSSIANS if budget == 0 else budget, device=device)

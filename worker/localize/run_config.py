@@ -36,6 +36,7 @@ class PipelineConfig:
     splat_iterations: int | None = DEFAULTS["splat_iterations"]
     splat_max_gaussians: int | None = DEFAULTS["splat_max_gaussians"]
     work_size: int = DEFAULTS["work_size"]
+    splat_train_size: int = DEFAULTS["splat_train_size"]  # 0: the working images' size
     seed: int = DEFAULTS["seed"]
     ranking_size: int = DEFAULTS["ranking_size"]
     extractor: str | None = DEFAULTS["extractor"]
