@@ -105,6 +105,18 @@ def test_full_mode_end_to_end(town: Path, gallery, tmp_path: Path) -> None:  # t
     assert ortho.iterations[1].inliers and max(ortho.iterations[1].inliers.values()) > 0
     assert ortho.location is not None
 
+    # Other splat settings, same reconstruction: SfM is reused, the splats are trained again
+    # (and the next run with these settings reuses both).
+    steps = PipelineConfig.from_options({"mode": "render", "views": 20, "splat_iterations": 30})
+    fewer = localize_scene(_scene_dir(town), tmp_path / "job", steps, gallery=g,
+                           extractor=extractor)
+    assert any("splats are trained again" in n for n in fewer.notes), fewer.notes
+    assert "train_s" in fewer.timings and fewer.timings["reconstruct_s"] < 5
+    again = localize_scene(_scene_dir(town), tmp_path / "job", steps, gallery=g,
+                           extractor=extractor)
+    assert any("reconstruction and splats" in n for n in again.notes)
+    assert "train_s" not in again.timings
+
 
 def test_two_images_fall_back_to_the_drone_images(town: Path, gallery, tmp_path: Path) -> None:  # type: ignore[no-untyped-def]
     g, extractor = gallery

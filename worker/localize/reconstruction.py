@@ -43,8 +43,14 @@ def reconstruct(
     model: GaussianModel | None = None
     if run.plan.reconstructs and cfg.reuse:
         record, model = reuse(recon_dir, stamp)
-        if record is not None:
+        if model is not None:
             run.notes.append("reused the reconstruction and splats of an earlier run")
+        elif record is not None:
+            run.notes.append("reused the reconstruction of an earlier run; splat settings "
+                             "differ, so the splats are trained again")
+            # Until the new splats are saved, the folder's splats match no settings.
+            (recon_dir / STAMP_NAME).write_text(json.dumps(
+                {**stamp, **dict.fromkeys(SPLAT_KEYS, "training")}))
     if run.plan.reconstructs and record is None:
         (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
         record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes)
@@ -73,6 +79,14 @@ def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: Ing
         raise PipelineError(str(exc)) from exc
 
 
+# The stamp's entries that change the splats but not the reconstruction.
+SPLAT_KEYS = ("splat_iterations", "splat_max_gaussians", "splat_train_size", "device")
+
+
+def _without_splats(stamp: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in stamp.items() if k not in SPLAT_KEYS}
+
+
 def stamp_of(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
              device: str = "cpu") -> dict[str, Any]:
     """What the reconstruction and splats depend on: same stamp, same result."""
@@ -96,14 +110,23 @@ def stamp_of(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
 
 def reuse(recon_dir: Path,
           stamp: dict[str, Any]) -> tuple[SceneRecord | None, GaussianModel | None]:
+    """The scene record of an earlier run with the same input and reconstruction settings, and
+    its splats too when their settings are also the same (a sweep over splat options
+    reconstructs once)."""
     from worker.splat.model import GaussianModel
 
     path = recon_dir / STAMP_NAME
     splats = recon_dir / SPLATS_RELPATH
     try:
-        if not path.is_file() or json.loads(path.read_text()) != stamp or not splats.is_file():
+        if not path.is_file():
             return None, None
-        return SceneRecord.load(recon_dir), GaussianModel.load_ply(splats)
+        old = json.loads(path.read_text())
+        if _without_splats(old) != _without_splats(stamp):
+            return None, None
+        record = SceneRecord.load(recon_dir)
+        if old != stamp or not splats.is_file():
+            return record, None
+        return record, GaussianModel.load_ply(splats)
     except (OSError, ValueError, KeyError) as exc:  # a half-written earlier run: redo it
         log.warning("cannot reuse %s (%s); reconstructing again", recon_dir, exc)
         return None, None

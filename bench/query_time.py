@@ -1,0 +1,136 @@
+"""One query's wall time with today's defaults against the previous release's, same scenes,
+same run: the issue's "a full query in 30 seconds on 2 cores".
+
+    python bench/query_time.py --setting base --seeds 301 302 --size 512 --views 24 \\
+        --out /tmp/qtime
+
+Each seed's scene (one scene of the suite setting, drawn at ``--size`` px with ``--views``
+images, and its gallery: the setting's tiles plus 40 distractors, as bench/profile_query.py
+builds them) is localized from scratch (SfM, training, retrieval) once per configuration,
+the configurations interleaved per scene so machine load hits them alike. ``previous`` is the
+release before the speed work: COLMAP's guided matching always on, splats trained on the full
+working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0.
+Prints per scene and configuration the stage times, the true tile's rank and verified inliers
+and the fix error, then the median wall time of each and their ratio.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import statistics
+import sys
+import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Any
+
+sys.path[:] = [p for p in sys.path if Path(p or ".").resolve() != Path(__file__).parent.resolve()]
+
+
+def _profile_query() -> Any:
+    spec = importlib.util.spec_from_file_location(
+        "profile_query", Path(__file__).with_name("profile_query.py"))
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+@contextmanager
+def previous_release() -> Iterator[None]:
+    """The code paths the speed work replaced, restored for the duration."""
+    import worker.localize.matching_verification as mv
+    import worker.pipeline as pipeline
+    from worker.sfm import SfMConfig
+
+    column_argmax, sfm_config = mv._column_argmax, pipeline.SfMConfig
+
+    def guided_always(**kw: Any) -> SfMConfig:
+        return SfMConfig(guided_matching="always", **kw)
+
+    mv._column_argmax = lambda sim: sim.argmax(axis=0)
+    pipeline.SfMConfig = guided_always  # type: ignore[assignment, misc]
+    try:
+        yield
+    finally:
+        mv._column_argmax, pipeline.SfMConfig = column_argmax, sfm_config
+
+
+CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
+    "previous": ({"splat_train_size": 0}, previous_release),
+    "today": ({}, None),
+}
+
+
+def run_one(scene: Path, gallery: Any, work: Path, opts: dict[str, Any],
+            context: Callable[[], Any] | None) -> tuple[float, Any]:
+    import shutil
+    from contextlib import nullcontext
+
+    from worker.pipeline import PipelineConfig, localize_scene
+
+    shutil.rmtree(work, ignore_errors=True)
+    cfg = PipelineConfig.from_options(opts)
+    with (context or nullcontext)():
+        t0 = time.perf_counter()
+        result = localize_scene(scene, work, cfg, gallery=gallery,
+                                extractor=gallery.load_extractor())
+        return time.perf_counter() - t0, result
+
+
+def describe(result: Any, truth: dict[str, Any]) -> tuple[int | None, int, float | None]:
+    from worker.geo import distance_m
+    from worker.metrics import rank_of
+
+    tid = truth["tile_id"]
+    rank = rank_of(tid, [t.tile_id for t in result.ranking])
+    inliers = max((it.inliers.get(tid, 0) for it in result.iterations), default=0)
+    err = None
+    if result.location is not None:
+        lat, lon = truth["target_latlon"]
+        err = distance_m(result.location.lat, result.location.lon, lat, lon)
+    return rank, inliers, err
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--setting", default="base")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[301, 302])
+    ap.add_argument("--size", type=int, default=512)
+    ap.add_argument("--views", type=int, default=24)
+    ap.add_argument("--configs", nargs="+", default=list(CONFIGS), choices=list(CONFIGS))
+    ap.add_argument("--out", type=Path, required=True)
+    args = ap.parse_args()
+    pq = _profile_query()
+    walls: dict[str, list[float]] = {c: [] for c in args.configs}
+    print("| scene | config | wall s | SfM s | training s | retrieval s | rank | true tile's "
+          "inliers | fix error m |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for seed in args.seeds:
+        ns = argparse.Namespace(setting=args.setting, seed=seed, size=args.size,
+                                views=args.views, out=args.out)
+        scene, gallery = pq._synth_query(ns)
+        truth_file = scene.parent.parent / "ground_truth.json"
+        truth = json.loads(truth_file.read_text())["scenes"][scene.name]
+        for name in args.configs:
+            opts, context = CONFIGS[name]
+            wall, result = run_one(scene, gallery, args.out / "work" / f"{seed}-{name}",
+                                   {**opts, "views": args.views}, context)
+            walls[name].append(wall)
+            rank, inl, err = describe(result, truth)
+            t = result.timings
+            print(f"| {args.setting}-{seed} | {name} | {wall:.1f} | {t.get('reconstruct_s', 0):.1f}"
+                  f" | {t.get('train_s', 0):.1f} | {t.get('retrieve_s', 0):.1f} | {rank} | {inl}"
+                  f" | {'-' if err is None else f'{err:.1f}'} |", flush=True)
+    med = {n: statistics.median(v) for n, v in walls.items()}
+    print("\n| config | median wall s |\n| --- | --- |")
+    for n, v in med.items():
+        print(f"| {n} | {v:.1f} |")
+    if "previous" in med and "today" in med:
+        print(f"| ratio (previous / today) | {med['previous'] / med['today']:.2f}x |")
+
+
+if __name__ == "__main__":
+    main()
