@@ -208,7 +208,32 @@ class EvaluationSceneResult(BaseModel):
     rank: int | None
     ap: float | None
     error_m: float | None
+    iteration_ranks: list[int | None] | None = Field(
+        description="Rank of the true tile after each iteration, T=0 first (null inside: not "
+                    "retrieved at that T); null if unknown (scene not finished, or stored before "
+                    "per-iteration ranks were kept).")
+    started_at: UTCDateTime | None = Field(description="When its last attempt was claimed.")
+    finished_at: UTCDateTime | None
     error: str | None
+
+
+class EvaluationEta(BaseModel):
+    seconds: float | None = Field(
+        description="Estimated seconds until the last scene finishes: the scenes left times the "
+                    "mean measured scene time (less what running scenes have done), over the "
+                    "scenes running now; null while unknown, 0 when nothing is left.")
+    scene_seconds_mean: float | None = Field(
+        description="Mean claim-to-finish seconds of the finished scenes with both times.")
+    timed_scenes: int = Field(description="Finished scenes that mean is over.")
+    workers: int = Field(description="Scenes running now, one per busy worker.")
+
+
+class IterationRecall(BaseModel):
+    scenes: int = Field(description="Succeeded scenes with per-iteration ranks stored.")
+    unknown: int = Field(description="Succeeded scenes stored without them (left out).")
+    values: list[float] = Field(description="R@1 in percent at T=0, T=1, ... over `scenes`.")
+    final: float | None = Field(
+        description="R@1 in percent of the final ranking (after the re-rank) over `scenes`.")
 
 
 class EvaluationPublic(BaseModel):
@@ -226,4 +251,6 @@ class EvaluationPublic(BaseModel):
     metrics: dict[str, float | int | None] = Field(
         description="R@1, R@5, R@10 and AP in percent over finished scenes (University-1652 "
                     "definitions), queries, error_m_mean / error_m_median in metres.")
+    eta: EvaluationEta
+    r1_per_iteration: IterationRecall
     scene_results: list[EvaluationSceneResult]

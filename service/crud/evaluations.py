@@ -112,7 +112,8 @@ def claim_scene(*, session: Session, scene_pk: int, stale_after: timedelta) -> S
         update(EvaluationScene).where(EvaluationScene.id == scene_pk,
                                       EvaluationScene.state == sc.state,
                                       EvaluationScene.attempts == sc.attempts)
-        .values(state=SCENE_RUNNING, claim_token=token, heartbeat_at=now,
+        .values(state=SCENE_RUNNING, claim_token=token, heartbeat_at=now, started_at=now,
+                finished_at=None,  # a re-run's time is measured from this claim alone
                 attempts=EvaluationScene.attempts + 1, error=None))
     if res.rowcount != 1:
         return None
@@ -133,10 +134,13 @@ def scene_heartbeat(*, session: Session, claim: SceneClaim) -> None:
 
 
 def finish_scene(*, session: Session, claim: SceneClaim, rank: int | None, ap: float,
-                 error_m: float | None, ranking: list[str]) -> None:
+                 error_m: float | None, ranking: list[str],
+                 iteration_ranks: list[int | None] | None = None) -> None:
+    """Store a scene's result; ``iteration_ranks`` is the true tile's rank after each
+    iteration, T=0 first (None: not given, shown as unknown)."""
     res = session.execute(update(EvaluationScene).where(*_owned(claim)).values(
         state=SCENE_SUCCEEDED, rank=rank, ap=ap, error_m=error_m, ranking=ranking,
-        finished_at=utcnow()))
+        iteration_ranks=iteration_ranks, finished_at=utcnow()))
     if res.rowcount != 1:
         raise ClaimLost(None)
 

@@ -328,6 +328,11 @@ def _evaluate(claim: eval_crud.SceneClaim, settings: Settings) -> dict[str, Any]
             row = gallery_crud.tiles_by_id(session=s, tile_ids=[tile_id]).get(tile_id)
             return None if row is None or row.lat is None else (row.lat, row.lon)
 
-    rec = scene_record(scene, result, tile_geo)
+    return scene_outcome(scene_record(scene, result, tile_geo))
+
+
+def scene_outcome(rec: dict[str, Any]) -> dict[str, Any]:
+    """The columns ``finish_scene`` stores, from the harness's per-scene record."""
     return {"rank": rec["rank"], "ap": rec["ap"], "error_m": rec["fix_error_m"],
-            "ranking": [tile for tile, _ in rec["ranking"][:10]]}
+            "ranking": [tile for tile, _ in rec["ranking"][:10]],
+            "iteration_ranks": list(rec["iteration_ranks"])}

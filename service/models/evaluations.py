@@ -60,6 +60,10 @@ class EvaluationScene(Base):
     ap: Mapped[float | None] = mapped_column(Float)
     error_m: Mapped[float | None] = mapped_column(Float)  # metric fix error, when geo-referenced
     ranking: Mapped[list[str] | None] = mapped_column(JSON)  # top tile ids
+    # Rank of the true tile after each iteration, T=0 first (None inside: missed at that T);
+    # the column is NULL for rows stored before revision 0006: unknown, not "missed".
+    iteration_ranks: Mapped[list[int | None] | None] = mapped_column(JSON)
+    started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last claim
     error: Mapped[str | None] = mapped_column(Text)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 

@@ -17,7 +17,7 @@ from service.api.deps import TaskQueue
 from service.api.main import create_app
 from service.config import Settings
 from service.crud import evaluations as eval_crud
-from service.crud.jobs import ClaimLost
+from service.crud.jobs import ClaimLost, naive_utc
 from service.db import session_scope, upgrade_database
 from service.jobs.celery_app import make_celery
 from service.jobs.reaper import REAP_EVERY_S
@@ -150,7 +150,14 @@ def test_sigkilled_worker_scene_runs_again_within_a_minute(
             assert time.monotonic() < deadline, "re-run scene did not finish"
             time.sleep(1)
         assert sc.state == "succeeded" and sc.attempts == 2, (sc.state, sc.error)
+        # the worker stored the true tile's rank at T=0 and T=1, and the re-run's own time
+        ranks = sc.iteration_ranks
+        assert ranks is not None and 1 <= len(ranks) <= 2, ranks
+        assert sc.started_at is not None and sc.finished_at is not None
+        assert naive_utc(sc.finished_at) - naive_utc(sc.started_at) < timedelta(
+            seconds=time.monotonic() - killed)
         ev = c.get(f"/evaluations/{ev_id}", headers=admin).json()
         assert ev["state"] == "finished", ev
+        assert ev["r1_per_iteration"]["scenes"] == 1 and ev["eta"]["seconds"] == 0.0
     with session_scope(url) as db:
         assert db.scalar(select(func.count()).select_from(EvaluationScene)) == 1

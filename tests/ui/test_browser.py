@@ -92,32 +92,46 @@ def live_service(tmp_path: Path, indexed_town) -> Iterator[tuple[str, Path]]:  #
         for p in sorted(scene.iterdir()):
             zf.write(p, p.name)
 
-    env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
-    env["GEOLOC_DATA_DIR"] = str(settings.data_dir)
-    port = _free_port()
-    base = f"http://127.0.0.1:{port}"
+    env = _env(settings.data_dir)
     procs: list[Proc] = []
     try:
         worker = Proc(["worker"], env, tmp_path / "worker.log")
         procs.append(worker)
-        api = Proc(["serve", "--port", str(port)], env, tmp_path / "api.log")
-        procs.append(api)
-
-        def api_up() -> bool:
-            try:
-                with urllib.request.urlopen(f"{base}/ui/", timeout=2) as r:
-                    return r.status == 200
-            except OSError:
-                return False
-
-        api.wait_for(api_up, 60, "the API")
+        base = _serve(env, tmp_path, procs)
         worker.wait_for(lambda: b" ready." in worker.log.read_bytes(), 60, "the worker")
         yield base, zip_path
     finally:
-        for p in procs:
-            p.stop()
-        for p in procs:  # the logs tell what went wrong, when something did
-            print(f"--- {p.log.name} (tail)\n{p.log.read_text()[-2000:]}")
+        _stop(procs)
+
+
+def _env(data_dir: Path, **extra: str) -> dict[str, str]:
+    env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
+    return {**env, "GEOLOC_DATA_DIR": str(data_dir), **extra}
+
+
+def _serve(env: dict[str, str], tmp_path: Path, procs: list[Proc]) -> str:
+    """A real API process (``geoloc serve``) on a free port, appended to ``procs``; its URL."""
+    port = _free_port()
+    base = f"http://127.0.0.1:{port}"
+    api = Proc(["serve", "--port", str(port)], env, tmp_path / "api.log")
+    procs.append(api)
+
+    def api_up() -> bool:
+        try:
+            with urllib.request.urlopen(f"{base}/ui/", timeout=2) as r:
+                return r.status == 200
+        except OSError:
+            return False
+
+    api.wait_for(api_up, 60, "the API")
+    return base
+
+
+def _stop(procs: list[Proc]) -> None:
+    for p in procs:
+        p.stop()
+    for p in procs:  # the logs tell what went wrong, when something did
+        print(f"--- {p.log.name} (tail)\n{p.log.read_text()[-2000:]}")
 
 
 def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
@@ -215,3 +229,129 @@ def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
             browser.close()
     assert not problems, "\n".join(problems)
 
+
+
+ADMIN_TOKEN = "s3cret-browser"
+# (rank, rank per iteration T=0.., seconds from claim to finish) of the scenes a worker finished
+FINISHED = {"a": (1, [2, 1, 1], 60), "b": (1, [1, 1, 1], 120), "c": (2, [None, 3, 2], 90)}
+
+
+def _store_evaluation(url: str) -> str:
+    """Eight scenes of one evaluation, written through the workers' own calls: three
+    finished with their per-iteration ranks, one as stored before those were kept (no ranks,
+    no start time), one failed after 30 s, one running for 10 minutes, two queued."""
+    from datetime import timedelta
+
+    from sqlalchemy import select, update
+
+    from service.crud import evaluations as crud
+    from service.db import session_scope
+    from service.models.base import utcnow
+    from service.models.evaluations import EvaluationScene as Row
+
+    with session_scope(url) as s:
+        ev, _ = crud.get_or_create_evaluation(session=s, dataset_path="/d", layout="sues200",
+                                              options={})
+        ev_id = ev.id
+        crud.add_scenes(session=s, evaluation_id=ev_id,
+                        scenes=[crud.SceneRow(n, "/d", "t1", {}) for n in "abcdefgh"])
+    with session_scope(url) as s:
+        pk = dict(s.execute(select(Row.scene_id, Row.id).where(Row.evaluation_id == ev_id)).all())
+
+    def claim(name: str) -> crud.SceneClaim:
+        with session_scope(url) as s:
+            c = crud.claim_scene(session=s, scene_pk=pk[name], stale_after=timedelta(minutes=1))
+        assert c is not None
+        return c
+
+    for name, (rank, ranks, _) in [*FINISHED.items(), ("d", (1, None, 0))]:
+        c = claim(name)
+        with session_scope(url) as s:
+            crud.finish_scene(session=s, claim=c, rank=rank, ap=1.0 if rank == 1 else 0.25,
+                              error_m=None, ranking=["t1"], iteration_ranks=ranks)
+    c = claim("e")
+    with session_scope(url) as s:
+        crud.fail_scene(session=s, claim=c, error="PipelineError: SfM registered 1 view")
+    claim("f")
+    now = utcnow()  # the measured times: finished a minute ago after their seconds
+    with session_scope(url) as s:
+        for name, took in [*((n, v[2]) for n, v in FINISHED.items()), ("e", 30)]:
+            s.execute(update(Row).where(Row.id == pk[name]).values(
+                started_at=now - timedelta(seconds=60 + took),
+                finished_at=now - timedelta(seconds=60)))
+        s.execute(update(Row).where(Row.id == pk["d"]).values(started_at=None))
+        s.execute(update(Row).where(Row.id == pk["f"]).values(
+            started_at=now - timedelta(minutes=10)))
+    return ev_id
+
+
+@pytest.fixture
+def live_evaluation(tmp_path: Path) -> Iterator[tuple[str, str]]:
+    """A real API process over a database holding a half-done evaluation; its URL and id."""
+    _require_browser()
+    from service.config import Settings
+    from service.db import upgrade_database
+
+    settings = Settings(data_dir=tmp_path / "data")
+    upgrade_database(settings.resolved_database_url)
+    ev_id = _store_evaluation(settings.resolved_database_url)
+    procs: list[Proc] = []
+    try:
+        yield _serve(_env(settings.data_dir, GEOLOC_ADMIN_TOKEN=ADMIN_TOKEN), tmp_path,
+                     procs), ev_id
+    finally:
+        _stop(procs)
+
+
+SHOWN_JS = """() => {
+  const text = (id) => document.getElementById(id).textContent.trim();
+  const cells = (sel) => Array.from(document.querySelectorAll(sel),
+                                    (c) => c.textContent.trim());
+  return {done: text("n-done"), failed: text("n-failed"), running: text("n-running"),
+          queued: text("n-queued"), eta: text("eta"), r1: text("r1-so-far"),
+          heads: cells("#r1-per-iteration th"), values: cells("#r1-per-iteration td"),
+          note: text("r1-per-iteration-note")};
+}"""
+
+
+def test_evaluation_page_shows_progress_eta_and_r1_per_iteration(
+    live_evaluation: tuple[str, str], tmp_path: Path,
+) -> None:
+    from playwright.sync_api import sync_playwright
+
+    base, ev_id = live_evaluation
+    problems: list[str] = []
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                     args=["--no-sandbox", "--disable-gpu"])
+        try:
+            page = browser.new_page(viewport={"width": 1280, "height": 900})
+            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+                    if m.type == "error" else None)
+            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page.goto(f"{base}/ui/evaluations/{ev_id}")
+            # read at once: a running evaluation's page reloads itself every 3 s
+            shown = page.evaluate(SHOWN_JS)
+            assert page.locator("#r1-per-iteration").is_visible()
+            shot = tmp_path / "ui-evaluation.png"
+            page.screenshot(path=str(shot), full_page=True)
+            print(f"screenshot: {shot}\nshown: {shown}")
+            api = page.request.get(f"{base}/evaluations/{ev_id}",
+                                   headers={"Authorization": f"Bearer {ADMIN_TOKEN}"}).json()
+        finally:
+            browser.close()
+    assert not problems, "\n".join(problems)
+    c = api["counts"]
+    assert [shown[k] for k in ("done", "failed", "running", "queued")] == [
+        str(c["succeeded"]), str(c["failed"]), str(c["running"]), str(c["pending"])] == [
+        "4", "1", "1", "2"]
+    # R@1 so far: a, b and d of the four succeeded scenes
+    assert shown["r1"] == f"{api['metrics']['R@1']:.1f}%" == "75.0%"
+    # per iteration over a, b, c (d has no stored ranks): T=0 only b, then a and b
+    per_it = api["r1_per_iteration"]
+    assert shown["heads"] == ["T=0", "T=1", "T=2", "final"]
+    assert shown["values"] == [f"{v:.1f}%" for v in [*per_it["values"], per_it["final"]]] == [
+        "33.3%", "66.7%", "66.7%", "66.7%"]
+    assert "Over 3 succeeded scenes (left out as unknown: 1 stored without" in shown["note"]
+    # mean of 60, 120, 90, 30 s is 75 s; f, 10 min in, is overdue; 2 queued x 75 s on 1 worker
+    assert api["eta"]["seconds"] == pytest.approx(150.0) and shown["eta"] == "2 min 30 s"

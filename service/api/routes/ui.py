@@ -18,7 +18,7 @@ from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
 from fastapi.templating import Jinja2Templates
 
 from service.api.deps import SessionDep, SettingsDep
-from service.api.evaluation_summary import summarize
+from service.api.evaluation_summary import duration_text, scene_seconds, summarize
 from service.api.routes.artefacts import catalogue
 from service.crud import evaluations as eval_crud
 from service.crud import gallery as gallery_crud
@@ -27,6 +27,8 @@ from service.models.jobs import KIND_LOCALIZE, SUCCEEDED, TERMINAL_STATES
 
 HERE = Path(__file__).resolve().parent.parent
 templates = Jinja2Templates(directory=str(HERE / "templates"))
+templates.env.filters["duration"] = duration_text
+templates.env.globals["scene_seconds"] = scene_seconds
 STATIC_DIR = HERE / "static"
 STATIC_NAME = re.compile(r"^[a-z0-9_-]{1,40}\.(css|js|svg)$")
 CSP = ("default-src 'none'; script-src 'self'; style-src 'self'; img-src 'self'; "
@@ -212,7 +214,8 @@ def map_model(result: Any, max_tiles: int = 10, width: int = 560,
 def evaluation_page(request: Request,
                     evaluation_id: Annotated[str, PathParam(max_length=64)],
                     session: SessionDep) -> HTMLResponse:
-    """Progress, the metrics table, the error CDF and the R@K curve of a batch evaluation."""
+    """Progress (scene counts, ETA, R@1 so far), R@1 per iteration, the metrics table, the
+    error CDF and the R@K curve of a batch evaluation."""
     ev = eval_crud.get_evaluation(session=session, evaluation_id=evaluation_id,
                                   with_scenes=True) if ID.match(evaluation_id) else None
     if ev is None:
