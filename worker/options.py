@@ -263,7 +263,9 @@ OPTIONS: tuple[Option, ...] = (
            help="3DGS Gaussian budget."),
     Option("work_size", "int", 512, min=64, max=8192,
            help="Drone images are downscaled to this side for SfM and training, px."),
-    Option("splat_train_size", "int", 0, min=64, max=8192,
+    # 256: on the real University-1652 buildings (512 px views) the same inliers as full-size
+    # training at ~60 % of its time (bench/real_scenes.py; README "Real scenes").
+    Option("splat_train_size", "int", 256, min=64, max=8192,
            special={0: "the working images' size"},
            help="3DGS trains on the working images downscaled to at most this side, px (the "
                 "renders it must serve are top-down views of the whole scene)."),
