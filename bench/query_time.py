@@ -65,6 +65,30 @@ CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
 }
 
 
+def warm_up() -> None:
+    """Compile the numba kernels (training's pinhole passes, the ortho renders) before any
+    timed run: on disk their cache is per source path, so a fresh checkout compiles once and
+    the first configuration timed would pay for it."""
+    import numpy as np
+    import torch
+
+    from worker.splat import TrainConfig, TrainView, intrinsics, look_at, rasterize, train
+    from worker.splat.model import GaussianModel
+
+    rng = np.random.default_rng(0)
+    init = GaussianModel.from_points(rng.normal(size=(200, 3)), rng.random((200, 3)))
+    view = TrainView(rng.random((32, 32, 3), dtype=np.float32),
+                     look_at(torch.tensor([0.0, -4.0, 3.0]), torch.zeros(3)),
+                     intrinsics(30.0, 30.0, 16.0, 16.0), 32, 32)
+    model = train([view], init, TrainConfig(iterations=3))
+    with torch.no_grad():
+        rasterize(model.means, model.quats, torch.exp(model.log_scales),
+                  torch.sigmoid(model.logit_opacities), model.sh_dc[:, 0],
+                  look_at(torch.tensor([0.0, 0.0, 5.0]), torch.zeros(3),
+                          torch.tensor([0.0, 1.0, 0.0])),
+                  torch.diag(torch.tensor([8.0, 8.0, 1.0])), 32, 32, camera_model="ortho")
+
+
 def run_one(scene: Path, gallery: Any, work: Path, opts: dict[str, Any],
             context: Callable[[], Any] | None) -> tuple[float, Any]:
     import shutil
@@ -105,6 +129,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, required=True)
     args = ap.parse_args()
     pq = _profile_query()
+    warm_up()
     walls: dict[str, list[float]] = {c: [] for c in args.configs}
     print("| scene | config | wall s | SfM s | training s | retrieval s | rank | true tile's "
           "inliers | fix error m |\n| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
