@@ -20,10 +20,11 @@ import cv2
 import numpy as np
 
 from worker.errors import InputError
-from worker.images import IMAGE_SUFFIXES
+from worker.images import IMAGE_SUFFIXES, read_image, write_image
 
 log = logging.getLogger(__name__)
 T = TypeVar("T")
+MAX_STEM_CHARS = 100  # of a working copy's name, as worker.archive cuts the uploads'
 
 
 
@@ -132,7 +133,7 @@ def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) 
 
     decoded: list[tuple[str, np.ndarray]] = []
     for name, p in candidates:
-        img = cv2.imread(str(p), cv2.IMREAD_COLOR)  # applies EXIF orientation
+        img = read_image(p)  # applies EXIF orientation
         if img is None or img.size == 0:
             skipped.append((name, "unreadable or corrupt image data"))
             continue
@@ -159,9 +160,10 @@ def ingest_images(source: Path, out_dir: Path, cfg: IngestConfig | None = None) 
             img = cv2.resize(
                 img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA
             )
-        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", PurePosixPath(name).stem)
+        # Cut: a source name may use all 255 bytes a file system allows, the copy adds 9.
+        stem = re.sub(r"[^A-Za-z0-9_.-]", "_", PurePosixPath(name).stem)[:MAX_STEM_CHARS]
         out = img_dir / f"{k:04d}_{stem}.png"
-        if not cv2.imwrite(str(out), img):
+        if not write_image(out, img):
             raise OSError(f"could not write {out}")
         paths.append(out)
         names.append(name)

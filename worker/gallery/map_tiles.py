@@ -21,6 +21,7 @@ import numpy as np
 
 from worker.errors import InputError
 from worker.geo import distance_m
+from worker.images import read_image, write_image
 
 
 class MapTilingError(InputError):
@@ -88,7 +89,7 @@ def _windows(length: int, win: int, stride: int) -> list[int]:
 def cut_map(m: MapImage, extent_m: float, stride_m: float, tile_px: int,
             prefix: str = "") -> Iterator[MapTile]:
     """Tiles of ``extent_m`` every ``stride_m`` over the map image file ``m``."""
-    bgr = cv2.imread(str(m.path), cv2.IMREAD_COLOR)
+    bgr = read_image(m.path)
     if bgr is None:
         raise MapTilingError(f"cannot read map image {m.path}")
     yield from cut_image(np.ascontiguousarray(bgr[..., ::-1]), m, extent_m, stride_m, tile_px,
@@ -171,7 +172,7 @@ def cut_geotiffs(paths: list[Path], out_dir: Path, extent_m: float, stride_m: fl
     for path in paths:
         rgb, bounds = read_geotiff(path)
         for t in cut_image(rgb, bounds, extent_m, stride_m, tile_px, Path(path).stem):
-            if not cv2.imwrite(str(out_dir / f"{t.tile_id}.jpg"), t.image[..., ::-1],
+            if not write_image(out_dir / f"{t.tile_id}.jpg", t.image[..., ::-1],
                                [cv2.IMWRITE_JPEG_QUALITY, 92]):
                 raise MapTilingError(f"cannot write tiles into {out_dir}")
             rows[t.tile_id] = [t.tile_id, f"{t.lat:.8f}", f"{t.lon:.8f}", f"{t.extent_m:.3f}"]

@@ -6,11 +6,11 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import TYPE_CHECKING, Any
 
-import cv2
 import numpy as np
 
 from worker.gallery.local_features import TileRecipe
 from worker.geo import distance_m
+from worker.images import read_image
 from worker.localize.geofix import TileGeoRef
 from worker.localize.ground_consensus import containing_tile
 from worker.localize.matching_verification import (
@@ -64,7 +64,7 @@ class GalleryTiles:
         key = (tile_id, size)
         if key not in self._images:
             path = self.gallery.image_path(tile_id)
-            bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+            bgr = read_image(path)
             if bgr is None:
                 raise PipelineError(f"gallery tile {tile_id}: cannot read {path}")
             self._images[key] = tile_view(bgr[..., ::-1], size)

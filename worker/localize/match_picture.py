@@ -16,6 +16,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from worker.images import write_image
 from worker.localize.matching_verification import (
     InlierPairs,
     MatchingConfig,
@@ -149,7 +150,7 @@ def verification_pictures(
         picture = draw_match_picture(render.image, tile_image(tile_id), pairs, title,
                                      v.verified)
         rel = f"matches/match-T{state.iteration}-{n}.png"
-        if not cv2.imwrite(str(Path(work_dir) / rel), picture[..., ::-1]):
+        if not write_image(Path(work_dir) / rel, picture[..., ::-1]):
             raise OSError(f"cannot write {Path(work_dir) / rel}")
         pictures[tile_id] = rel
     return replace(record, match_pictures=pictures, match_views=described)

@@ -8,10 +8,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 
 from worker.errors import StageError
+from worker.images import read_image, write_image
 from worker.localize.refinement import Hit
 from worker.localize.run_config import PipelineConfig
 from worker.result import GeoFix, IterationRecord, LocalizationResult, TileScore
@@ -71,7 +71,7 @@ def scores(hits: list[Hit]) -> list[TileScore]:
 
 
 def read_rgb(path: Path) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    bgr = read_image(path)
     if bgr is None:
         raise PipelineError(f"cannot read image {path}")
     return np.ascontiguousarray(bgr[..., ::-1])
@@ -79,5 +79,5 @@ def read_rgb(path: Path) -> np.ndarray:
 
 def save_png(path: Path, rgb: np.ndarray) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(path), rgb[..., ::-1]):
+    if not write_image(path, rgb[..., ::-1]):
         raise PipelineError(f"cannot write {path}")

@@ -23,6 +23,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from worker.images import write_image
 from worker.synth.geometry import (
     ORIGIN_LATLON,
     OrbitConfig,
@@ -336,5 +337,5 @@ def make_dataset(out_dir: Path, cfg: SynthConfig) -> SynthData:
 
 
 def _write_jpeg(path: Path, rgb: np.ndarray, quality: int) -> None:
-    if not cv2.imwrite(str(path), rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality]):
+    if not write_image(path, rgb[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, quality]):
         raise OSError(f"could not write {path}")

@@ -23,6 +23,7 @@ from service.config import Settings
 from service.crud import jobs as crud
 from service.models.gallery import GalleryTile
 from service.models.jobs import KIND_LOCALIZE, SUCCEEDED, Job
+from worker.images import read_image
 
 router = APIRouter(tags=["artefacts"])
 
@@ -146,7 +147,7 @@ def read_artefact(
 def _thumbnail(path: Path, max_side: int) -> bytes:
     import cv2
 
-    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    img = read_image(path)
     if img is None:
         raise HTTPException(404, f"{path.name} is not a readable image")
     h, w = img.shape[:2]
