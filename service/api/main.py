@@ -4,10 +4,15 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 from collections.abc import AsyncIterator
 from contextlib import asynccontextmanager
+from typing import Any
 
-from fastapi import APIRouter, FastAPI
+from fastapi import APIRouter, FastAPI, Request
+from fastapi.encoders import jsonable_encoder
+from fastapi.exceptions import RequestValidationError
+from fastapi.responses import JSONResponse
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.api.deps import TaskQueue
@@ -86,6 +91,26 @@ async def _send_413(send: Send, detail: str) -> None:
     await send({"type": "http.response.body", "body": body})
 
 
+def json_safe(value: Any) -> Any:
+    """``value`` as standard JSON can carry it: a 422 echoes the input it refused, and that may
+    hold what JSON text cannot (a NaN from a body's ``NaN`` token, a lone surrogate from a
+    ``"\\udc80"`` escape); FastAPI's own handler then failed to render and answered 500."""
+    if isinstance(value, float) and not math.isfinite(value):
+        return str(value)
+    if isinstance(value, str):
+        return value.encode("utf-8", "backslashreplace").decode("utf-8")
+    if isinstance(value, dict):
+        return {json_safe(k): json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [json_safe(v) for v in value]
+    return value
+
+
+async def _validation_error(request: Request, exc: Exception) -> JSONResponse:
+    assert isinstance(exc, RequestValidationError)
+    return JSONResponse({"detail": json_safe(jsonable_encoder(exc.errors()))}, status_code=422)
+
+
 def access_mode(settings: Settings) -> str:
     """One line on who may use /jobs, logged when the API starts."""
     if settings.api_keys_required:
@@ -114,6 +139,7 @@ def create_app(settings: Settings | None = None, queue: TaskQueue | None = None)
         lifespan=_lifespan,
     )
     app.add_middleware(BodyLimit, upload_max_bytes=settings.upload_max_bytes)
+    app.add_exception_handler(RequestValidationError, _validation_error)
     app.state.settings = settings
     app.state.queue = queue or TaskQueue(make_celery(settings))
     app.include_router(api_router)
