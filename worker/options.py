@@ -117,7 +117,9 @@ class Option:
         if self.kind == "str":
             if value is None and self.default is None:
                 return None
-            if not isinstance(value, str) or not value or len(value) > (self.max_length or 1e9):
+            if not isinstance(value, str) or not value or len(value) > (
+                self.max_length or 1e9
+            ) or not _is_text(value):
                 raise self._fail(value)
             return value
         if self.kind == "bool":
@@ -137,9 +139,10 @@ class Option:
         else:
             if isinstance(value, bool) or not isinstance(value, numbers.Real):
                 raise self._fail(value)
-            value = float(value)
-            if not math.isfinite(value):
+            f = _float(value)
+            if f is None or not math.isfinite(f):
                 raise self._fail(value)
+            value = f
         if (self.min is not None and value < self.min) or (
             self.max is not None and value > self.max
         ):
@@ -159,6 +162,24 @@ class Option:
             raise self._fail(value) from None
 
 
+def _float(value: numbers.Real) -> float | None:
+    """``float(value)``, or None for an integer past a float's range (JSON's ``1`` followed
+    by 400 digits is a valid integer; ``float`` raises OverflowError on it)."""
+    try:
+        return float(value)
+    except OverflowError:
+        return None
+
+
+def _is_text(value: str) -> bool:
+    """No lone surrogate (JSON's ``"\\udc80"``): a name must be storable and printable."""
+    try:
+        value.encode("utf-8")
+    except UnicodeEncodeError:
+        return False
+    return True
+
+
 def _num(x: float) -> str:
     return str(int(x)) if float(x).is_integer() else str(x)
 
@@ -175,9 +196,10 @@ def check_prior(value: Any, name: str = "prior") -> dict[str, float] | None:
     for key, lo, hi in (("lat", *PRIOR_LAT), ("lon", *PRIOR_LON),
                         ("radius_m", 0.0, PRIOR_MAX_RADIUS_M)):
         v = value[key]
-        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+        f = None if isinstance(v, bool) or not isinstance(v, numbers.Real) else _float(v)
+        if f is None or not math.isfinite(f):
             raise OptionError(f"{name}.{key} must be a finite number, got {v!r}")
-        v = float(v)
+        v = f
         if key == "radius_m" and not 0 < v <= hi:
             raise OptionError(f"{name}.radius_m must be > 0 and <= {_num(hi)} m, got {v!r}")
         if not lo <= v <= hi:

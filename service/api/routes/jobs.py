@@ -75,7 +75,7 @@ async def create_job(
     assert form.sink is not None
     try:
         opts = _parse_options(form.options)
-    except HTTPException:
+    except BaseException:  # a refusal, or a bug: either way the upload is not kept
         form.sink.discard()
         raise
     limits = UploadLimits(settings.upload_max_bytes, settings.upload_max_unzipped_bytes,
