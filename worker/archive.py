@@ -308,7 +308,7 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
             fd = os.open(out, os.O_WRONLY | os.O_CREAT | os.O_EXCL | os.O_NOFOLLOW, 0o644)
             written = 0
             with os.fdopen(fd, "wb") as dst, zf.open(m) as src:
-                while chunk := src.read(CHUNK):
+                while chunk := _inflate(src, name):
                     written += len(chunk)
                     written_total += len(chunk)
                     # The header's sizes may lie: count what actually inflates.
@@ -336,6 +336,17 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
             f"need at least {min_images} usable images, found {len(report.images)}{detail}"
         )
     return report
+
+
+def _inflate(src: BinaryIO, name: str) -> bytes:
+    """The member's next chunk. bz2 reports corrupt data as an OSError without an errno, which
+    is the client's broken archive (422), not our disk (503); an OSError with one is ours."""
+    try:
+        return src.read(CHUNK)
+    except OSError as exc:
+        if exc.errno is not None:
+            raise
+        raise ArchiveError(f"corrupt zip member {name!r}: {exc}") from exc
 
 
 def _inflate_message(size: int, budget: int, limits: ArchiveLimits) -> str:
