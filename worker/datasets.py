@@ -10,9 +10,10 @@ University-1652 layout, plus ``gallery_satellite.csv`` and ``ground_truth.json``
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Any, Literal
 
 from worker.errors import InputError
 from worker.images import image_files
@@ -46,16 +47,70 @@ def _images_in(folder: Path) -> tuple[Path, ...]:
     return tuple(sorted(image_files(folder), key=lambda p: natural_key(p.name)))
 
 
-def _load_truth(folder: Path) -> dict[str, dict]:
+def _not_standard(name: str) -> Any:
+    raise ValueError(f"{name} is not standard JSON")
+
+
+def _load_truth(folder: Path) -> dict[str, Any]:
+    """Scene id -> record of ``ground_truth.json`` (``{"scenes": {...}}`` or the bare object).
+    Standard JSON only: the records are stored in SQL, whose JSON has no NaN or Infinity."""
     gt = folder / "ground_truth.json"
     if not gt.is_file():
         return {}
     try:
-        data = json.loads(gt.read_text())
+        data = json.loads(gt.read_bytes(), parse_constant=_not_standard)
     except (ValueError, UnicodeDecodeError) as exc:
         raise DatasetError(f"{gt.name} is not valid JSON: {exc}") from exc
-    scenes = data.get("scenes", data) if isinstance(data, dict) else {}
-    return {str(k): v for k, v in scenes.items()} if isinstance(scenes, dict) else {}
+    scenes = data.get("scenes", data) if isinstance(data, dict) else data
+    if not isinstance(scenes, dict):
+        raise DatasetError(f"{gt.name} must be an object of scene records (bare or under "
+                           f"\"scenes\"), not {type(scenes).__name__}")
+    return {str(k): v for k, v in scenes.items()}
+
+
+def _in_range(value: Any, lo: float, hi: float) -> bool:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return False
+    try:
+        return lo <= float(value) <= hi  # NaN compares False; a 400-digit int overflows
+    except OverflowError:
+        return False
+
+
+def _scene_truth(record: Any, scene_id: str) -> dict[str, Any]:
+    """A scene's ground truth, checked where the evaluation reads it (its true tile, its
+    coordinates), so that a bad record fails the plan with its reason, not a scene's scoring
+    after its localization has run."""
+    where = f"ground_truth.json, scene {scene_id!r}"
+    if not isinstance(record, dict):
+        raise DatasetError(f"{where}: a record must be an object, got {record!r:.80}")
+    t = dict(record)
+    if "target_latlon" in t:  # our synthetic ground truth
+        latlon = t["target_latlon"]
+        if not isinstance(latlon, list) or len(latlon) != 2:
+            raise DatasetError(f"{where}: target_latlon must be [lat, lon], got {latlon!r:.80}")
+        t["lat"], t["lon"] = latlon
+    for key, lo, hi in (("lat", -90.0, 90.0), ("lon", -180.0, 180.0)):
+        if key in t and not _in_range(t[key], lo, hi):
+            raise DatasetError(f"{where}: {key} must be a number in {lo:g}..{hi:g}, got "
+                               f"{t[key]!r:.80}")
+    tile = t.get("tile_id", scene_id)
+    if isinstance(tile, bool) or not isinstance(tile, str | int) or not str(tile):
+        raise DatasetError(f"{where}: tile_id must be a non-empty name, got {tile!r:.80}")
+    return t
+
+
+def _scene_dirs(folder: Path) -> list[Path]:
+    """The scene folders, by name; a name that is not UTF-8 (raw bytes on disk) is refused
+    with its bytes: it cannot be stored as a scene id, nor shown."""
+    dirs = sorted(p for p in folder.iterdir() if p.is_dir())
+    for d in dirs:
+        try:
+            d.name.encode("utf-8")
+        except UnicodeEncodeError:
+            raise DatasetError(f"{folder}: scene folder {os.fsencode(d.name)!r} is not named "
+                               "in UTF-8; rename it") from None
+    return dirs
 
 
 def open_dataset(root: Path | str, layout: Layout, height: int | None = None) -> Dataset:
@@ -72,14 +127,11 @@ def open_dataset(root: Path | str, layout: Layout, height: int | None = None) ->
             )
         truth = _load_truth(base)
         scenes = []
-        for d in sorted(p for p in q.iterdir() if p.is_dir()):
+        for d in _scene_dirs(q):
             imgs = _images_in(d)
             if imgs:
-                t = dict(truth.get(d.name, {}))
-                if "target_latlon" in t:  # our synthetic ground truth
-                    t["lat"], t["lon"] = t["target_latlon"]
-                true_tile = str(t.get("tile_id", d.name))
-                scenes.append(Scene(d.name, imgs, true_tile, t))
+                t = _scene_truth(truth.get(d.name, {}), d.name)
+                scenes.append(Scene(d.name, imgs, str(t.get("tile_id", d.name)), t))
         return Dataset(layout, base, g, tuple(scenes))
     if layout == "sues200":
         if height is None:
@@ -90,7 +142,7 @@ def open_dataset(root: Path | str, layout: Layout, height: int | None = None) ->
         if not dv.is_dir() or not sv.is_dir():
             raise DatasetError(f"{root}: expected SUES-200 folders drone-view/ and satellite-view/")
         scenes = []
-        for d in sorted(p for p in dv.iterdir() if p.is_dir()):
+        for d in _scene_dirs(dv):
             h = d / str(height)
             if h.is_dir() and (imgs := _images_in(h)):
                 scenes.append(Scene(d.name, imgs, d.name, {"height": height}))

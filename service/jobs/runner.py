@@ -31,6 +31,7 @@ from service.db import session_scope
 from service.jobs import sync as job_io
 from service.jobs.gallery import index_gallery, open_gallery
 from service.jobs.threads import worker_threads
+from service.models.evaluations import EvaluationScene
 from service.models.jobs import KIND_INDEX_GALLERY, KIND_LOCALIZE, KIND_REMOVE_TILES, JobResult
 from worker.datasets import DatasetError, Scene, open_dataset
 from worker.evaluate import scene_record
@@ -249,8 +250,8 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
         for height in heights:
             for sc in open_dataset(root, layout, height).scenes:
                 sid = sc.scene_id if height is None else f"{sc.scene_id}/{height}"
-                rows.append(eval_crud.SceneRow(sid, str(sc.images[0].parent), sc.true_tile,
-                                               dict(sc.truth)))
+                rows.append(_storable(eval_crud.SceneRow(sid, str(sc.images[0].parent),
+                                                         sc.true_tile, dict(sc.truth))))
         if not rows:
             raise DatasetError(f"{root}: no scenes found ({layout} layout)")
     except Exception as exc:  # whatever the dataset holds, the evaluation ends with a reason
@@ -264,6 +265,19 @@ def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> lis
         if not todo:  # every scene was done on an earlier run
             eval_crud.maybe_finish_evaluation(session=s, evaluation_id=evaluation_id)
         return todo
+
+
+def _storable(row: eval_crud.SceneRow) -> eval_crud.SceneRow:
+    """The row, if its ids fit their columns: a folder name may have 255 bytes, a tile id of
+    ground_truth.json any length, and PostgreSQL refuses the insert past String(200), which
+    left the evaluation planning forever."""
+    for what, value, column in (("scene id", row.scene_id, "scene_id"),
+                                ("true tile id", row.true_tile_id, "true_tile_id")):
+        limit = EvaluationScene.__table__.c[column].type.length
+        if len(value) > limit:
+            raise DatasetError(f"{what} {value[:40]!r}... has {len(value)} characters, more "
+                               f"than the {limit} an evaluation stores")
+    return row
 
 
 EVALUATION_ONLY_OPTIONS = ("heights",)  # which scene sets to plan, not how to localize one

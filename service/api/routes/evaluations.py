@@ -31,7 +31,15 @@ def dataset_under_root(settings: Settings, dataset_path: str) -> str:
         raise HTTPException(422, "dataset_path must not contain NUL")
     root = settings.datasets_dir.resolve()
     path = FsPath(dataset_path)
-    resolved = (path if path.is_absolute() else root / path).resolve()
+    try:
+        # A lone surrogate (JSON "\ud800") is no file name; one that maps to a raw byte
+        # ("\udc80"), or a link to a raw-byte name, cannot be stored as text.
+        resolved = (path if path.is_absolute() else root / path).resolve()
+        str(resolved).encode("utf-8")
+    except UnicodeError as exc:
+        raise HTTPException(422, "dataset_path must be UTF-8 text") from exc
+    except (RuntimeError, OSError) as exc:  # 3.11 reports a symbolic link loop as RuntimeError
+        raise HTTPException(422, "dataset_path cannot be resolved (a symbolic link loop?)") from exc
     if not resolved.is_relative_to(root) or resolved == root:
         raise HTTPException(422, "dataset_path must name a folder inside the datasets folder "
                                  "(GEOLOC_DATASETS_DIR), e.g. 'university1652'")
