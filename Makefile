@@ -38,6 +38,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/localize.py --preset paper
 	$(BIN)/python bench/modes.py --out bench/out/modes --splat-iterations 400 --splat-max-gaussians 300000 --min-inliers 50 15
 	$(BIN)/python bench/service.py
+	$(BIN)/python bench/fuzz_inputs.py
 	$(BIN)/python bench/evaluate_throughput.py
 
 clean:

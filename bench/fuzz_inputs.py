@@ -9,8 +9,9 @@ never with an unhandled exception.
 The cases are the Hypothesis strategies of tests/service/fuzz_strategies.py (the suite runs a
 few hundred of them in tests/service/test_fuzz_inputs.py); the harness is
 tests/service/fuzz_harness.py. To be fast it is all in one process: FastAPI's TestClient on a
-SQLite database in a temp folder, the Celery send replaced at the queue boundary only (jobs and
-evaluations are stored and queued, never executed), and the worker-side step called directly:
+SQLite database in a temp folder (on /dev/shm where there is one: commits and deletes cost no
+disk I/O), the Celery send replaced at the queue boundary only (jobs and evaluations are stored
+and queued, never executed), and the worker-side step called directly:
 claim, images from SQL, the job's config, ingest (everything ``localize_scene`` does before SfM
 but the gallery); for evaluations ``plan_evaluation`` itself and the first planned scenes'
 claim, config, ingest and score record. Upload caps are small (2 MiB zip, 4 MiB inflated, 40
@@ -18,7 +19,8 @@ members, 1 MP per image), so zip bombs fit in the run.
 
 Prints per category the cases, the answers by class (2xx / 4xx / 5xx), the worker steps (ok /
 refused / unhandled) and the seconds; then the first failures with their evidence. Exits 1 if
-any case answered 5xx, a refusal gave no reason, or a worker step raised an unhandled exception.
+any case answered 5xx, a refusal gave no reason, a worker step raised an unhandled exception,
+or another property broke (a refused upload's files left behind, a task not sent exactly once).
 
     python bench/fuzz_inputs.py [--cases 10000] [--seed 0] [--show 5] [--reasons 5] [--verbose]
     python bench/fuzz_inputs.py --only evaluation --database-url postgresql+psycopg://...
@@ -132,7 +134,7 @@ def main() -> int:
     ap.add_argument("--tmp", type=Path, default=Path("/dev/shm") if Path("/dev/shm").is_dir()
                     else None, help="where the run's database and folders go (default: "
                     "/dev/shm, a RAM disk: commits and deletes cost no disk I/O)")
-    ap.add_argument("--only", choices=[name.split()[0] for name in CATEGORIES],
+    ap.add_argument("--only", choices=sorted({name.split()[0] for name in CATEGORIES}),
                     help="one family: uploads, job, evaluation (all its cases)")
     args = ap.parse_args()
     for key in [k for k in os.environ if k.startswith("GEOLOC_")]:

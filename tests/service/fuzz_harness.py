@@ -34,6 +34,7 @@ from typing import Any, Literal
 
 from fastapi.testclient import TestClient
 from fuzz_strategies import (
+    Entry,
     EvaluationCase,
     FormCase,
     Member,
@@ -132,7 +133,7 @@ GOOD_ZIP = build_zip([Member(f"views/{i}.jpg", encoded_image(".jpg", 24, 24, 3, 
                       for i in range(3)])
 
 
-def materialize(entries: tuple[Any, ...], folder: Path) -> None:
+def materialize(entries: tuple[Entry, ...], folder: Path) -> None:
     """Write a case's dataset tree under ``folder``; an entry that cannot exist (its parent is a
     file, a name too long for the file system) is left out, as it could not be on disk."""
     folder.mkdir(parents=True)

@@ -12,7 +12,9 @@ found is kept below as an ``@example`` (or a plain test) that failed before its 
 from __future__ import annotations
 
 import os
+import shutil
 import struct
+import tempfile
 import zipfile
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -50,8 +52,16 @@ GOOD = [Member(f"views/{i}.jpg", encoded_image(".jpg", 24, 24, 3, i)) for i in r
 
 @pytest.fixture(scope="module")
 def harness(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Harness]:
-    with Harness(tmp_path_factory.mktemp("fuzz")) as h:
-        yield h
+    # On a RAM disk where there is one: each case commits to SQLite several times, and a disk's
+    # flushes made the module twice as slow.
+    shm = Path("/dev/shm")
+    root = Path(tempfile.mkdtemp(prefix="geoloc-fuzz-", dir=shm)) if shm.is_dir() else (
+        tmp_path_factory.mktemp("fuzz"))
+    try:
+        with Harness(root) as h:
+            yield h
+    finally:
+        shutil.rmtree(root, ignore_errors=True)
 
 
 def holds(h: Harness, category: str, case: object) -> Outcome:
