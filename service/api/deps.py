@@ -17,6 +17,7 @@ from starlette.concurrency import run_in_threadpool
 from service.config import Settings
 from service.crud.clients import client_for_key
 from service.db import session_scope
+from service.jobs.celery_app import queue_depth
 
 log = logging.getLogger(__name__)
 
@@ -65,12 +66,8 @@ class TaskQueue:
 
 
     def queue_depth(self) -> int:
-        """Messages waiting in the default queue (a passive declare asks the broker)."""
-        with self.app.connection_for_write() as conn:
-            conn.ensure_connection(max_retries=1, timeout=3)
-            _, count, _ = conn.default_channel.queue_declare(
-                queue=self.app.conf.task_default_queue, passive=True)
-            return int(count or 0)
+        """Messages waiting in the default queue."""
+        return queue_depth(self.app, self.app.conf.task_default_queue)
 
 
 async def get_queue(request: Request) -> TaskQueue:

@@ -15,6 +15,9 @@ from sqlalchemy.orm import Session, selectinload
 from service.crud.jobs import ClaimLost, naive_utc
 from service.models.base import utcnow
 from service.models.evaluations import (
+    FINISHED,
+    PLANNING,
+    RUNNING,
     SCENE_FAILED,
     SCENE_PENDING,
     SCENE_RUNNING,
@@ -22,6 +25,8 @@ from service.models.evaluations import (
     Evaluation,
     EvaluationScene,
 )
+
+MAX_SCENE_FAILURES = 2  # attempts ending in an error before a scene is failed: one retry
 
 
 def evaluation_key(dataset_path: str, layout: str, options: dict[str, Any]) -> str:
@@ -36,10 +41,13 @@ def get_or_create_evaluation(
     key = evaluation_key(dataset_path, layout, options)
     ev = session.scalars(select(Evaluation).where(Evaluation.key == key)).one_or_none()
     if ev is not None:
-        ev.state, ev.error, ev.finished_at = "planning", None, None
+        # A new request: its planner gets a fresh budget of attempts (a live planner keeps
+        # its claim; the re-sent plan message then skips).
+        ev.state, ev.error, ev.finished_at = PLANNING, None, None
+        ev.attempts, ev.sent_at = 0, utcnow()
         return ev, False
     ev = Evaluation(id=uuid.uuid4().hex, key=key, dataset_path=dataset_path, layout=layout,
-                    options=options, state="planning")
+                    options=options, state=PLANNING, attempts=0, sent_at=utcnow())
     session.add(ev)
     session.flush()
     return ev, True
@@ -53,9 +61,6 @@ def get_evaluation(*, session: Session, evaluation_id: str,
     return session.scalars(stmt).one_or_none()
 
 
-def fail_evaluation(*, session: Session, evaluation_id: str, error: str) -> None:
-    session.execute(update(Evaluation).where(Evaluation.id == evaluation_id)
-                    .values(state="failed", error=error, finished_at=utcnow()))
 
 
 @dataclass(frozen=True)
@@ -66,17 +71,26 @@ class SceneRow:
     truth: dict[str, Any]
 
 
-def add_scenes(*, session: Session, evaluation_id: str, scenes: list[SceneRow]) -> None:
+def insert_missing_scenes(*, session: Session, evaluation_id: str,
+                          scenes: list[SceneRow]) -> None:
+    """Rows for the scenes not stored yet: planning twice adds nothing (and the unique
+    (evaluation_id, scene_id) constraint refuses a duplicate that slipped past the check)."""
     existing = set(session.scalars(select(EvaluationScene.scene_id)
                                    .where(EvaluationScene.evaluation_id == evaluation_id)))
     session.add_all(
         EvaluationScene(evaluation_id=evaluation_id, scene_id=r.scene_id, images_dir=r.images_dir,
                         true_tile_id=r.true_tile_id, truth=r.truth, state=SCENE_PENDING,
-                        attempts=0)
+                        attempts=0, failures=0)
         for r in scenes if r.scene_id not in existing
     )
+    session.flush()
+
+
+def add_scenes(*, session: Session, evaluation_id: str, scenes: list[SceneRow]) -> None:
+    """A planned evaluation without a planner (fixtures, tools): rows in, state running."""
+    insert_missing_scenes(session=session, evaluation_id=evaluation_id, scenes=scenes)
     session.execute(update(Evaluation).where(Evaluation.id == evaluation_id)
-                    .values(state="running"))
+                    .values(state=RUNNING))
 
 
 def unfinished_scene_ids(*, session: Session, evaluation_id: str) -> list[int]:
@@ -145,9 +159,22 @@ def finish_scene(*, session: Session, claim: SceneClaim, rank: int | None, ap: f
         raise ClaimLost(None)
 
 
-def fail_scene(*, session: Session, claim: SceneClaim, error: str) -> None:
+def fail_scene(*, session: Session, claim: SceneClaim, error: str,
+               max_failures: int = MAX_SCENE_FAILURES) -> bool:
+    """Store the reason a scene's attempt failed. Below ``max_failures`` failed attempts the
+    scene goes back to pending (True: re-send it): a fault of the moment (a database restart,
+    a full disk) costs one re-run, not the scene; a scene that fails every time is failed."""
+    now = utcnow()
+    res = session.execute(update(EvaluationScene).where(
+        *_owned(claim), EvaluationScene.failures < max_failures - 1,
+    ).values(state=SCENE_PENDING, claim_token=None, error=error, sent_at=now,
+             failures=EvaluationScene.failures + 1))
+    if res.rowcount == 1:
+        return True
     session.execute(update(EvaluationScene).where(*_owned(claim)).values(
-        state=SCENE_FAILED, error=error, finished_at=utcnow()))
+        state=SCENE_FAILED, error=error, finished_at=now,
+        failures=EvaluationScene.failures + 1))
+    return False
 
 
 def release_stale_scenes(*, session: Session, stale_after: timedelta,
@@ -168,7 +195,7 @@ def release_stale_scenes(*, session: Session, stale_after: timedelta,
             {"state": SCENE_FAILED, "finished_at": utcnow(),
              "error": f"its worker stopped {attempts} times (killed or out of memory) "
                       f"in {attempts} attempts; not retried"}
-            if give_up else {"state": SCENE_PENDING}
+            if give_up else {"state": SCENE_PENDING, "sent_at": utcnow()}
         )
         res = session.execute(update(EvaluationScene).where(
             EvaluationScene.id == pk, EvaluationScene.claim_token == token,
@@ -190,5 +217,5 @@ def maybe_finish_evaluation(*, session: Session, evaluation_id: str) -> None:
         EvaluationScene.state.in_((SCENE_PENDING, SCENE_RUNNING))))
     if open_count == 0:
         session.execute(update(Evaluation).where(Evaluation.id == evaluation_id,
-                                                 Evaluation.state == "running")
-                        .values(state="finished", finished_at=utcnow()))
+                                                 Evaluation.state == RUNNING)
+                        .values(state=FINISHED, finished_at=utcnow()))

@@ -319,7 +319,8 @@ def release_stale_jobs(*, session: Session, stale_after: timedelta) -> list[tupl
     for job_id, kind, token in stale:
         res = session.execute(update(Job).where(
             Job.id == job_id, Job.claim_token == token, Job.heartbeat_at < cutoff,
-        ).values(claim_token=None, state=QUEUED, progress=0.0, iteration=None))
+        ).values(claim_token=None, state=QUEUED, progress=0.0, iteration=None,
+                 sent_at=utcnow()))
         if res.rowcount == 1:
             _close_open_events(session, job_id)
             released.append((job_id, kind))

@@ -71,3 +71,20 @@ def make_celery(settings: Settings | None = None, queue: str = DEFAULT_QUEUE) ->
                          f"({VISIBILITY_TIMEOUT_S} s)")
     app.autodiscover_tasks(["service.jobs"], related_name="tasks", force=False)
     return app
+
+
+def queue_depth(app: Celery, queue: str) -> int:
+    """Messages waiting in ``queue`` (a passive declare asks the broker). Redis keeps a queue
+    as a list, which does not exist while it is empty: kombu's NOT_FOUND then means 0."""
+    from amqp.exceptions import ChannelError
+
+    with app.connection_for_write() as conn:
+        conn.ensure_connection(max_retries=1, timeout=3)
+        try:
+            _, count, _ = conn.default_channel.queue_declare(queue=queue, passive=True)
+        except ChannelError as exc:
+            # kombu's virtual transports give the code as text
+            if str(getattr(exc, "reply_code", "")) == "404":
+                return 0
+            raise
+        return int(count or 0)

@@ -27,6 +27,7 @@ from service.config import Settings, get_settings
 from service.crud import evaluations as eval_crud
 from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
+from service.crud import planning as plan_crud
 from service.db import session_scope
 from service.jobs import sync as job_io
 from service.jobs.gallery import index_gallery, open_gallery
@@ -44,6 +45,8 @@ log = logging.getLogger(__name__)
 HEARTBEAT_S = 3.0
 STALE_AFTER = timedelta(seconds=20)  # ~6 missed heartbeats: the worker is gone
 MAX_ATTEMPTS = 3  # a job that kills its worker every time is failed, not retried forever
+# Unclaimed this long after its message was sent, with the queue empty: the message was lost.
+LOST_AFTER = timedelta(seconds=30)
 
 
 def worker_name() -> str:
@@ -233,37 +236,62 @@ def _remove_tiles(
 # --- batch evaluation -------------------------------------------------------------------------
 
 
-def plan_evaluation(evaluation_id: str, settings: Settings | None = None) -> list[int]:
-    """Enumerate the dataset's scenes into rows (existing rows kept) and return the ids of
-    those still to run; re-planning a finished or half-done evaluation skips finished scenes."""
+def plan_evaluation(evaluation_id: str, settings: Settings | None = None,
+                    dispatch: Callable[[list[int]], None] | None = None) -> list[int]:
+    """Enumerate the dataset's scenes into rows (existing rows kept), send the ids of those
+    still to run through ``dispatch`` and return them; re-planning a finished or half-done
+    evaluation skips finished scenes. The planning is claimed and beats like a job, so a
+    planner that dies is re-run by the reaper; a duplicate delivery returns []."""
     settings = settings or get_settings()
     url = settings.resolved_database_url
     with session_scope(url) as s:
-        ev = eval_crud.get_evaluation(session=s, evaluation_id=evaluation_id)
-        if ev is None:
-            return []
-        root, layout, options = Path(ev.dataset_path), ev.layout, dict(ev.options)
+        claim = plan_crud.claim_planning(session=s, evaluation_id=evaluation_id,
+                                         stale_after=STALE_AFTER, max_attempts=MAX_ATTEMPTS)
+    if claim is None:
+        log.info("evaluation %s: not plannable now, skipped", evaluation_id)
+        return []
+
+    def beat() -> None:
+        with session_scope(url) as s:
+            plan_crud.planning_heartbeat(session=s, claim=claim)
+
     try:
-        heights = options.get("heights") or ([None] if layout == "university1652" else [300])
-        rows: list[eval_crud.SceneRow] = []
-        for height in heights:
-            for sc in open_dataset(root, layout, height).scenes:
-                sid = sc.scene_id if height is None else f"{sc.scene_id}/{height}"
-                rows.append(eval_crud.SceneRow(sid, str(sc.images[0].parent), sc.true_tile,
-                                               dict(sc.truth)))
-        if not rows:
-            raise DatasetError(f"{root}: no scenes found ({layout} layout)")
+        with _heartbeat(beat):
+            return _plan(claim, url, dispatch)
+    except crud.ClaimLost:
+        log.info("evaluation %s: another planner took over", evaluation_id)
+        return []
+
+
+def _plan(claim: plan_crud.PlanClaim, url: str,
+          dispatch: Callable[[list[int]], None] | None) -> list[int]:
+    try:
+        rows = _scene_rows(Path(claim.dataset_path), claim.layout, claim.options)
     except Exception as exc:  # whatever the dataset holds, the evaluation ends with a reason
         error = str(exc) if isinstance(exc, DatasetError | OSError) else _reason(exc)
         with session_scope(url) as s:
-            eval_crud.fail_evaluation(session=s, evaluation_id=evaluation_id, error=error)
+            plan_crud.fail_planning(session=s, claim=claim, error=error)
         return []
     with session_scope(url) as s:
-        eval_crud.add_scenes(session=s, evaluation_id=evaluation_id, scenes=rows)
-        todo = eval_crud.unfinished_scene_ids(session=s, evaluation_id=evaluation_id)
-        if not todo:  # every scene was done on an earlier run
-            eval_crud.maybe_finish_evaluation(session=s, evaluation_id=evaluation_id)
-        return todo
+        todo = plan_crud.store_plan(session=s, claim=claim, scenes=rows)
+    if todo and dispatch is not None:
+        dispatch(todo)  # before the claim ends: a planner dying here is re-run, not lost
+    with session_scope(url) as s:
+        plan_crud.finish_planning(session=s, claim=claim, sent=todo)
+    return todo
+
+
+def _scene_rows(root: Path, layout: str, options: dict[str, Any]) -> list[eval_crud.SceneRow]:
+    heights = options.get("heights") or ([None] if layout == "university1652" else [300])
+    rows: list[eval_crud.SceneRow] = []
+    for height in heights:
+        for sc in open_dataset(root, layout, height).scenes:  # type: ignore[arg-type]
+            sid = sc.scene_id if height is None else f"{sc.scene_id}/{height}"
+            rows.append(eval_crud.SceneRow(sid, str(sc.images[0].parent), sc.true_tile,
+                                           dict(sc.truth)))
+    if not rows:
+        raise DatasetError(f"{root}: no scenes found ({layout} layout)")
+    return rows
 
 
 EVALUATION_ONLY_OPTIONS = ("heights",)  # which scene sets to plan, not how to localize one
@@ -302,7 +330,9 @@ def run_scene(scene_pk: int, settings: Settings | None = None) -> str:
     except Exception as exc:
         log.exception("scene %s failed", claim.scene_id)
         with session_scope(url) as s:
-            eval_crud.fail_scene(session=s, claim=claim, error=_reason(exc))
+            retry = eval_crud.fail_scene(session=s, claim=claim, error=_reason(exc))
+        if retry:
+            return "retry"  # pending again: the task re-sends it
         state = "failed"
     with session_scope(url) as s:
         eval_crud.maybe_finish_evaluation(session=s, evaluation_id=claim.evaluation_id)

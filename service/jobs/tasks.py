@@ -45,12 +45,16 @@ def remove_tiles_task(job_id: str) -> str:
 def plan_evaluation_task(evaluation_id: str) -> int:
     # Fan-out without a chord: each scene task stores its own row and the last one to finish
     # closes the evaluation, so no result backend is needed.
-    todo = job_runner.plan_evaluation(evaluation_id)
-    if todo:
-        group(evaluate_scene_task.s(pk) for pk in todo).apply_async()
-    return len(todo)
+    return len(job_runner.plan_evaluation(evaluation_id, dispatch=_send_scenes))
+
+
+def _send_scenes(scene_pks: list[int]) -> None:
+    group(evaluate_scene_task.s(pk) for pk in scene_pks).apply_async()
 
 
 @shared_task(name=TASK_EVALUATE_SCENE)
 def evaluate_scene_task(scene_pk: int) -> str:
-    return job_runner.run_scene(scene_pk)
+    state = job_runner.run_scene(scene_pk)
+    if state == "retry":  # its first failure: pending again, run once more
+        _send_scenes([scene_pk])
+    return state

@@ -14,6 +14,7 @@ from sqlalchemy.orm import Mapped, mapped_column, relationship
 from service.models.base import Base, TimestampMixin
 
 # Evaluation states: planning (scenes being enumerated by a worker), running, finished, failed.
+PLANNING, RUNNING, FINISHED, FAILED = "planning", "running", "finished", "failed"
 SCENE_PENDING, SCENE_RUNNING, SCENE_SUCCEEDED, SCENE_FAILED = (
     "pending", "running", "succeeded", "failed",
 )
@@ -28,9 +29,17 @@ class Evaluation(TimestampMixin, Base):
     dataset_path: Mapped[str] = mapped_column(Text)
     layout: Mapped[str] = mapped_column(String(20))
     options: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)
-    state: Mapped[str] = mapped_column(String(20), default="planning")
+    state: Mapped[str] = mapped_column(String(20), default=PLANNING)
     error: Mapped[str | None] = mapped_column(Text)
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # The planner's claim (as a job's): a planner that dies mid-listing stops beating, the
+    # reaper releases it and re-sends the plan; ``attempts`` bounds how often.
+    attempts: Mapped[int] = mapped_column(Integer, default=0)
+    claim_token: Mapped[str | None] = mapped_column(String(32))
+    heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # When the plan message was last sent: a planning evaluation nobody claimed long after
+    # it was sent lost its message (a broker restarted without persistence) and is re-sent.
+    sent_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 
     scenes: Mapped[list[EvaluationScene]] = relationship(
         back_populates="evaluation", cascade="all, delete-orphan", passive_deletes=True,
@@ -54,8 +63,11 @@ class EvaluationScene(Base):
     truth: Mapped[dict[str, Any]] = mapped_column(JSON, default=dict)  # e.g. true lat/lon
     state: Mapped[str] = mapped_column(String(20), default=SCENE_PENDING, index=True)
     attempts: Mapped[int] = mapped_column(Integer, default=0)
+    # Attempts that ended in an error (not a dead worker): the first is retried once.
+    failures: Mapped[int] = mapped_column(Integer, default=0)
     claim_token: Mapped[str | None] = mapped_column(String(32))
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    sent_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))  # last message
     rank: Mapped[int | None] = mapped_column(Integer)  # 1-based rank of the true tile; None: missed
     ap: Mapped[float | None] = mapped_column(Float)
     error_m: Mapped[float | None] = mapped_column(Float)  # metric fix error, when geo-referenced

@@ -56,6 +56,9 @@ class Job(TimestampMixin, Base):
     claim_token: Mapped[str | None] = mapped_column(String(32))
     worker: Mapped[str | None] = mapped_column(String(200))
     heartbeat_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
+    # When the task was last sent (NULL: at creation): a queued job unclaimed long after it
+    # was sent, with the queue empty, lost its message and is re-sent by the reaper.
+    sent_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     started_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
     finished_at: Mapped[datetime | None] = mapped_column(DateTime(timezone=True))
 

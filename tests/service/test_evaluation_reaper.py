@@ -23,7 +23,7 @@ from service.jobs.celery_app import make_celery
 from service.jobs.reaper import REAP_EVERY_S
 from service.jobs.runner import MAX_ATTEMPTS, STALE_AFTER
 from service.models.base import utcnow
-from service.models.evaluations import EvaluationScene
+from service.models.evaluations import Evaluation, EvaluationScene
 
 
 def _evaluation(url: str) -> tuple[str, int]:
@@ -161,3 +161,66 @@ def test_sigkilled_worker_scene_runs_again_within_a_minute(
         assert ev["r1_per_iteration"]["scenes"] == 1 and ev["eta"]["seconds"] == 0.0
     with session_scope(url) as db:
         assert db.scalar(select(func.count()).select_from(EvaluationScene)) == 1
+
+
+def _plan_state(url: str, ev_id: str) -> tuple[str, int, str | None, int]:
+    """(state, planner attempts, claim token, scene rows) of the evaluation."""
+    with session_scope(url) as s:
+        ev = s.get(Evaluation, ev_id)
+        assert ev is not None
+        rows = s.scalar(select(func.count()).select_from(EvaluationScene)
+                        .where(EvaluationScene.evaluation_id == ev_id))
+        return ev.state, ev.attempts, ev.claim_token, int(rows or 0)
+
+
+def _big_dataset(root: Path, n: int) -> None:
+    """``n`` scenes of one (empty) view each: listing and storing them takes the planner
+    seconds, long enough to kill it mid-way."""
+    (root / "gallery_satellite").mkdir(parents=True)
+    for i in range(n):
+        (root / "query_drone" / f"{i:05d}").mkdir(parents=True)
+        (root / "query_drone" / f"{i:05d}" / "v.jpg").write_bytes(b"")
+
+
+@pytest.mark.slow
+def test_sigkilled_planner_is_planning_again_within_a_minute_without_duplicates(
+    redis_pg_settings: Settings, queue_name: str, start_worker
+) -> None:  # type: ignore[no-untyped-def]
+    import redis
+
+    s = redis_pg_settings
+    url = s.resolved_database_url
+    assert s.datasets_dir is not None and s.broker_url is not None
+    n = 8000
+    _big_dataset(s.datasets_dir / "big", n)
+    w1 = start_worker(s, queue_name)
+    admin = {"Authorization": "Bearer s3cret"}
+    try:
+        with TestClient(create_app(s, TaskQueue(make_celery(s, queue=queue_name)))) as c:
+            r = c.post("/evaluations", json={"dataset_path": "big", "layout": "university1652"},
+                       headers=admin)
+            assert r.status_code == 202, r.text
+            ev_id = r.json()["id"]
+        deadline = time.monotonic() + 60
+        while _plan_state(url, ev_id)[2] is None:  # until the planner holds its claim
+            assert time.monotonic() < deadline, "planning never started"
+            time.sleep(0.05)
+        w1.kill()
+        w1.proc.wait(timeout=10)
+        killed = time.monotonic()
+        state, attempts, _, _ = _plan_state(url, ev_id)
+        assert (state, attempts) == ("planning", 1), "planning too short to kill mid-way"
+        start_worker(s, queue_name)
+        while _plan_state(url, ev_id)[1] < 2:
+            assert time.monotonic() - killed < 60, _plan_state(url, ev_id)
+            time.sleep(0.5)
+        while (st := _plan_state(url, ev_id))[0] == "planning":
+            assert time.monotonic() - killed < 240, st
+            time.sleep(0.5)
+        assert st[0] == "running" and st[1:] == (2, None, n), st
+        with session_scope(url) as db:
+            distinct = db.scalar(select(func.count(func.distinct(EvaluationScene.scene_id)))
+                                 .where(EvaluationScene.evaluation_id == ev_id))
+        assert distinct == n
+    finally:  # the fan-out's messages, left in the test's queue
+        redis.Redis.from_url(s.broker_url).delete(queue_name, f"_kombu.binding.{queue_name}")
