@@ -35,6 +35,7 @@ bench: $(STAMP)
 	$(BIN)/python bench/gallery.py throughput
 	$(BIN)/python bench/gallery.py search
 	$(BIN)/python bench/localize.py --preset cpu
+	$(BIN)/python bench/query_time.py --out bench/out/query_time
 	$(BIN)/python bench/localize.py --preset paper
 	$(BIN)/python bench/modes.py --out bench/out/modes --splat-iterations 400 --splat-max-gaussians 300000 --min-inliers 50 15
 	$(BIN)/python bench/service.py
