@@ -271,7 +271,9 @@ def _store_evaluation(url: str) -> str:
                               error_m=None, ranking=["t1"], iteration_ranks=ranks)
     c = claim("e")
     with session_scope(url) as s:
-        crud.fail_scene(session=s, claim=c, error="PipelineError: SfM registered 1 view")
+        # failed for good (the default allows one retry of a failed attempt)
+        crud.fail_scene(session=s, claim=c, error="PipelineError: SfM registered 1 view",
+                        max_failures=1)
     claim("f")
     now = utcnow()  # the measured times: finished a minute ago after their seconds
     with session_scope(url) as s:
