@@ -157,11 +157,14 @@ def _run_sfm(
         )
     db, sparse = _fresh_workspace(work_dir)
     _extract(pycolmap, db, image_dir, names, cfg)
-    guided = cfg.guided_matching == "always"
-    matcher = _match(pycolmap, db, len(names), cfg, guided)
-    try:
+    def match_and_map(guided: bool) -> tuple[str, int, Any]:
+        matcher = _match(pycolmap, db, len(names), cfg, guided)
         models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
-        best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+        return (matcher, *max(models.items(), key=lambda kv: kv[1].num_reg_images()))
+
+    guided = cfg.guided_matching == "always"
+    try:
+        matcher, best_id, rec = match_and_map(guided)
         complete = rec.num_reg_images() == len(names)
     except SfMFailure:
         if cfg.guided_matching != "retry":
@@ -173,9 +176,7 @@ def _run_sfm(
         shutil.rmtree(sparse)
         sparse.mkdir()
         guided = True
-        matcher = _match(pycolmap, db, len(names), cfg, guided)
-        models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
-        best_id, rec = max(models.items(), key=lambda kv: kv[1].num_reg_images())
+        matcher, best_id, rec = match_and_map(guided)
     _check_model(rec, len(names), cfg)
     model_dir = _keep_model(rec, work_dir, sparse)
     res = SfMResult(
@@ -189,7 +190,7 @@ def _run_sfm(
         elapsed_s=time.perf_counter() - t0,
         reconstruction=rec,
     )
-    log.info("sfm done: %s (model %s of %d)", res.summary(), best_id, len(models))
+    log.info("sfm done: %s (model %s)", res.summary(), best_id)
     return res
 
 

@@ -20,6 +20,7 @@ import urllib.request
 import zipfile
 from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import pytest
 
@@ -134,6 +135,15 @@ def _stop(procs: list[Proc]) -> None:
         print(f"--- {p.log.name} (tail)\n{p.log.read_text()[-2000:]}")
 
 
+def _watched_page(browser: Any, problems: list[str]) -> Any:
+    """A page whose console errors and uncaught exceptions are appended to ``problems``."""
+    page = browser.new_page(viewport={"width": 1280, "height": 900})
+    page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
+            if m.type == "error" else None)
+    page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+    return page
+
+
 def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
                                           tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
@@ -144,10 +154,7 @@ def test_upload_follow_and_see_the_answer(live_service: tuple[str, Path],
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
                                      args=["--no-sandbox", "--disable-gpu"])
         try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
-                    if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page = _watched_page(browser, problems)
             page.on("requestfailed", lambda r: problems.append(f"request failed: {r.url}"))
             # Anything not served by our API would be a page loading from elsewhere.
             page.on("request", lambda r: None if r.url.startswith(base)
@@ -327,10 +334,7 @@ def test_evaluation_page_shows_progress_eta_and_r1_per_iteration(
         browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
                                      args=["--no-sandbox", "--disable-gpu"])
         try:
-            page = browser.new_page(viewport={"width": 1280, "height": 900})
-            page.on("console", lambda m: problems.append(f"console {m.type}: {m.text}")
-                    if m.type == "error" else None)
-            page.on("pageerror", lambda e: problems.append(f"page error: {e}"))
+            page = _watched_page(browser, problems)
             page.goto(f"{base}/ui/evaluations/{ev_id}")
             # read at once: a running evaluation's page reloads itself every 3 s
             shown = page.evaluate(SHOWN_JS)
