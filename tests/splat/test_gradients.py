@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from tests.splat.conftest import random_scene
-from worker.splat import rasterize
+from worker.splat import _cpu, rasterize
 
 NAMES = ("means", "quats", "scales", "opacities", "colors")
 
@@ -28,13 +28,22 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b).norm() / b.norm().clamp_min(1e-30))
 
 
+@pytest.fixture(params=["numba", "compiled"])
+def compositing(request, monkeypatch):
+    """Both compositing kernels of the CPU backend (the compiled ones where built)."""
+    if request.param == "compiled" and _cpu.compiled_compositing() is None:
+        pytest.skip(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+    monkeypatch.setattr(_cpu, "COMPOSITING", request.param)
+    return request.param
+
+
 @pytest.mark.parametrize("model", ["pinhole", "ortho"])
 @pytest.mark.parametrize(
     ("seed", "opacity_lo", "channels"),
     [(0, 0.05, 3), (1, 0.9, 3), (2, 0.05, 1), (3, 0.3, 5)],
     ids=["translucent", "opaque", "gray", "5-channel"],
 )
-def test_cpu_matches_float64_reference(camera, model, seed, opacity_lo, channels):
+def test_cpu_matches_float64_reference(camera, compositing, model, seed, opacity_lo, channels):
     # "opaque": dense, nearly opaque layers exercise alpha clamping and early termination.
     n = 400 if opacity_lo > 0.5 else 250
     size = 3.0 if opacity_lo > 0.5 else 1.0

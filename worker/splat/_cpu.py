@@ -1,8 +1,17 @@
-"""CPU backend: autograd Functions around the numba kernels (imported lazily, compiled on use)."""
+"""CPU backend: autograd Functions around the numba kernels (imported lazily, compiled on use).
+
+Compositing, forward and backward (85-90 % of a call), runs in the AVX2 kernels of
+``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA, else in numba's
+``raster_fwd`` / ``raster_bwd``; both give the same image and gradients to float rounding
+(tests/splat/test_composite.py). ``COMPOSITING`` picks: "auto" (compiled where possible),
+"numba" or "compiled" (an error where unavailable); bench/raster.py times both.
+"""
 
 from __future__ import annotations
 
-from typing import Any
+import importlib
+from types import ModuleType
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -15,6 +24,50 @@ from worker.splat.rasterization import RasterInputs, tile_info
 def _np(t: torch.Tensor) -> np.ndarray:
     """Zero-copy float32 view for the kernels (copies only if dtype/layout differ)."""
     return t.detach().to(torch.float32).contiguous().numpy()
+
+
+COMPOSITING: Literal["auto", "numba", "compiled"] = "auto"
+
+_compiled: ModuleType | None = None
+_compiled_error: str | None = None
+
+
+def compiled_compositing() -> ModuleType | None:
+    """The AVX2 compositing module, or None where it was not built or this CPU cannot run it
+    (``compiled_unavailable()`` says why)."""
+    global _compiled, _compiled_error
+    if _compiled is None and _compiled_error is None:
+        try:
+            mod = importlib.import_module("worker.splat._composite")
+        except ImportError as exc:
+            _compiled_error = f"not built ({exc})"
+        else:
+            if mod.available():
+                _compiled = mod
+            else:
+                _compiled_error = "this CPU lacks AVX2 or FMA"
+    return _compiled
+
+
+def compiled_unavailable() -> str | None:
+    compiled_compositing()
+    return _compiled_error
+
+
+def _compositing() -> ModuleType | None:
+    """The compiled module when ``COMPOSITING`` asks for it and it can run, else None (numba)."""
+    if COMPOSITING == "numba":
+        return None
+    mod = compiled_compositing()
+    if mod is None and COMPOSITING == "compiled":
+        raise RuntimeError(f"compiled compositing kernels unavailable: {_compiled_error}")
+    return mod
+
+
+def _threads() -> int:
+    import numba
+
+    return int(numba.get_num_threads())
 
 
 def _kernels() -> Any:
@@ -105,9 +158,18 @@ class _Rasterize(torch.autograd.Function):
         last = np.zeros((height, width), np.int32)
         m2, cn, op, col = _np(means2d), _np(conics), _np(opacities), _np(colors)
         row_used = np.zeros(ids.shape[0], np.uint16)
+        # The backward must replay with the kernels that composited (same row decisions).
+        simd = _compositing()
+        if simd is not None and dch > simd.constants()["MAX_CHANNELS"]:
+            simd = None
         if ids.shape[0]:
-            kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t, last,
-                          row_used)  # fmt: skip
+            if simd is not None:
+                simd.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, out_color,
+                                final_t, last, row_used, _threads())  # fmt: skip
+            else:
+                kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t,
+                              last, row_used)  # fmt: skip
+        ctx.simd = simd
         ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last, row_used)
         ctx.size = (width, height)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, colors.dtype)
@@ -127,10 +189,16 @@ class _Rasterize(torch.autograd.Function):
         if ids.shape[0]:
             kn = _kernels()
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
-            kn.raster_bwd(
-                m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
-                _np(g_color), _np(g_alpha[..., 0]), g_isect,
-            )  # fmt: skip
+            if ctx.simd is not None:
+                ctx.simd.raster_bwd(
+                    m2, cn, op, col, offsets, ids, width, height, dch, final_t, last, row_used,
+                    _np(g_color), _np(g_alpha[..., 0]), g_isect, _threads(),
+                )  # fmt: skip
+            else:
+                kn.raster_bwd(
+                    m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
+                    _np(g_color), _np(g_alpha[..., 0]), g_isect,
+                )  # fmt: skip
             kn.reduce_isect(ids, g_isect, g_all)
         g_t = torch.from_numpy(g_all)
         d_m2, d_cn, d_op, d_col = ctx.dtypes

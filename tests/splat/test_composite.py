@@ -1,0 +1,181 @@
+"""The AVX2 compositing kernels (worker/splat/_composite.cpp) against the numba kernels they
+replace: the same image, transmittance, last index, used rows and per-pair gradients, on scenes
+that end pixels early, cut partial edge tiles and carry 1 to 5 channels; their input checks; and
+the backend's fallback to numba where they cannot run."""
+
+from __future__ import annotations
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+from tests.splat.conftest import random_scene
+from worker.splat import _cpu, constants, rasterize
+
+
+@pytest.fixture(scope="module")
+def compiled():
+    mod = _cpu.compiled_compositing()
+    if mod is None:
+        # CI builds the extension with `make install`: missing there is a failure, not a skip.
+        if os.environ.get("CI"):
+            pytest.fail(f"compiled compositing kernels unavailable: {_cpu.compiled_unavailable()}")
+        pytest.skip(f"compiled compositing kernels unavailable: {_cpu.compiled_unavailable()}")
+    return mod
+
+
+def _binned(params, width, height, model, seed=0):
+    """Projection and tile binning by the numba kernels, as rasterize_cpu does them."""
+    kn = _cpu._kernels()
+    means, quats, scales, opacities, colors = (_cpu._np(p) for p in params)
+    n = means.shape[0]
+    f = float(width) if model == "pinhole" else width / 2.4
+    vm = np.eye(4, dtype=np.float32)
+    m2, cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
+    dep, rad, rects = np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros((n, 4), np.int32)
+    kn.project_fwd(means, quats, scales, vm, f, f, width / 2, height / 2, width, height, 0.01,
+                   model == "ortho", m2, cn, dep, rad, rects)  # fmt: skip
+    tx, ty = (width + 15) // 16, (height + 15) // 16
+    offsets, ids = kn.bin_tiles(rects, dep, rad, tx * ty, tx)
+    rng = np.random.default_rng(seed)
+    g_color = rng.standard_normal((height, width, colors.shape[1])).astype(np.float32)
+    g_alpha = rng.standard_normal((height, width)).astype(np.float32)
+    return m2, cn, opacities, colors, offsets, ids, g_color, g_alpha
+
+
+def _run(impl, compiled, b, width, height, threads=2):
+    m2, cn, op, col, offsets, ids, g_color, g_alpha = b
+    dch = col.shape[1]
+    color = np.zeros((height, width, dch), np.float32)
+    final_t = np.ones((height, width), np.float32)
+    last = np.zeros((height, width), np.int32)
+    row_used = np.zeros(ids.shape[0], np.uint16)
+    g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
+    kn = _cpu._kernels()
+    if impl == "numba":
+        kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, color, final_t, last, row_used)
+        kn.raster_bwd(m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
+                      g_color, g_alpha, g_isect)  # fmt: skip
+    else:
+        compiled.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, color, final_t,
+                            last, row_used, threads)  # fmt: skip
+        compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, dch, final_t, last,
+                            row_used, g_color, g_alpha, g_isect, threads)  # fmt: skip
+    g_all = np.zeros((m2.shape[0], 6 + dch), np.float32)
+    kn.reduce_isect(ids, g_isect, g_all)
+    return color, final_t, last, row_used, g_all
+
+
+def _scene(kind, n, channels, seed):
+    means, quats, scales, opacities, colors = random_scene(n, seed)
+    if kind == "opaque":  # dense near-opaque layers: most pixels end early
+        scales = scales * 3.0
+        opacities = torch.rand(n, generator=torch.Generator().manual_seed(seed)) * 0.09 + 0.9
+    elif kind == "stacked":  # all on the axis: every centre pixel sees every Gaussian
+        means = torch.zeros(n, 3)
+        means[:, 2] = torch.linspace(3.0, 6.0, n)
+        scales = torch.full((n, 3), 0.3)
+        opacities = torch.full((n,), 0.02)
+    colors = torch.rand(n, channels, generator=torch.Generator().manual_seed(seed + 1))
+    return [means, quats, scales, opacities, colors]
+
+
+@pytest.mark.parametrize("model", ["pinhole", "ortho"])
+@pytest.mark.parametrize(
+    ("kind", "n", "channels", "size"),
+    [("translucent", 600, 3, (70, 50)), ("opaque", 800, 3, (96, 80)),
+     ("translucent", 400, 1, (33, 47)), ("translucent", 400, 5, (64, 64)),
+     ("stacked", 300, 3, (48, 48))],
+    ids=["rgb-partial-tiles", "opaque-early-stop", "gray-odd-size", "5-channel", "stacked"],
+)  # fmt: skip
+def test_compiled_kernels_match_numba(compiled, model, kind, n, channels, size):
+    width, height = size
+    b = _binned(_scene(kind, n, channels, seed=n + channels), width, height, model)
+    assert b[5].shape[0] > 0
+    want = _run("numba", compiled, b, width, height)
+    got = _run("compiled", compiled, b, width, height)
+    np.testing.assert_allclose(got[0], want[0], atol=2e-5, rtol=1e-4)
+    np.testing.assert_allclose(got[1], want[1], atol=2e-5, rtol=1e-4)
+    # last index and used rows are decisions: a T within rounding of T_EPS may flip one pixel.
+    assert (got[2] == want[2]).mean() > 0.999
+    assert (got[3] == want[3]).mean() > 0.999
+    if kind == "opaque":
+        assert (want[1] < 0.01).mean() > 0.3  # early termination was exercised
+    scale = np.abs(want[4]).max(axis=0) + 1e-12
+    rel = np.abs(got[4] - want[4]).max(axis=0) / scale
+    assert rel.max() < 2e-3, rel
+    assert np.abs(want[4]).max() > 0
+
+
+def test_thread_count_does_not_change_the_result(compiled):
+    b = _binned(_scene("translucent", 2000, 3, seed=7), 128, 96, "pinhole")
+    one = _run("compiled", compiled, b, 128, 96, threads=1)
+    two = _run("compiled", compiled, b, 128, 96, threads=2)
+    for a, c in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a, c)
+
+
+def test_compiled_constants_are_the_rasterizer_constants(compiled):
+    c = compiled.constants()
+    assert c["TILE"] == constants.TILE
+    assert c["ALPHA_MAX"] == pytest.approx(constants.ALPHA_MAX, rel=1e-7)
+    assert c["ALPHA_MIN"] == pytest.approx(constants.ALPHA_MIN, rel=1e-12)
+    assert c["T_EPS"] == pytest.approx(constants.T_EPS, rel=1e-7)
+
+
+def test_bad_arrays_are_refused_with_a_reason(compiled):
+    width = height = 32
+    m2, cn, op, col, offsets, ids, g_color, g_alpha = _binned(
+        _scene("translucent", 200, 3, seed=3), width, height, "pinhole")
+    color = np.zeros((height, width, 3), np.float32)
+    final_t = np.ones((height, width), np.float32)
+    last = np.zeros((height, width), np.int32)
+    row_used = np.zeros(ids.shape[0], np.uint16)
+
+    def fwd(**over):
+        a = dict(m2=m2, cn=cn, op=op, col=col, offsets=offsets, ids=ids, dch=3, color=color)
+        a.update(over)
+        compiled.raster_fwd(a["m2"], a["cn"], a["op"], a["col"], a["offsets"], a["ids"], width,
+                            height, a["dch"], a["color"], final_t, last, row_used, 1)  # fmt: skip
+
+    with pytest.raises(TypeError, match="colors"):
+        fwd(col=col.astype(np.float64))
+    with pytest.raises(TypeError, match="means2d"):
+        fwd(m2=np.asfortranarray(np.repeat(m2, 2, axis=1))[:, ::2])
+    with pytest.raises(ValueError, match="offsets"):
+        bad = offsets.copy()
+        bad[-1] += 1
+        fwd(offsets=bad)
+    with pytest.raises(ValueError, match="ids"):
+        bad = ids.copy()
+        bad[0] = m2.shape[0]
+        fwd(ids=bad)
+    with pytest.raises(ValueError, match="channels"):
+        fwd(dch=65)
+    with pytest.raises(TypeError, match="out_color"):
+        ro = color.copy()
+        ro.flags.writeable = False
+        fwd(color=ro)
+    fwd()
+    bad_last = last.copy()
+    bad_last[0, 0] = ids.shape[0] + 1
+    g_isect = np.empty((ids.shape[0], 9), np.float32)
+    with pytest.raises(ValueError, match="last"):
+        compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, 3, final_t, bad_last,
+                            row_used, g_color, g_alpha, g_isect, 1)  # fmt: skip
+
+
+def test_backend_falls_back_to_numba_where_the_kernels_cannot_run(monkeypatch, camera):
+    params = list(random_scene(300, 5))
+    args = (camera["viewmat"], camera["K_pinhole"], camera["width"], camera["height"])
+    want, _, _ = rasterize(*params, *args, backend="cpu")
+    monkeypatch.setattr(_cpu, "_compiled", None)
+    monkeypatch.setattr(_cpu, "_compiled_error", "this CPU lacks AVX2 or FMA")
+    monkeypatch.setattr(_cpu, "COMPOSITING", "compiled")
+    with pytest.raises(RuntimeError, match="AVX2"):
+        rasterize(*params, *args, backend="cpu")
+    monkeypatch.setattr(_cpu, "COMPOSITING", "auto")
+    got, _, _ = rasterize(*params, *args, backend="cpu")
+    torch.testing.assert_close(got, want, atol=2e-5, rtol=1e-4)

@@ -1,0 +1,648 @@
+// Compositing kernels of the CPU rasterizer with explicit AVX2: the forward and backward of
+// worker/splat/_kernels.py (raster_fwd, raster_bwd), same inputs, outputs and conventions; the
+// numba kernels stay the fallback (no AVX2/FMA, no compiler at install time).
+//
+// Why code of our own: at 256 px / 20k Gaussians 63 % (pinhole) and 52 % (ortho) of the 16-lane
+// row loops in the numba kernels composite nothing, and numba's vectoriser could not be made to
+// run shorter rows (bench/README.md, "Rasterizer"). Here a (tile, Gaussian) pair runs only the
+// 8-lane halves of the tile rows its ellipse reaches: all 16 rows are tested at once in two
+// vectors into a 32-bit mask, whose bits the pair then walks. Everything a pair's rows need
+// (logs, 1 / A) is worked out once per Gaussian, not once per tile; the backward keeps a pair's
+// gradient in registers over its half-rows and sums it once. Measured against the numba
+// kernels by bench/raster.py (bench/README.md).
+//
+// Lanes outside a row's ellipse interval have alpha < ALPHA_MIN (the interval has margins), so
+// skipping them gives what the full row gives. Arrays come through the buffer protocol (no
+// numpy headers at build time); the GIL is released while the kernels run; tiles are shared out
+// dynamically over n_threads std::threads.
+
+#define PY_SSIZE_T_CLEAN
+#include <Python.h>
+
+#include <algorithm>
+#include <atomic>
+#include <cmath>
+#include <cstdint>
+#include <cstring>
+#include <thread>
+#include <vector>
+
+namespace {
+
+constexpr int TILE = 16;
+constexpr int NPIX = TILE * TILE;
+// Must equal worker/splat/constants.py (checked from Python: constants()).
+constexpr float ALPHA_MAX = 0.99f;
+constexpr double ALPHA_MIN = 1.0 / 255.0;
+constexpr float T_EPS = 1e-4f;
+constexpr int MAX_CHANNELS = 64;  // more colour channels: the numba kernels
+
+// One Gaussian on screen with what its row intervals need (``reach``).
+struct Prep {
+    float mx, my, ca, cb, cc, op;
+    float smax_r, ia, k;  // row interval: sigma <= smax_r, 1 / A, (C - B^2 / A) / 2
+    int ok;             // op >= ALPHA_MIN
+};
+
+void prepare(const float* m2, const float* cn, const float* opa, int64_t lo, int64_t hi,
+             Prep* out) {
+    for (int64_t g = lo; g < hi; ++g) {
+        Prep& p = out[g];
+        p.mx = m2[2 * g];
+        p.my = m2[2 * g + 1];
+        p.ca = cn[3 * g];
+        p.cb = cn[3 * g + 1];
+        p.cc = cn[3 * g + 2];
+        p.op = opa[g];
+        p.ok = p.op >= ALPHA_MIN;
+        if (!p.ok) continue;
+        const double smax = std::log(p.op / ALPHA_MIN);
+        p.smax_r = static_cast<float>(smax) + 0.05f;
+        p.ia = 1.0f / p.ca;
+        p.k = 0.5f * (p.cc - p.cb * p.cb * p.ia);
+    }
+}
+
+template <typename Body>
+void parallel_for(int n, int n_threads, Body body) {
+    n_threads = std::max(1, std::min(n_threads, n));
+    if (n_threads == 1) {
+        for (int t = 0; t < n; ++t) body(t);
+        return;
+    }
+    std::atomic<int> next{0};
+    auto work = [&]() {
+        for (int t = next.fetch_add(1); t < n; t = next.fetch_add(1)) body(t);
+    };
+    std::vector<std::thread> pool;
+    pool.reserve(n_threads - 1);
+    for (int i = 1; i < n_threads; ++i) pool.emplace_back(work);
+    work();
+    for (auto& th : pool) th.join();
+}
+
+std::vector<Prep> prepare_all(const float* m2, const float* cn, const float* opa, int64_t n,
+                              int n_threads) {
+    std::vector<Prep> prep(n);
+    constexpr int64_t CHUNK = 4096;
+    const int chunks = static_cast<int>((n + CHUNK - 1) / CHUNK);
+    parallel_for(chunks, n_threads, [&](int c) {
+        prepare(m2, cn, opa, c * CHUNK, std::min(n, (c + 1) * CHUNK), prep.data());
+    });
+    return prep;
+}
+
+struct FwdArgs {
+    const Prep* prep;
+    const float* colors;
+    const int64_t* offsets;
+    const int32_t* ids;
+    int n_tiles, width, height, dch;
+    float* out_color;
+    float* out_t;
+    int32_t* out_last;
+    uint16_t* row_used;
+};
+
+struct BwdArgs {
+    const Prep* prep;
+    const float* colors;
+    const int64_t* offsets;
+    const int32_t* ids;
+    int n_tiles, width, height, dch;
+    const float* final_t;
+    const int32_t* last;
+    const uint16_t* row_used;
+    const float* g_color;
+    const float* g_alpha;
+    float* g_isect;
+};
+
+}  // namespace
+
+#if defined(__x86_64__) || defined(_M_X64)
+#include <immintrin.h>
+
+#pragma GCC push_options
+#pragma GCC target("avx2,fma")
+
+namespace {
+
+inline __m256 vset(float v) { return _mm256_set1_ps(v); }
+
+// _kernels._exp_neg, 8 lanes: exp(-s) = 2^n (1 + p(x)), n = round(-s log2 e), |x| <= 1/2.
+inline __m256 exp_neg(__m256 s) {
+    __m256 y = _mm256_mul_ps(_mm256_min_ps(s, vset(12.0f)), vset(-1.4426950408889634f));
+    __m256 n = _mm256_floor_ps(_mm256_add_ps(y, vset(0.5f)));
+    __m256 x = _mm256_sub_ps(y, n);
+    __m256 x2 = _mm256_mul_ps(x, x);
+    __m256 a = _mm256_fmadd_ps(vset(6.931472028550421e-1f), x,
+                               _mm256_mul_ps(vset(2.402264791363012e-1f), x2));
+    __m256 b = _mm256_fmadd_ps(vset(9.618437357674640e-3f), x, vset(5.550332471162809e-2f));
+    __m256 c = _mm256_fmadd_ps(vset(1.535336188319500e-4f), x, vset(1.339887440266574e-3f));
+    __m256 p = _mm256_fmadd_ps(_mm256_mul_ps(x2, x), _mm256_fmadd_ps(x2, c, b), a);
+    __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)),
+                                  23);
+    return _mm256_mul_ps(_mm256_add_ps(vset(1.0f), p), _mm256_castsi256_ps(e));
+}
+
+// 1 / x for x in [1 - ALPHA_MAX, 1]: the estimate and one Newton step (relative error ~2e-7),
+// a third of a division's cost here.
+inline __m256 recip(__m256 x) {
+    const __m256 r = _mm256_rcp_ps(x);
+    return _mm256_mul_ps(r, _mm256_fnmadd_ps(x, r, _mm256_set1_ps(2.0f)));
+}
+
+inline float hsum(__m256 v) {
+    __m128 s = _mm_add_ps(_mm256_castps256_ps128(v), _mm256_extractf128_ps(v, 1));
+    s = _mm_add_ps(s, _mm_movehl_ps(s, s));
+    s = _mm_add_ss(s, _mm_movehdup_ps(s));
+    return _mm_cvtss_f32(s);
+}
+
+// Pixel centres of a tile row's two halves (a function, not a global: a global __m256 would run
+// AVX code when the module loads, before available() is asked).
+inline void lane_centres(int x0, __m256 out[2]) {
+    const __m256 off = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
+    out[0] = _mm256_add_ps(off, vset(static_cast<float>(x0)));
+    out[1] = _mm256_add_ps(off, vset(static_cast<float>(x0 + 8)));
+}
+
+// Each bit r of a 16-bit row mask to bits 2r and 2r + 1 (both halves of row r).
+inline uint32_t spread_rows(uint32_t u) {
+    u = (u | (u << 8)) & 0x00FF00FFu;
+    u = (u | (u << 4)) & 0x0F0F0F0Fu;
+    u = (u | (u << 2)) & 0x33333333u;
+    u = (u | (u << 1)) & 0x55555555u;
+    return u | (u << 1);
+}
+
+// The tile's half-rows the ellipse {sigma <= log(op / ALPHA_MIN) + 0.05} reaches, all 16 rows
+// at once (bit 2 r + h: half h of row r), as the numba forward's per-row interval test with one
+// lane of margin either side. Rows past the footprint box of _kernels._footprint may be listed
+// (the margin is in log alpha, the box's in pixels): their alpha is below ALPHA_MIN, so they
+// composite nothing.
+inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
+    const __m256 rows_lo = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
+    uint32_t m0 = 0, m1 = 0;
+    for (int r = 0; r < 2; ++r) {
+        const __m256 pcy = _mm256_add_ps(rows_lo, vset(static_cast<float>(y0 + 8 * r)));
+        const __m256 dyr = _mm256_sub_ps(vset(p.my), pcy);
+        const __m256 rem = _mm256_fnmadd_ps(_mm256_mul_ps(vset(p.k), dyr), dyr, vset(p.smax_r));
+        const __m256 xs = _mm256_fmadd_ps(_mm256_mul_ps(vset(p.cb), dyr), vset(p.ia), vset(p.mx));
+        const __m256 hw = _mm256_add_ps(
+            _mm256_sqrt_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_mul_ps(vset(2.0f), rem), vset(p.ia)),
+                                         _mm256_setzero_ps())),
+            vset(0.5f));
+        const __m256 base = vset(static_cast<float>(x0) + 0.5f);
+        const __m256 lo = _mm256_sub_ps(_mm256_sub_ps(xs, hw), base);
+        const __m256 hi = _mm256_sub_ps(_mm256_add_ps(xs, hw), base);
+        const __m256 ok = _mm256_cmp_ps(rem, _mm256_setzero_ps(), _CMP_GE_OQ);
+        const __m256 h0 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(8.0f), _CMP_LE_OQ),
+                                                         _mm256_cmp_ps(hi, vset(-1.0f), _CMP_GE_OQ)));
+        const __m256 h1 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(16.0f), _CMP_LE_OQ),
+                                                         _mm256_cmp_ps(hi, vset(7.0f), _CMP_GE_OQ)));
+        m0 |= static_cast<uint32_t>(_mm256_movemask_ps(h0)) << (8 * r);
+        m1 |= static_cast<uint32_t>(_mm256_movemask_ps(h1)) << (8 * r);
+    }
+    return ((spread_rows(m0) & 0x55555555u) | (spread_rows(m1) & 0xAAAAAAAAu)) & row_bits;
+}
+
+// Gaussian-major forward: pairs in depth order, each over the half-rows it reaches (its
+// 32-bit mask, bits of finished rows cleared); the tile's T, colour and last index in L1 arrays.
+template <int DC>
+void fwd_tile(const FwdArgs& A, int t) {
+    const int tiles_x = (A.width + TILE - 1) / TILE;
+    const int x0 = (t % tiles_x) * TILE, y0 = (t / tiles_x) * TILE;
+    const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
+    const int dch = DC > 0 ? DC : A.dch;
+    constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
+    alignas(32) float tr[NPIX];
+    alignas(32) int32_t last[NPIX];
+    alignas(32) float acc[MAXC][NPIX];
+    for (int j = 0; j < NPIX; ++j) {
+        tr[j] = (x0 + j % TILE >= x1) ? -1.0f : 1.0f;
+        last[j] = 0;
+        for (int d = 0; d < dch; ++d) acc[d][j] = 0.0f;
+    }
+    uint32_t open = spread_rows((1u << (y1 - y0)) - 1u);  // half-rows with a pixel still open
+    for (int v = 0; v < 2 * TILE; ++v)
+        if (x0 + 8 * (v & 1) >= x1) open &= ~(1u << v);
+    const int64_t start = A.offsets[t], end = A.offsets[t + 1];
+    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
+                 amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN)),
+                 teps = vset(T_EPS);
+    __m256 pcx_h[2];
+    lane_centres(x0, pcx_h);
+    constexpr int64_t AHEAD = 8;
+    for (int64_t k = start; k < end && open; ++k) {
+        if (k + AHEAD < end) {
+            const int ga = A.ids[k + AHEAD];
+            _mm_prefetch(reinterpret_cast<const char*>(A.prep + ga), _MM_HINT_T0);
+            _mm_prefetch(reinterpret_cast<const char*>(A.colors + static_cast<int64_t>(ga) * dch),
+                         _MM_HINT_T0);
+        }
+        const int g = A.ids[k];
+        const Prep& p = A.prep[g];
+        const uint32_t m = p.ok ? reach(p, x0, y0, open) : 0;
+        if (!m) continue;
+        const float* col = A.colors + static_cast<int64_t>(g) * dch;
+        const __m256i kk = _mm256_set1_epi32(static_cast<int32_t>(k - start + 1));
+        const __m256 mx = vset(p.mx), ca = vset(p.ca), cb = vset(p.cb), op = vset(p.op);
+        __m256 cd[MAXC];
+        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
+        uint32_t used = 0, done = 0;
+        for (uint32_t r = m; r; r &= r - 1) {
+            const int v = __builtin_ctz(r);
+            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
+            const float dyf = p.my - (static_cast<float>(y0 + ly) + 0.5f);
+            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]);
+            const __m256 sigma = _mm256_fmadd_ps(
+                half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
+                _mm256_mul_ps(_mm256_mul_ps(cb, vset(dyf)), dx));
+            const __m256 a =
+                _mm256_min_ps(amax, _mm256_mul_ps(op, exp_neg(_mm256_max_ps(sigma, zero))));
+            const __m256 t_old = _mm256_load_ps(tr + j);
+            const __m256 t_new = _mm256_mul_ps(t_old, _mm256_sub_ps(one, a));
+            const __m256 live = _mm256_and_ps(
+                _mm256_and_ps(_mm256_cmp_ps(sigma, zero, _CMP_GE_OQ),
+                              _mm256_cmp_ps(a, amin, _CMP_GE_OQ)),
+                _mm256_cmp_ps(t_old, zero, _CMP_GT_OQ));
+            const __m256 below = _mm256_cmp_ps(t_new, teps, _CMP_LT_OQ);
+            const __m256 term = _mm256_and_ps(live, below);
+            const __m256 use = _mm256_andnot_ps(below, live);
+            const __m256 t_st = _mm256_blendv_ps(
+                _mm256_blendv_ps(t_old, _mm256_sub_ps(zero, t_old), term), t_new, use);
+            _mm256_store_ps(tr + j, t_st);
+            __m256i* lp = reinterpret_cast<__m256i*>(last + j);
+            _mm256_store_si256(lp, _mm256_blendv_epi8(_mm256_load_si256(lp), kk,
+                                                      _mm256_castps_si256(use)));
+            const __m256 w = _mm256_and_ps(_mm256_mul_ps(a, t_old), use);
+            for (int d = 0; d < dch; ++d)
+                _mm256_store_ps(acc[d] + j, _mm256_fmadd_ps(w, cd[d], _mm256_load_ps(acc[d] + j)));
+            used |= static_cast<uint32_t>(_mm256_movemask_ps(use) != 0) << ly;
+            done |= static_cast<uint32_t>(
+                        _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
+        }
+        A.row_used[k] |= static_cast<uint16_t>(used);
+        open &= ~done;
+    }
+    for (int py = y0; py < y1; ++py) {
+        for (int px = x0; px < x1; ++px) {
+            const int j = (py - y0) * TILE + px - x0;
+            const int64_t o = static_cast<int64_t>(py) * A.width + px;
+            A.out_t[o] = std::fabs(tr[j]);
+            A.out_last[o] = last[j];
+            for (int d = 0; d < dch; ++d) A.out_color[o * dch + d] = acc[d][j];
+        }
+    }
+}
+
+// Sums of 8 vectors, lane i of the result = sum of the lanes of v[i].
+inline __m256 sum8(const __m256 v[8]) {
+    const __m256 t0 = _mm256_hadd_ps(v[0], v[1]), t1 = _mm256_hadd_ps(v[2], v[3]);
+    const __m256 t2 = _mm256_hadd_ps(v[4], v[5]), t3 = _mm256_hadd_ps(v[6], v[7]);
+    const __m256 u0 = _mm256_hadd_ps(t0, t1), u1 = _mm256_hadd_ps(t2, t3);
+    return _mm256_add_ps(_mm256_permute2f128_ps(u0, u1, 0x20),
+                         _mm256_permute2f128_ps(u0, u1, 0x31));
+}
+
+// Back to front, Gaussian-major: each pair's gradient stays in registers over the half-rows it
+// reaches and is summed once (per half-row sums cost more than the compositing); the tile's T
+// and colour-behind live in L1 arrays between pairs. T is rebuilt by division.
+template <int DC>
+void bwd_tile(const BwdArgs& A, int t) {
+    const int64_t start = A.offsets[t], end = A.offsets[t + 1];
+    if (end == start) return;
+    const int tiles_x = (A.width + TILE - 1) / TILE;
+    const int x0 = (t % tiles_x) * TILE, y0 = (t / tiles_x) * TILE;
+    const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
+    const int dch = DC > 0 ? DC : A.dch, gw = 6 + dch;
+    constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
+    alignas(32) float tcur[NPIX];
+    alignas(32) float tg[NPIX];  // dL/dalpha_final * T_final
+    alignas(32) int32_t nlast[NPIX];
+    alignas(32) float rest[MAXC][NPIX];
+    alignas(32) float gc[MAXC][NPIX];
+    int kmax = 0;
+    for (int j = 0; j < NPIX; ++j) {
+        const int ly = j / TILE, lx = j % TILE;
+        const bool in = x0 + lx < x1 && y0 + ly < y1;
+        const int64_t o = static_cast<int64_t>(y0 + ly) * A.width + x0 + lx;
+        tcur[j] = in ? A.final_t[o] : 1.0f;
+        tg[j] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
+        nlast[j] = in ? A.last[o] : 0;
+        kmax = std::max(kmax, static_cast<int>(nlast[j]));
+        for (int d = 0; d < dch; ++d) {
+            rest[d][j] = 0.0f;
+            gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
+        }
+    }
+    const uint32_t row_bits = spread_rows((1u << (y1 - y0)) - 1u);
+    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
+                 amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN));
+    __m256 pcx_h[2];
+    lane_centres(x0, pcx_h);
+    constexpr int AHEAD = 8;
+    for (int kk = kmax - 1; kk >= 0; --kk) {
+        const int64_t k = start + kk;
+        float* out = A.g_isect + k * gw;
+        if (kk >= AHEAD) {
+            const int ga = A.ids[k - AHEAD];
+            _mm_prefetch(reinterpret_cast<const char*>(A.prep + ga), _MM_HINT_T0);
+            _mm_prefetch(reinterpret_cast<const char*>(A.colors + static_cast<int64_t>(ga) * dch),
+                         _MM_HINT_T0);
+        }
+        const int g = A.ids[k];
+        const Prep& p = A.prep[g];
+        const uint32_t m =
+            p.ok && A.row_used[k] ? reach(p, x0, y0, row_bits) & spread_rows(A.row_used[k]) : 0;
+        if (!m) {
+            std::fill(out, out + gw, 0.0f);
+            continue;
+        }
+        const float* col = A.colors + static_cast<int64_t>(g) * dch;
+        const __m256 mx = vset(p.mx), ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc),
+                     op = vset(p.op);
+        const __m256i kkv = _mm256_set1_epi32(kk);
+        __m256 acc[6 + MAXC];
+        for (int i = 0; i < gw; ++i) acc[i] = zero;
+        __m256 cd[MAXC];
+        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
+        for (uint32_t r = m; r; r &= r - 1) {
+            const int v = __builtin_ctz(r);
+            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
+            const float dyf = p.my - (static_cast<float>(y0 + ly) + 0.5f);
+            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]), dy = vset(dyf);
+            const __m256 sigma = _mm256_fmadd_ps(
+                half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
+                _mm256_mul_ps(_mm256_mul_ps(cb, dy), dx));
+            const __m256 gauss = exp_neg(_mm256_max_ps(sigma, zero));
+            const __m256 a_raw = _mm256_min_ps(amax, _mm256_mul_ps(op, gauss));
+            const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
+            const __m256 live = _mm256_and_ps(
+                _mm256_castsi256_ps(_mm256_cmpgt_epi32(nl, kkv)),
+                _mm256_and_ps(_mm256_cmp_ps(sigma, zero, _CMP_GE_OQ),
+                              _mm256_cmp_ps(a_raw, amin, _CMP_GE_OQ)));
+            const __m256 a = _mm256_and_ps(a_raw, live);
+            const __m256 one_a = _mm256_sub_ps(one, a);
+            const __m256 inv = recip(one_a);
+            const __m256 t_k = _mm256_mul_ps(_mm256_load_ps(tcur + j), inv);
+            _mm256_store_ps(tcur + j, t_k);
+            const __m256 wgt = _mm256_mul_ps(a, t_k);
+            __m256 da = _mm256_and_ps(_mm256_mul_ps(_mm256_load_ps(tg + j), inv), live);
+            for (int d = 0; d < dch; ++d) {
+                const __m256 gcd = _mm256_load_ps(gc[d] + j);
+                const __m256 rd = _mm256_load_ps(rest[d] + j);
+                acc[6 + d] = _mm256_fmadd_ps(wgt, gcd, acc[6 + d]);
+                da = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_sub_ps(cd[d], rd), gcd), t_k, da);
+                _mm256_store_ps(rest[d] + j, _mm256_fmadd_ps(a, cd[d], _mm256_mul_ps(one_a, rd)));
+            }
+            // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead).
+            const __m256 open = _mm256_and_ps(_mm256_cmp_ps(a, zero, _CMP_GT_OQ),
+                                              _mm256_cmp_ps(a, amax, _CMP_LT_OQ));
+            const __m256 dl_da = _mm256_and_ps(da, open);
+            const __m256 dl_ds = _mm256_sub_ps(zero, _mm256_mul_ps(dl_da, a));
+            const __m256 hds = _mm256_mul_ps(half, dl_ds);
+            acc[0] = _mm256_fmadd_ps(dl_ds, _mm256_fmadd_ps(ca, dx, _mm256_mul_ps(cb, dy)), acc[0]);
+            acc[1] = _mm256_fmadd_ps(dl_ds, _mm256_fmadd_ps(cb, dx, _mm256_mul_ps(cc, dy)), acc[1]);
+            acc[2] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dx), dx, acc[2]);
+            acc[3] = _mm256_fmadd_ps(_mm256_mul_ps(dl_ds, dx), dy, acc[3]);
+            acc[4] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dy), dy, acc[4]);
+            acc[5] = _mm256_fmadd_ps(dl_da, gauss, acc[5]);
+        }
+        if (gw >= 8) {
+            _mm256_storeu_ps(out, sum8(acc));
+            for (int i = 8; i < gw; ++i) out[i] = hsum(acc[i]);
+        } else {
+            for (int i = 0; i < gw; ++i) out[i] = hsum(acc[i]);
+        }
+    }
+    // Pairs past the deepest contributor of the tile got no contribution.
+    std::fill(A.g_isect + (start + kmax) * gw, A.g_isect + end * gw, 0.0f);
+}
+
+void raster_fwd_avx2(const FwdArgs& A, int n_threads) {
+    const bool rgb = A.dch == 3;
+    parallel_for(A.n_tiles, n_threads, [&](int t) {
+        if (rgb)
+            fwd_tile<3>(A, t);
+        else
+            fwd_tile<0>(A, t);
+    });
+}
+
+void raster_bwd_avx2(const BwdArgs& A, int n_threads) {
+    const bool rgb = A.dch == 3;
+    parallel_for(A.n_tiles, n_threads, [&](int t) {
+        if (rgb)
+            bwd_tile<3>(A, t);
+        else
+            bwd_tile<0>(A, t);
+    });
+}
+
+}  // namespace
+
+#pragma GCC pop_options
+
+static bool cpu_ok() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+#else
+namespace {
+void raster_fwd_avx2(const FwdArgs&, int) {}
+void raster_bwd_avx2(const BwdArgs&, int) {}
+}  // namespace
+static bool cpu_ok() { return false; }
+#endif
+
+// ---- Python glue: buffers checked for item size, contiguity, writability and length. ----
+
+namespace {
+
+struct Buf {
+    Py_buffer view{};
+    bool held = false;
+    ~Buf() {
+        if (held) PyBuffer_Release(&view);
+    }
+};
+
+bool get_buf(PyObject* obj, Buf& b, const char* name, Py_ssize_t itemsize, const char* kinds,
+             bool writable, Py_ssize_t min_items) {
+    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
+    if (PyObject_GetBuffer(obj, &b.view, flags) != 0) {
+        PyErr_Format(PyExc_TypeError, "%s: needs a C-contiguous%s array", name,
+                     writable ? " writable" : "");
+        return false;
+    }
+    b.held = true;
+    const char* fmt = b.view.format ? b.view.format : "B";
+    char code = fmt[std::strlen(fmt) - 1];
+    if (b.view.itemsize != itemsize || std::strchr(kinds, code) == nullptr) {
+        PyErr_Format(PyExc_TypeError, "%s: item type '%s' of %zd bytes, want %zd-byte [%s]", name,
+                     fmt, b.view.itemsize, itemsize, kinds);
+        return false;
+    }
+    if (b.view.len / itemsize < min_items) {
+        PyErr_Format(PyExc_ValueError, "%s: %zd items, needs at least %zd", name,
+                     b.view.len / itemsize, min_items);
+        return false;
+    }
+    return true;
+}
+
+template <typename T>
+T* ptr(Buf& b) {
+    return static_cast<T*>(b.view.buf);
+}
+
+// Shared checks of the two kernels' common inputs; fills the geometry of the call.
+struct Common {
+    Buf m2, cn, op, col, offsets, ids;
+    Py_ssize_t n = 0, n_isect = 0;
+    int n_tiles = 0, dch = 0;
+};
+
+bool common(Common& c, PyObject* m2, PyObject* cn, PyObject* op, PyObject* col, PyObject* off,
+            PyObject* ids, int width, int height, int dch) {
+    if (!cpu_ok()) {
+        PyErr_SetString(PyExc_RuntimeError, "this CPU lacks AVX2/FMA: use the numba kernels");
+        return false;
+    }
+    if (width <= 0 || height <= 0 || dch <= 0 || dch > MAX_CHANNELS) {
+        PyErr_Format(PyExc_ValueError, "width, height must be positive, channels 1..%d",
+                     MAX_CHANNELS);
+        return false;
+    }
+    const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
+    c.n_tiles = tiles_x * tiles_y;
+    c.dch = dch;
+    if (!get_buf(op, c.op, "opacities", 4, "f", false, 0)) return false;
+    c.n = c.op.view.len / 4;
+    if (!get_buf(m2, c.m2, "means2d", 4, "f", false, 2 * c.n) ||
+        !get_buf(cn, c.cn, "conics", 4, "f", false, 3 * c.n) ||
+        !get_buf(col, c.col, "colors", 4, "f", false, dch * c.n) ||
+        !get_buf(off, c.offsets, "offsets", 8, "lqLQ", false, c.n_tiles + 1) ||
+        !get_buf(ids, c.ids, "ids", 4, "i", false, 0))
+        return false;
+    c.n_isect = c.ids.view.len / 4;
+    const int64_t* o = ptr<int64_t>(c.offsets);
+    const int32_t* id = ptr<int32_t>(c.ids);
+    if (o[0] != 0 || o[c.n_tiles] != c.n_isect) {
+        PyErr_SetString(PyExc_ValueError, "offsets must run from 0 to len(ids)");
+        return false;
+    }
+    for (int t = 0; t < c.n_tiles; ++t) {
+        if (o[t + 1] < o[t]) {
+            PyErr_SetString(PyExc_ValueError, "offsets must not decrease");
+            return false;
+        }
+    }
+    for (Py_ssize_t k = 0; k < c.n_isect; ++k) {
+        if (id[k] < 0 || id[k] >= c.n) {
+            PyErr_SetString(PyExc_ValueError, "ids must index the Gaussians");
+            return false;
+        }
+    }
+    return true;
+}
+
+PyObject* py_raster_fwd(PyObject*, PyObject* args) {
+    PyObject *m2, *cn, *op, *col, *off, *ids, *oc, *ot, *ol, *ru;
+    int width, height, dch, n_threads;
+    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOi", &m2, &cn, &op, &col, &off, &ids, &width,
+                          &height, &dch, &oc, &ot, &ol, &ru, &n_threads))
+        return nullptr;
+    Common c;
+    if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
+    const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
+    Buf b_oc, b_ot, b_ol, b_ru;
+    if (!get_buf(oc, b_oc, "out_color", 4, "f", true, npx * dch) ||
+        !get_buf(ot, b_ot, "out_t", 4, "f", true, npx) ||
+        !get_buf(ol, b_ol, "out_last", 4, "i", true, npx) ||
+        !get_buf(ru, b_ru, "row_used", 2, "H", true, c.n_isect))
+        return nullptr;
+    FwdArgs A{nullptr, ptr<float>(c.col),
+              ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
+              ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint16_t>(b_ru)};
+    Py_BEGIN_ALLOW_THREADS
+    const std::vector<Prep> prep =
+        prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
+    A.prep = prep.data();
+    raster_fwd_avx2(A, n_threads);
+    Py_END_ALLOW_THREADS
+    Py_RETURN_NONE;
+}
+
+PyObject* py_raster_bwd(PyObject*, PyObject* args) {
+    PyObject *m2, *cn, *op, *col, *off, *ids, *ft, *lst, *ru, *gcol, *galpha, *gis;
+    int width, height, dch, n_threads;
+    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOOOi", &m2, &cn, &op, &col, &off, &ids, &width,
+                          &height, &dch, &ft, &lst, &ru, &gcol, &galpha, &gis, &n_threads))
+        return nullptr;
+    Common c;
+    if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
+    const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
+    Buf b_ft, b_l, b_ru, b_gc, b_ga, b_gi;
+    if (!get_buf(ft, b_ft, "final_t", 4, "f", false, npx) ||
+        !get_buf(lst, b_l, "last", 4, "i", false, npx) ||
+        !get_buf(ru, b_ru, "row_used", 2, "H", false, c.n_isect) ||
+        !get_buf(gcol, b_gc, "g_color", 4, "f", false, npx * dch) ||
+        !get_buf(galpha, b_ga, "g_alpha", 4, "f", false, npx) ||
+        !get_buf(gis, b_gi, "g_isect", 4, "f", true, c.n_isect * (6 + dch)))
+        return nullptr;
+    const int32_t* l = ptr<int32_t>(b_l);
+    const int64_t* o = ptr<int64_t>(c.offsets);
+    const int tiles_x = (width + TILE - 1) / TILE;
+    // last[] indexes into its tile's pairs: out of range would read past the tile.
+    for (int py = 0; py < height; ++py) {
+        for (int px = 0; px < width; ++px) {
+            const int t = (py / TILE) * tiles_x + px / TILE;
+            const int32_t v = l[static_cast<int64_t>(py) * width + px];
+            if (v < 0 || v > o[t + 1] - o[t]) {
+                PyErr_SetString(PyExc_ValueError, "last: index outside its tile's pairs");
+                return nullptr;
+            }
+        }
+    }
+    BwdArgs A{nullptr, ptr<float>(c.col),
+              ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
+              ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint16_t>(b_ru), ptr<float>(b_gc),
+              ptr<float>(b_ga), ptr<float>(b_gi)};
+    Py_BEGIN_ALLOW_THREADS
+    const std::vector<Prep> prep =
+        prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
+    A.prep = prep.data();
+    raster_bwd_avx2(A, n_threads);
+    Py_END_ALLOW_THREADS
+    Py_RETURN_NONE;
+}
+
+PyObject* py_available(PyObject*, PyObject*) { return PyBool_FromLong(cpu_ok()); }
+
+PyObject* py_constants(PyObject*, PyObject*) {
+    return Py_BuildValue("{s:i,s:i,s:d,s:d,s:d}", "TILE", TILE, "MAX_CHANNELS", MAX_CHANNELS,
+                         "ALPHA_MAX",
+                         static_cast<double>(ALPHA_MAX), "ALPHA_MIN", ALPHA_MIN, "T_EPS",
+                         static_cast<double>(T_EPS));
+}
+
+PyMethodDef methods[] = {
+    {"raster_fwd", py_raster_fwd, METH_VARARGS,
+     "raster_fwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
+     "out_color, out_t, out_last, row_used, n_threads): _kernels.raster_fwd with AVX2."},
+    {"raster_bwd", py_raster_bwd, METH_VARARGS,
+     "raster_bwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
+     "final_t, last, row_used, g_color, g_alpha, g_isect, n_threads): _kernels.raster_bwd "
+     "with AVX2."},
+    {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
+    {"constants", py_constants, METH_NOARGS, "The thresholds compiled in (checked by a test)."},
+    {nullptr, nullptr, 0, nullptr}};
+
+PyModuleDef module = {PyModuleDef_HEAD_INIT, "_composite",
+                      "AVX2 compositing kernels of the CPU rasterizer.", -1, methods,
+                      nullptr, nullptr, nullptr, nullptr};
+
+}  // namespace
+
+PyMODINIT_FUNC PyInit__composite() { return PyModule_Create(&module); }
