@@ -1,4 +1,8 @@
-"""Benchmark: rasterize forward+backward, compiled CPU backend vs the naive pure-PyTorch reference.
+"""Benchmark: rasterize forward+backward, the CPU backend vs the naive pure-PyTorch reference.
+
+The CPU backend's compositing runs in numba or in the AVX2 kernels (``_composite.cpp``); the main
+table times both, interleaved, with the reference in the same run: ``compiled`` is what a query
+uses where the extension was built, ``numba`` the fallback.
 
 Scene ("box", the main table): N random anisotropic Gaussians in a 2.4 x 2.4 x 2 box 3..5 units
 in front of the camera (scales 0.01..0.05, opacities 0.1..1, random rotations and colours).
@@ -90,7 +94,11 @@ def camera(size: int, model: str) -> torch.Tensor:
 
 
 def time_fwd_bwd(params: list[torch.Tensor], K: torch.Tensor, size: int, model: str,
-                 backend: str, reps: int) -> tuple[float, int]:  # fmt: skip
+                 backend: str, reps: int,
+                 compositing: str = "auto") -> tuple[float, int]:  # fmt: skip
+    from worker.splat import _cpu
+
+    _cpu.COMPOSITING = compositing  # type: ignore[assignment]
     leaves = [p.clone().requires_grad_(True) for p in params]
     w = torch.rand(size, size, 3, generator=torch.Generator().manual_seed(1))
     times = []
@@ -108,13 +116,16 @@ def time_fwd_bwd(params: list[torch.Tensor], K: torch.Tensor, size: int, model: 
 
 
 def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: str,
-                reps: int) -> dict[str, float]:
-    """Median ms of each stage of the compiled backend, called as rasterize_cpu calls them."""
+                reps: int, compositing: str = "numba") -> dict[str, float]:
+    """Median ms of each stage of the CPU backend, called as rasterize_cpu calls them."""
+    import numba
     import numpy as np
 
     from worker.splat import _cpu
 
     kn = _cpu._kernels()
+    simd = _cpu.compiled_compositing() if compositing == "compiled" else None
+    threads = numba.get_num_threads()
     means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
     n, ortho = means.shape[0], model == "ortho"
     fx, fy, cx, cy = _cpu._intrinsics(K)
@@ -141,12 +152,21 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
         color = np.zeros((size, size, 3), np.float32)
         final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
         row_used = np.zeros(ids.shape[0], np.uint16)
-        t = time.perf_counter()
-        kn.raster_fwd(m2, cn, op, col, offsets, ids, size, size, color, final_t, last, row_used)
-        t = tick("forward", t)
         g_isect = np.empty((ids.shape[0], 9), np.float32)
-        kn.raster_bwd(m2, cn, op, col, offsets, ids, size, size, final_t, last, row_used, w,
-                      np.ones((size, size), np.float32), g_isect)  # fmt: skip
+        ones = np.ones((size, size), np.float32)
+        t = time.perf_counter()
+        if simd is None:
+            kn.raster_fwd(m2, cn, op, col, offsets, ids, size, size, color, final_t, last,
+                          row_used)  # fmt: skip
+            t = tick("forward", t)
+            kn.raster_bwd(m2, cn, op, col, offsets, ids, size, size, final_t, last, row_used, w,
+                          ones, g_isect)  # fmt: skip
+        else:
+            simd.raster_fwd(m2, cn, op, col, offsets, ids, size, size, 3, color, final_t, last,
+                            row_used, threads)  # fmt: skip
+            t = tick("forward", t)
+            simd.raster_bwd(m2, cn, op, col, offsets, ids, size, size, 3, final_t, last,
+                            row_used, w, ones, g_isect, threads)  # fmt: skip
         t = tick("backward", t)
         g_all = np.zeros((n, 9), np.float32)
         kn.reduce_isect(ids, g_isect, g_all)
@@ -158,7 +178,7 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
                        gm, gq, gs)  # fmt: skip
         tick("project bwd", t)
     med = {k: statistics.median(v) for k, v in out.items()}
-    total, _ = time_fwd_bwd(params, K, size, model, "cpu", reps)
+    total, _ = time_fwd_bwd(params, K, size, model, "cpu", reps, compositing)
     med["glue"] = max(0.0, 1e3 * total - sum(med.values()))
     med["total"] = 1e3 * total
     med["pairs"] = float(ids.shape[0])
@@ -207,8 +227,8 @@ def lane_use(params: list[torch.Tensor], K: torch.Tensor, size: int,
 def _extras(args: argparse.Namespace, size: int, n: int) -> None:
     """The --layouts, --stages and --lanes tables."""
     if args.layouts:
-        print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, numba threads "
-              f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
+        print(f"\nadversarial layouts, {size}x{size}, {n} Gaussians, {args.compositing[-1]} "
+              f"compositing, threads {args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
         print("| layout | camera | Gaussians | tile pairs | cpu (ms) | torch ref (ms) "
               "| ref / cpu |")
         print("|---|---|---:|---:|---:|---:|---:|")
@@ -216,7 +236,8 @@ def _extras(args: argparse.Namespace, size: int, n: int) -> None:
             nl = n // COUNT_DIVISOR.get(name, 1)
             for model in ("pinhole", "ortho"):
                 params, K = layout(name, nl, model), camera(size, model)
-                dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
+                dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps,
+                                           args.compositing[-1])
                 t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
                 print(f"| {name} | {model} | {nl} | {n_isect} | {1e3 * dt:.1f} | "
                       f"{1e3 * t_ref:.0f} | {t_ref / dt:.0f}x |", flush=True)
@@ -224,16 +245,18 @@ def _extras(args: argparse.Namespace, size: int, n: int) -> None:
         names = ("project", "bin+sort", "forward", "backward", "reduce", "project bwd", "glue")
         print(f"\nstages (median ms), {size}x{size}, {n} Gaussians, numba threads "
               f"{args.threads[-1]} (load {os.getloadavg()[0]:.1f})")
-        print("| layout | camera | Gaussians | tile pairs | " + " | ".join(names) + " | total |")
-        print("|---|---|---:|---:|" + "---:|" * (len(names) + 1))
+        print("| layout | camera | compositing | Gaussians | tile pairs | " + " | ".join(names)
+              + " | total |")
+        print("|---|---|---|---:|---:|" + "---:|" * (len(names) + 1))
         for name in LAYOUTS if args.layouts else ("box",):
             nl = n // COUNT_DIVISOR.get(name, 1)
             for model in ("pinhole", "ortho"):
-                st = time_stages(layout(name, nl, model), camera(size, model), size, model,
-                                 args.reps)
-                print(f"| {name} | {model} | {nl} | {st['pairs']:.0f} | "
-                      + " | ".join(f"{st[k]:.1f}" for k in names) + f" | {st['total']:.1f} |",
-                      flush=True)
+                for comp in args.compositing:
+                    st = time_stages(layout(name, nl, model), camera(size, model), size, model,
+                                     args.reps, comp)
+                    print(f"| {name} | {model} | {comp} | {nl} | {st['pairs']:.0f} | "
+                          + " | ".join(f"{st[k]:.1f}" for k in names)
+                          + f" | {st['total']:.1f} |", flush=True)
     if args.lanes:
         print(f"\nlane use, box scene, {size}x{size}, {n} Gaussians (rows with a useful lane; "
               "16 lanes run per row)")
@@ -250,7 +273,10 @@ def main() -> None:
     ap.add_argument("--sizes", type=int, nargs="+", default=[128, 256])
     ap.add_argument("--counts", type=int, nargs="+", default=[5000, 20000, 50000])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
-                    help="numba thread counts to time the compiled backend with")
+                    help="thread counts (numba's, and the compiled kernels') to time with")
+    ap.add_argument("--compositing", nargs="+", choices=("numba", "compiled"),
+                    default=["numba", "compiled"],
+                    help="compositing kernels to time, interleaved (the last one for --layouts)")
     ap.add_argument("--layouts", action="store_true",
                     help="also time the adversarial layouts at the first size and the "
                          "--layout-count, each as a ratio to the reference")
@@ -269,30 +295,41 @@ def main() -> None:
     torch.set_num_threads(1)
 
     load0 = os.getloadavg()[0]
-    warm = scene(500)
-    for model in ("pinhole", "ortho"):  # compile (or load from cache) before timing
-        time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1)
+    warm = scene(500)  # compile (or load from cache) before timing
 
+    from worker.splat import _cpu
+
+    if "compiled" in args.compositing and _cpu.compiled_compositing() is None:
+        raise SystemExit(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+    for comp in args.compositing:
+        for model in ("pinhole", "ortho"):
+            time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1, comp)
     print(f"cpus: {os.cpu_count()}, torch threads: 1, load average at start: {load0:.1f}")
-    head = "".join(f" cpu {t}T (ms) |" for t in args.threads)
-    ratio = "".join(f" speed-up {t}T |" for t in args.threads)
-    print(f"| camera | size | Gaussians | tile pairs |{head} torch ref (ms) |{ratio}")
-    print("|---|---:|---:|---:|" + "---:|" * (2 * len(args.threads) + 1))
+    cols = [(c, t) for t in args.threads for c in args.compositing]
+    head = "".join(f" {c} {t}T (ms) |" for c, t in cols)
+    ratio = "".join(f" ref / {c} {t}T |" for c, t in cols)
+    base = "numba" in args.compositing and "compiled" in args.compositing
+    gain = "".join(f" numba / compiled {t}T |" for t in args.threads) if base else ""
+    n_cols = len(cols) * 2 + 1 + (len(args.threads) if base else 0)
+    print(f"| camera | size | Gaussians | tile pairs |{head} torch ref (ms) |{ratio}{gain}")
+    print("|---|---:|---:|---:|" + "---:|" * n_cols)
     for model in ("pinhole", "ortho") if not args.skip_table else ():
         for size in args.sizes:
             K = camera(size, model)
             for n in args.counts:
                 params = scene(n)
-                t_cpu = []
-                for t in args.threads:
+                t_cpu = {}
+                for c, t in cols:
                     numba.set_num_threads(t)
-                    dt, n_isect = time_fwd_bwd(params, K, size, model, "cpu", args.reps)
-                    t_cpu.append(dt)
+                    t_cpu[c, t], n_isect = time_fwd_bwd(params, K, size, model, "cpu",
+                                                        args.reps, c)
                 t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
-                cells = "".join(f" {1e3 * t:.1f} |" for t in t_cpu)
-                ratios = "".join(f" {t_ref / t:.0f}x |" for t in t_cpu)
-                print(f"| {model} | {size} | {n} | {n_isect} |{cells} {1e3 * t_ref:.0f} |{ratios}",
-                      flush=True)  # fmt: skip
+                cells = "".join(f" {1e3 * t_cpu[k]:.1f} |" for k in cols)
+                ratios = "".join(f" {t_ref / t_cpu[k]:.0f}x |" for k in cols)
+                gains = "".join(f" {t_cpu['numba', t] / t_cpu['compiled', t]:.2f}x |"
+                                for t in args.threads) if base else ""
+                print(f"| {model} | {size} | {n} | {n_isect} |{cells} {1e3 * t_ref:.0f} |"
+                      f"{ratios}{gains}", flush=True)  # fmt: skip
     size, n = args.sizes[-1], args.layout_count
     numba.set_num_threads(args.threads[-1])
     _extras(args, size, n)

@@ -7,6 +7,7 @@ the compiled rasterizer from 30 oblique cameras on a ring (height 1.4, radius 2.
 points sampled on the true surfaces with 5 mm position noise and noisy colours.
 
     python bench/train.py [--iterations 2000] [--size 256] [--max-gaussians N]
+    python bench/train.py --iterations 400 --compositing numba compiled   # both, same run
 """
 
 from __future__ import annotations
@@ -129,7 +130,12 @@ def main() -> None:
     ap.add_argument("--save", help="write the trained model to this .ply")
     ap.add_argument("--max-gaussians", type=int, default=None,
                     help="Gaussian budget (default: the trainer's per-pixel default)")  # fmt: skip
+    ap.add_argument("--compositing", nargs="+", choices=("auto", "numba", "compiled"),
+                    default=["auto"],
+                    help="the CPU backend's compositing kernels; several: one training each, "
+                         "from the same start, in this order")  # fmt: skip
     args = ap.parse_args()
+    from worker.splat import _cpu
 
     torch.manual_seed(0)
     load0 = os.getloadavg()[0]
@@ -147,43 +153,50 @@ def main() -> None:
 
     cfg = TrainConfig(iterations=args.iterations, sh_degree=args.sh_degree,
                       background=(0.6, 0.7, 0.85), max_gaussians=args.max_gaussians)  # fmt: skip
-    log: list[tuple[int, float, int]] = []
     every = max(1, args.iterations // 10)
-    t0 = time.perf_counter()
-    c0 = time.process_time()
-    model = train(
-        train_views,
-        init,
-        cfg,
-        progress=lambda i, loss, n: log.append((i, loss, n)) if i % every == 0 else None,
-    )
-    t_train = time.perf_counter() - t0
-    cpu_train = time.process_time() - c0
-    if args.save:
-        model.save_ply(args.save)
-
     bg = torch.tensor([0.6, 0.7, 0.85])
     with torch.no_grad():
-        scores = [psnr(model.render(v.viewmat, v.K, v.width, v.height, background=bg)[0],
-                       torch.as_tensor(v.image)) for v in test_views]  # fmt: skip
         init_scores = [psnr(init.render(v.viewmat, v.K, v.width, v.height, background=bg)[0],
                             torch.as_tensor(v.image)) for v in test_views]  # fmt: skip
+    rows = []
+    for comp in args.compositing:
+        _cpu.COMPOSITING = comp
+        log: list[tuple[int, float, int]] = []
+        torch.manual_seed(0)
+        t0 = time.perf_counter()
+        c0 = time.process_time()
+        model = train(
+            train_views,
+            init,
+            cfg,
+            progress=lambda i, loss, n, log=log: log.append((i, loss, n)) if i % every == 0
+            else None,
+        )
+        t_train = time.perf_counter() - t0
+        cpu_train = time.process_time() - c0
+        if args.save:
+            model.save_ply(args.save)
+        with torch.no_grad():
+            scores = [psnr(model.render(v.viewmat, v.K, v.width, v.height, background=bg)[0],
+                           torch.as_tensor(v.image)) for v in test_views]  # fmt: skip
+        print(f"compositing {comp}: {'iter':>6} {'loss':>8} {'gaussians':>10}")
+        for i, loss, n in log:
+            print(f"{i:>6} {loss:>8.4f} {n:>10}")
+        rows.append((comp, t_train, cpu_train, model.num_gaussians, float(np.mean(scores))))
 
     print(f"scene: {scene['means'].shape[0]} ground-truth Gaussians, {args.views} train + 6 "
           f"held-out views at {args.size}x{args.size} (rendered in {t_gt:.1f} s)")  # fmt: skip
-    print(f"{'iter':>6} {'loss':>8} {'gaussians':>10}")
-    for i, loss, n in log:
-        print(f"{i:>6} {loss:>8.4f} {n:>10}")
-    print()
     # CPU time (all threads) is reported too: on a shared machine wall time includes waiting.
     print(f"load average: {load0:.1f} at start, {os.getloadavg()[0]:.1f} at end")
     budget = resolve_max_gaussians(cfg, train_views)
-    print("| iterations | budget | wall (s) | ms/iter | CPU (s) | final Gaussians "
+    print("| compositing | iterations | budget | wall (s) | ms/iter | CPU (s) | final Gaussians "
           "| held-out PSNR (dB) | init PSNR |")  # fmt: skip
-    print("|---:|---:|---:|---:|---:|---:|---:|---:|")
-    print(f"| {args.iterations} | {budget} | {t_train:.1f} | {1e3 * t_train / args.iterations:.1f}"
-          f" | {cpu_train:.1f} | {model.num_gaussians} | {np.mean(scores):.2f} | "
-          f"{np.mean(init_scores):.2f} |")  # fmt: skip
+    print("|---|---:|---:|---:|---:|---:|---:|---:|---:|")
+    for comp, t_train, cpu_train, n_final, score in rows:
+        print(f"| {comp} | {args.iterations} | {budget} | {t_train:.1f} | "
+              f"{1e3 * t_train / args.iterations:.1f} | {cpu_train:.1f} | {n_final} | "
+              f"{score:.2f} | {np.mean(init_scores):.2f} |")  # fmt: skip
+
 
 if __name__ == "__main__":
     main()

@@ -339,6 +339,15 @@ void bwd_tile(const BwdArgs& A, int t) {
         }
     }
     const uint32_t row_bits = spread_rows((1u << (y1 - y0)) - 1u);
+    // Deepest pair any pixel of each half-row composited: a pair behind it is skipped there.
+    alignas(32) int32_t hmax[2 * TILE];
+    for (int v = 0; v < 2 * TILE; ++v) {
+        const int j = (v >> 1) * TILE + 8 * (v & 1);
+        hmax[v] = *std::max_element(nlast + j, nlast + j + 8);
+    }
+    __m256i hmax_v[4];
+    for (int i = 0; i < 4; ++i)
+        hmax_v[i] = _mm256_load_si256(reinterpret_cast<const __m256i*>(hmax + 8 * i));
     const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
                  amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN));
     __m256 pcx_h[2];
@@ -355,8 +364,13 @@ void bwd_tile(const BwdArgs& A, int t) {
         }
         const int g = A.ids[k];
         const Prep& p = A.prep[g];
-        const uint32_t m =
-            p.ok && A.row_used[k] ? reach(p, x0, y0, row_bits) & spread_rows(A.row_used[k]) : 0;
+        uint32_t alive = 0;  // half-rows with a pixel that composited pair kk or one behind it
+        for (int i = 0; i < 4; ++i)
+            alive |= static_cast<uint32_t>(_mm256_movemask_ps(_mm256_castsi256_ps(
+                         _mm256_cmpgt_epi32(hmax_v[i], _mm256_set1_epi32(kk))))) << (8 * i);
+        const uint32_t m = p.ok && A.row_used[k]
+                               ? reach(p, x0, y0, row_bits & alive) & spread_rows(A.row_used[k])
+                               : 0;
         if (!m) {
             std::fill(out, out + gw, 0.0f);
             continue;
