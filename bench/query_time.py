@@ -9,7 +9,9 @@ images, and its gallery: the setting's tiles plus 40 distractors, as bench/profi
 builds them) is localized from scratch (SfM, training, retrieval) once per configuration,
 the configurations interleaved per scene so machine load hits them alike. ``previous`` is the
 release before the speed work: COLMAP's guided matching always on, splats trained on the full
-working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0.
+working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0, the
+numba compositing kernels; ``numba`` is today's defaults with the numba compositing kernels
+instead of the compiled ones (what an install without a C++ compiler runs).
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -23,7 +25,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext
 from pathlib import Path
 from typing import Any
 
@@ -45,22 +47,38 @@ def previous_release() -> Iterator[None]:
     import worker.localize.matching_verification as mv
     import worker.pipeline as pipeline
     from worker.sfm import SfMConfig
+    from worker.splat import _cpu
 
     column_argmax, sfm_config = mv._column_argmax, pipeline.SfMConfig
+    compositing = _cpu.COMPOSITING
 
     def guided_always(**kw: Any) -> SfMConfig:
         return SfMConfig(guided_matching="always", **kw)
 
     mv._column_argmax = lambda sim: sim.argmax(axis=0)
     pipeline.SfMConfig = guided_always  # type: ignore[assignment, misc]
+    _cpu.COMPOSITING = "numba"
     try:
         yield
     finally:
         mv._column_argmax, pipeline.SfMConfig = column_argmax, sfm_config
+        _cpu.COMPOSITING = compositing
+
+
+@contextmanager
+def numba_compositing() -> Iterator[None]:
+    from worker.splat import _cpu
+
+    compositing, _cpu.COMPOSITING = _cpu.COMPOSITING, "numba"
+    try:
+        yield
+    finally:
+        _cpu.COMPOSITING = compositing
 
 
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
+    "numba": ({}, numba_compositing),
     "today": ({}, None),
 }
 
@@ -80,19 +98,21 @@ def warm_up() -> None:
     view = TrainView(rng.random((32, 32, 3), dtype=np.float32),
                      look_at(torch.tensor([0.0, -4.0, 3.0]), torch.zeros(3)),
                      intrinsics(30.0, 30.0, 16.0, 16.0), 32, 32)
-    model = train([view], init, TrainConfig(iterations=3))
-    with torch.no_grad():
-        rasterize(model.means, model.quats, torch.exp(model.log_scales),
-                  torch.sigmoid(model.logit_opacities), model.sh_dc[:, 0],
-                  look_at(torch.tensor([0.0, 0.0, 5.0]), torch.zeros(3),
-                          torch.tensor([0.0, 1.0, 0.0])),
-                  torch.diag(torch.tensor([8.0, 8.0, 1.0])), 32, 32, camera_model="ortho")
+    for compositing in (numba_compositing, nullcontext):  # both kernels: previous, numba
+        with compositing():
+            model = train([view], init, TrainConfig(iterations=3))
+            with torch.no_grad():
+                rasterize(model.means, model.quats, torch.exp(model.log_scales),
+                          torch.sigmoid(model.logit_opacities), model.sh_dc[:, 0],
+                          look_at(torch.tensor([0.0, 0.0, 5.0]), torch.zeros(3),
+                                  torch.tensor([0.0, 1.0, 0.0])),
+                          torch.diag(torch.tensor([8.0, 8.0, 1.0])), 32, 32,
+                          camera_model="ortho")
 
 
 def run_one(scene: Path, gallery: Any, work: Path, opts: dict[str, Any],
             context: Callable[[], Any] | None) -> tuple[float, Any]:
     import shutil
-    from contextlib import nullcontext
 
     from worker.pipeline import PipelineConfig, localize_scene
 
@@ -153,8 +173,9 @@ def main() -> None:
     print("\n| config | median wall s |\n| --- | --- |")
     for n, v in med.items():
         print(f"| {n} | {v:.1f} |")
-    if "previous" in med and "today" in med:
-        print(f"| ratio (previous / today) | {med['previous'] / med['today']:.2f}x |")
+    for base in ("previous", "numba"):
+        if base in med and "today" in med:
+            print(f"| ratio ({base} / today) | {med[base] / med['today']:.2f}x |")
 
 
 if __name__ == "__main__":
