@@ -27,8 +27,13 @@ COPY pyproject.toml setup.py README.md alembic.ini ./
 COPY service ./service
 COPY worker ./worker
 COPY migrations ./migrations
-# A regular (non-editable) install: the migrations ship inside it as service.migrations.
-RUN pip install . && rm -rf build *.egg-info
+# A regular (non-editable) install: the migrations ship inside it as service.migrations. g++ only
+# for this step: it compiles the rasterizer's AVX2 compositing kernels (without it pip goes on
+# and the numba kernels run, slower); removed in the same layer.
+RUN apt-get update && apt-get install -y --no-install-recommends g++ \
+    && pip install . && rm -rf build *.egg-info \
+    && python -c "from worker.splat import _cpu; print('compiled compositing:', _cpu.compiled_unavailable() or 'built')" \
+    && apt-get purge -y g++ && apt-get autoremove -y && rm -rf /var/lib/apt/lists/*
 RUN mkdir -p /data /datasets /weights && chown geoloc:geoloc /data
 USER geoloc
 VOLUME /data

@@ -1,6 +1,6 @@
-"""The wheel is what the Dockerfile installs: built, installed into a fresh virtual env (not
-editable, run from outside the repo), ``geoloc serve`` migrates a fresh database and answers
-/healthz."""
+"""The wheel is what the Dockerfile installs: built (compiling the rasterizer's AVX2 kernels),
+installed into a fresh virtual env (not editable, run from outside the repo), ``geoloc serve``
+migrates a fresh database and answers /healthz."""
 
 from __future__ import annotations
 
@@ -30,7 +30,7 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     src = tmp_path / "src"  # build from a copy: no build/ or egg-info left in the checkout
     shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(
         ".venv", ".git", "data", "__pycache__", "*.egg-info", "build", ".pytest_cache",
-        ".hypothesis", ".ruff_cache", "bench", "tests"))
+        ".hypothesis", ".ruff_cache", "bench", "tests", "*.so"))
     run = {"check": True, "capture_output": True, "text": True, "timeout": 300}
     subprocess.run([sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation",
                     "--no-index", "-w", str(tmp_path / "dist"), str(src)], **run)
@@ -41,6 +41,7 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     assert "service/migrations/env.py" in names
     assert "service/migrations/script.py.mako" in names
     assert any(n.startswith("service/migrations/versions/0004_") for n in names)
+    assert any(n.startswith("worker/splat/_composite.") and n.endswith(".so") for n in names)
 
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], **run)
@@ -56,6 +57,10 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     where = subprocess.run([str(py), "-c", "import service.db as d; print(d.__file__); "
                             "print(d.migrations_dir())"], cwd=tmp_path, **run).stdout.split()
     assert all(Path(w).is_relative_to(venv) for w in where), where
+    compiled = subprocess.run([str(py), "-c", "from worker.splat import _cpu; "
+                               "m = _cpu.compiled_compositing(); print(m.__file__ if m else "
+                               "_cpu.compiled_unavailable())"], cwd=tmp_path, **run).stdout.strip()
+    assert Path(compiled).is_relative_to(venv), compiled
 
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
