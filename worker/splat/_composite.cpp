@@ -24,6 +24,8 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <exception>
+#include <system_error>
 #include <thread>
 #include <vector>
 
@@ -76,7 +78,11 @@ void parallel_for(int n, int n_threads, Body body) {
     };
     std::vector<std::thread> pool;
     pool.reserve(n_threads - 1);
-    for (int i = 1; i < n_threads; ++i) pool.emplace_back(work);
+    try {
+        for (int i = 1; i < n_threads; ++i) pool.emplace_back(work);
+    } catch (const std::system_error&) {
+        // No more threads: the ones started and this one share the work.
+    }
     work();
     for (auto& th : pool) th.join();
 }
@@ -579,12 +585,18 @@ PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     FwdArgs A{nullptr, ptr<float>(c.col),
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint16_t>(b_ru)};
+    bool ok = true;
     Py_BEGIN_ALLOW_THREADS
-    const std::vector<Prep> prep =
-        prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
-    A.prep = prep.data();
-    raster_fwd_avx2(A, n_threads);
+    try {
+        const std::vector<Prep> prep =
+            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
+        A.prep = prep.data();
+        raster_fwd_avx2(A, n_threads);
+    } catch (const std::exception&) {  // allocation or thread start failed
+        ok = false;
+    }
     Py_END_ALLOW_THREADS
+    if (!ok) return PyErr_NoMemory();
     Py_RETURN_NONE;
 }
 
@@ -623,12 +635,18 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint16_t>(b_ru), ptr<float>(b_gc),
               ptr<float>(b_ga), ptr<float>(b_gi)};
+    bool ok = true;
     Py_BEGIN_ALLOW_THREADS
-    const std::vector<Prep> prep =
-        prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
-    A.prep = prep.data();
-    raster_bwd_avx2(A, n_threads);
+    try {
+        const std::vector<Prep> prep =
+            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
+        A.prep = prep.data();
+        raster_bwd_avx2(A, n_threads);
+    } catch (const std::exception&) {  // allocation or thread start failed
+        ok = false;
+    }
     Py_END_ALLOW_THREADS
+    if (!ok) return PyErr_NoMemory();
     Py_RETURN_NONE;
 }
 
