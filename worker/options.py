@@ -223,6 +223,7 @@ PAPER: dict[str, Any] = {
     "splat_iterations": "auto",
     "splat_max_gaussians": "auto",
     "splat_train_size": 0,
+    "splat_stop_change": 0.0,
     # Not in the paper (ours, bench/modes.py --suite); these values are its behaviour.
     "initial": "single",
     "extent_factors": (1.0,),
@@ -291,6 +292,11 @@ OPTIONS: tuple[Option, ...] = (
            special={0: "the working images' size"},
            help="3DGS trains on the working images downscaled to at most this side, px (the "
                 "renders it must serve are top-down views of the whole scene)."),
+    Option("splat_stop_change", "float", 0.0, min=0.0, max=1.0,
+           special={0.0: "train every step"},
+           help="End 3DGS training early, once densification is over, when the top-down render "
+                "changed by less than this mean absolute difference (0..1 per channel) over "
+                "the last 25 steps."),
     Option("seed", "int", 0, min=0, max=2**31 - 1, help="Picks the drone image behind f_0."),
     Option("ranking_size", "int", 100, min=1, max=1000, help="Tiles kept in each ranking."),
     Option("extractor", "str", None, max_length=100, none_means="the gallery's",

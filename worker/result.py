@@ -67,7 +67,7 @@ class LocalizationResult:
     ranking: list[TileScore]  # after the last iteration, best first
     location: GeoFix | None
     iterations: list[IterationRecord]
-    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds
+    timings: dict[str, float] = field(default_factory=dict)  # stage -> seconds; train_steps
     notes: list[str] = field(default_factory=list)  # e.g. "SfM failed: single-image fallback"
     # Provenance, filled by with_provenance: what produced this result.
     schema_version: int = SCHEMA_VERSION

@@ -101,6 +101,28 @@ def test_training_lowers_loss_and_generalises(scene_and_views):
     assert after > before + 5.0
 
 
+def test_stop_is_asked_after_densification_and_ends_training(scene_and_views):
+    scene, train_views, _ = scene_and_views
+    rng = np.random.default_rng(1)
+    idx = rng.choice(len(scene["means"]), 200, replace=False)
+    init = GaussianModel.from_points(scene["means"][idx].numpy(), scene["colors"][idx].numpy())
+    cfg = TrainConfig(iterations=120, sh_degree=0, stop_check_every=10)
+    asked: list[tuple[int, int]] = []
+    seen: list[int] = []
+
+    def stop(it: int, model: GaussianModel) -> bool:
+        asked.append((it, model.num_gaussians))
+        return it >= 90
+
+    model = train(train_views, init, cfg, progress=lambda i, loss, n: seen.append(i), stop=stop)
+    until = cfg.resolved()["densify_until"]
+    assert [it for it, _ in asked] == list(range(10 * math.ceil(until / 10), 91, 10))
+    assert seen[-1] == 90 and max(seen) == 90  # ended at the step that said stop
+    assert asked[-1][1] == model.num_gaussians
+    with pytest.raises(ValueError, match="stop_check_every"):
+        train(train_views, init, TrainConfig(iterations=2, stop_check_every=0))
+
+
 def test_from_points_initialisation():
     xyz = np.array([[0.0, 0, 0], [1.0, 0, 0], [0, 2.0, 0], [0, 0, 3.0], [1.0, 1.0, 1.0]])
     rgb = np.full((5, 3), 0.75)

@@ -21,6 +21,8 @@ from worker.sfm import SfMConfig, SfMFailure
 
 if TYPE_CHECKING:
     from worker.splat.model import GaussianModel
+    from worker.splat.trainer import StopFn
+    from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +82,8 @@ def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: Ing
 
 
 # The stamp's entries that change the splats but not the reconstruction.
-SPLAT_KEYS = ("splat_iterations", "splat_max_gaussians", "splat_train_size", "device")
+SPLAT_KEYS = ("splat_iterations", "splat_max_gaussians", "splat_train_size",
+              "splat_stop_change", "device")
 
 
 def _without_splats(stamp: dict[str, Any]) -> dict[str, Any]:
@@ -100,6 +103,7 @@ def stamp_of(images_dir: Path, cfg: PipelineConfig, sfm_cfg: SfMConfig,
         "splat_iterations": cfg.splat_iterations,
         "splat_max_gaussians": cfg.splat_max_gaussians,
         "splat_train_size": cfg.splat_train_size,
+        **({"splat_stop_change": cfg.splat_stop_change} if cfg.splat_stop_change else {}),
         # as JSON reads it back (tuples become lists), so an unchanged stamp compares equal
         # (threads change the speed, not the model)
         "sfm": json.loads(json.dumps({k: v for k, v in asdict(sfm_cfg).items()
@@ -147,6 +151,34 @@ def training_image(rgb: np.ndarray, K: np.ndarray,
     return small, np.diag([nw / w, nh / h, 1.0]) @ np.asarray(K, np.float64)
 
 
+STOP_PROBE_SIZE = 128  # px: the top-down render the early stop compares (a mean over the view)
+
+
+def view_settled(camera: VirtualCamera, tol: float,
+                 changes: list[tuple[int, float]]) -> StopFn:
+    """A trainer ``stop``: True once the top-down render of the model (``camera``, the T=0
+    virtual camera) moved by less than ``tol`` (mean absolute difference, 0..1 per channel)
+    since the previous check. Every change measured is appended to ``changes``."""
+    import torch
+
+    viewmat = torch.tensor(camera.to_viewmat(), dtype=torch.float32)
+    K = torch.tensor(camera.K(STOP_PROBE_SIZE, STOP_PROBE_SIZE), dtype=torch.float32)
+    prev: list[torch.Tensor] = []
+
+    def stop(it: int, model: GaussianModel) -> bool:
+        with torch.no_grad():
+            img, _, _ = model.render(viewmat, K, STOP_PROBE_SIZE, STOP_PROBE_SIZE, "ortho")
+        settled = False
+        if prev:
+            change = float((img - prev[0]).abs().mean())
+            changes.append((it, change))
+            settled = change < tol
+        prev[:] = [img]
+        return settled
+
+    return stop
+
+
 def train_splats(
     record: SceneRecord, cfg: PipelineConfig, report: Progress, timings: dict[str, float],
     device: str = "cpu",
@@ -176,14 +208,21 @@ def train_splats(
     tcfg = replace(tcfg, log_every=max(1, total // 50))
     report("training", 0.0, {"iterations": total})
     init = GaussianModel.from_points(record.xyz, record.rgb)
-    model = train(
-        views,
-        init,
-        tcfg,
-        lambda it, loss, n: report(
-            "training", it / total, {"iteration": it, "loss": float(loss), "gaussians": n}
-        ),
-    )
+    steps = [0]
+
+    def progress(it: int, loss: float, n: int) -> None:
+        steps[0] = it
+        report("training", it / total, {"iteration": it, "loss": float(loss), "gaussians": n})
+
+    changes: list[tuple[int, float]] = []
+    stop = (view_settled(record.camera, cfg.splat_stop_change, changes)
+            if cfg.splat_stop_change > 0 else None)
+    model = train(views, init, tcfg, progress, stop)
+    timings["train_steps"] = steps[0]
+    if changes:
+        log.info("training: top-down change per %d steps %s; %d of %d steps",
+                 tcfg.stop_check_every, " ".join(f"{it}:{c:.4f}" for it, c in changes),
+                 steps[0], total)
     path = record.job_dir / SPLATS_RELPATH
     path.parent.mkdir(parents=True, exist_ok=True)
     model.save_ply(path)

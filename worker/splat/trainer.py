@@ -25,6 +25,10 @@ from worker.splat.rasterization import Backend, CameraModel, rasterize
 from worker.splat.sh import num_sh_bases, sh_colors
 
 ProgressFn = Callable[[int, float, int], None]
+# Asked every ``TrainConfig.stop_check_every`` steps once densification is over, with the step
+# and the model so far: True ends training there (the pipeline's: its top-down view stopped
+# changing, worker/localize/reconstruction.py).
+StopFn = Callable[[int, "GaussianModel"], bool]
 
 # Both chosen by measurement with bench/train.py (bench/README.md, "Splat training"): past
 # 2000 steps densification has long finished and the paper's 7000 cost ~3.5x for little gain.
@@ -85,6 +89,7 @@ class TrainConfig:
     # comes back on the CPU either way, so its .ply and renders are the same as a CPU run's.
     device: str = "cpu"
     log_every: int = 1  # progress callback period (iterations)
+    stop_check_every: int = 25  # period of the ``stop`` callback (iterations)
     # torch intra-op threads while training (restored afterwards). The per-iteration torch ops
     # are small; on a busy 2-core machine 2 threads made an iteration 2-6x slower than 1.
     torch_threads: int | None = 1
@@ -172,23 +177,29 @@ def train(
     init: GaussianModel,
     config: TrainConfig | None = None,
     progress: ProgressFn | None = None,
+    stop: StopFn | None = None,
 ) -> GaussianModel:
     """Optimise ``init`` (not modified) on ``views``; returns the trained model.
 
-    ``progress(iteration, loss, num_gaussians)`` is called every ``config.log_every`` iterations.
+    ``progress(iteration, loss, num_gaussians)`` is called every ``config.log_every`` iterations
+    and at the last one; ``stop(iteration, model)`` every ``config.stop_check_every`` iterations
+    after densification, until it answers True (the last ``progress`` call says where it ended).
     """
     cfg = config or TrainConfig()
+    if cfg.stop_check_every < 1:
+        raise ValueError(f"stop_check_every must be >= 1, got {cfg.stop_check_every}")
     threads = torch.get_num_threads()
     if cfg.torch_threads is not None:
         torch.set_num_threads(cfg.torch_threads)
     try:
-        return _train(views, init, cfg, progress)
+        return _train(views, init, cfg, progress, stop)
     finally:
         torch.set_num_threads(threads)
 
 
 def _train(
-    views: list[TrainView], init: GaussianModel, cfg: TrainConfig, progress: ProgressFn | None
+    views: list[TrainView], init: GaussianModel, cfg: TrainConfig, progress: ProgressFn | None,
+    stop: StopFn | None = None,
 ) -> GaussianModel:
     sched = cfg.resolved()
     dev = _check_training(views, init, cfg)
@@ -223,8 +234,13 @@ def _train(
                     stats.reset(adam.params["means"].shape[0])
                 if it % sched["opacity_reset_interval"] == 0:
                     reset_opacity(adam)
-        if progress is not None and (it % cfg.log_every == 0 or it == cfg.iterations):
+        ends = it == cfg.iterations or (
+            stop is not None and it >= sched["densify_until"] and it % cfg.stop_check_every == 0
+            and it < cfg.iterations and stop(it, _to_model(adam.params, init, degree)))
+        if progress is not None and (it % cfg.log_every == 0 or ends):
             progress(it, float(loss.detach()), int(adam.params["means"].shape[0]))
+        if ends:
+            break
     return _to_model(adam.params, init, degree)
 
 
