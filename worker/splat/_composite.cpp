@@ -184,8 +184,8 @@ inline uint32_t spread_rows(uint32_t u) {
 }
 
 // The tile's half-rows the ellipse {sigma <= log(op / ALPHA_MIN) + 0.05} reaches, all 16 rows
-// at once (bit 2 r + h: half h of row r), as the numba forward's per-row interval test with one
-// lane of margin either side. Rows past the footprint box of _kernels._footprint may be listed
+// at once (bit 2 r + h: half h of row r): the numba forward's per-row interval test (its half
+// pixel and 0.05 log-alpha margins), then the halves holding a pixel centre inside. Rows past the footprint box of _kernels._footprint may be listed
 // (the margin is in log alpha, the box's in pixels): their alpha is below ALPHA_MIN, so they
 // composite nothing.
 inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
@@ -204,10 +204,10 @@ inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
         const __m256 lo = _mm256_sub_ps(_mm256_sub_ps(xs, hw), base);
         const __m256 hi = _mm256_sub_ps(_mm256_add_ps(xs, hw), base);
         const __m256 ok = _mm256_cmp_ps(rem, _mm256_setzero_ps(), _CMP_GE_OQ);
-        const __m256 h0 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(8.0f), _CMP_LE_OQ),
-                                                         _mm256_cmp_ps(hi, vset(-1.0f), _CMP_GE_OQ)));
-        const __m256 h1 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(16.0f), _CMP_LE_OQ),
-                                                         _mm256_cmp_ps(hi, vset(7.0f), _CMP_GE_OQ)));
+        const __m256 h0 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(7.0f), _CMP_LE_OQ),
+                                                         _mm256_cmp_ps(hi, vset(0.0f), _CMP_GE_OQ)));
+        const __m256 h1 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
+                                                         _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
         m0 |= static_cast<uint32_t>(_mm256_movemask_ps(h0)) << (8 * r);
         m1 |= static_cast<uint32_t>(_mm256_movemask_ps(h1)) << (8 * r);
     }
@@ -287,8 +287,9 @@ void fwd_tile(const FwdArgs& A, int t) {
             for (int d = 0; d < dch; ++d)
                 _mm256_store_ps(acc[d] + j, _mm256_fmadd_ps(w, cd[d], _mm256_load_ps(acc[d] + j)));
             used |= static_cast<uint32_t>(_mm256_movemask_ps(use) != 0) << ly;
-            done |= static_cast<uint32_t>(
-                        _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
+            if (_mm256_movemask_ps(term))  // a pixel ended here (rare): is the half-row done?
+                done |= static_cast<uint32_t>(
+                            _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
         }
         A.row_used[k] |= static_cast<uint16_t>(used);
         open &= ~done;
