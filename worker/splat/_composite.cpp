@@ -185,9 +185,9 @@ inline uint32_t spread_rows(uint32_t u) {
 
 // The tile's half-rows the ellipse {sigma <= log(op / ALPHA_MIN) + 0.05} reaches, all 16 rows
 // at once (bit 2 r + h: half h of row r): the numba forward's per-row interval test (its half
-// pixel and 0.05 log-alpha margins), then the halves holding a pixel centre inside. Rows past the footprint box of _kernels._footprint may be listed
-// (the margin is in log alpha, the box's in pixels): their alpha is below ALPHA_MIN, so they
-// composite nothing.
+// pixel and 0.05 log-alpha margins), then the halves holding a pixel centre inside. Rows past
+// the footprint box of _kernels._footprint may be listed (the margin is in log alpha, the box's
+// in pixels): their alpha is below ALPHA_MIN, so they composite nothing.
 inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
     const __m256 rows_lo = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
     uint32_t m0 = 0, m1 = 0;
@@ -204,10 +204,13 @@ inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
         const __m256 lo = _mm256_sub_ps(_mm256_sub_ps(xs, hw), base);
         const __m256 hi = _mm256_sub_ps(_mm256_add_ps(xs, hw), base);
         const __m256 ok = _mm256_cmp_ps(rem, _mm256_setzero_ps(), _CMP_GE_OQ);
-        const __m256 h0 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(7.0f), _CMP_LE_OQ),
-                                                         _mm256_cmp_ps(hi, vset(0.0f), _CMP_GE_OQ)));
-        const __m256 h1 = _mm256_and_ps(ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
-                                                         _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
+        // Half h holds lanes 8 h .. 8 h + 7: it is reached where [lo, hi] meets that range.
+        const __m256 h0 = _mm256_and_ps(
+            ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(7.0f), _CMP_LE_OQ),
+                              _mm256_cmp_ps(hi, vset(0.0f), _CMP_GE_OQ)));
+        const __m256 h1 = _mm256_and_ps(
+            ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
+                              _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
         m0 |= static_cast<uint32_t>(_mm256_movemask_ps(h0)) << (8 * r);
         m1 |= static_cast<uint32_t>(_mm256_movemask_ps(h1)) << (8 * r);
     }
@@ -316,7 +319,7 @@ inline __m256 sum8(const __m256 v[8]) {
 
 // Back to front, Gaussian-major: each pair's gradient stays in registers over the half-rows it
 // reaches and is summed once (per half-row sums cost more than the compositing); the tile's T
-// and colour-behind live in L1 arrays between pairs. T is rebuilt by division.
+// and colour-behind live in L1 arrays between pairs. T is rebuilt by dividing by (1 - alpha).
 template <int DC>
 void bwd_tile(const BwdArgs& A, int t) {
     const int64_t start = A.offsets[t], end = A.offsets[t + 1];
