@@ -1,6 +1,8 @@
 """Descriptor matching of verification: one BLAS product for both directions against OpenCV's
 two brute-force passes (the baseline, in the same run), on real SIFT features of a synthetic
-render and tile pair at the 384 px working size. Prints ms per matching and the ratio.
+render and tile pair at the 384 px working size. Prints ms per matching and the ratios: the
+product's neighbours by numpy's passes (argmax over axis 0: the release before last; column
+maxima: the fallback without the C++ extension) and by the one-pass kernel (``_nearest.cpp``).
 
     python bench/matching_speed.py [--reps 20] [--k 10]
 """
@@ -46,26 +48,38 @@ def main() -> None:
         back = {m.queryIdx: m.trainIdx for m in bf.match(tile.descriptors, render.descriptors)}
         return sum(back.get(m.trainIdx) == m.queryIdx for m in good)
 
+    import worker.localize.matching_verification as mv
+
+    compiled = mv._nearest
+    if compiled is None:
+        raise SystemExit("worker.localize._nearest is not built (pip install -e . compiles it)")
+
     def ours() -> int:
         return len(_good_matches(cfg, _knn(render, tile, args.k))[0])
 
-    def previous() -> int:  # the release before: numpy's strided argmax over axis 0
-        import worker.localize.matching_verification as mv
+    def numpy_passes() -> int:  # without the extension: k argmax passes, column maxima
+        mv._nearest = None
+        try:
+            return ours()
+        finally:
+            mv._nearest = compiled
 
+    def previous() -> int:  # the release before last: numpy's strided argmax over axis 0
         fast = mv._column_argmax
         mv._column_argmax = lambda sim: sim.argmax(axis=0)
         try:
-            return ours()
+            return numpy_passes()
         finally:
             mv._column_argmax = fast
 
     assert abs(baseline() - ours()) <= 2, (baseline(), ours())
-    assert previous() == ours()
+    assert previous() == numpy_passes() == ours()
     times: dict[str, list[float]] = {"opencv brute force, both ways": [],
-                                     "one product, argmax over axis 0 (previous)": [],
-                                     "one product, column maxima": []}
+                                     "one product, argmax over axis 0 (release before last)": [],
+                                     "one product, numpy passes (no extension)": [],
+                                     "one product, one-pass kernel": []}
     for _ in range(args.reps):  # interleaved, so machine load hits all alike
-        for name, fn in zip(times, (baseline, previous, ours), strict=True):
+        for name, fn in zip(times, (baseline, previous, numpy_passes, ours), strict=True):
             t = time.perf_counter()
             fn()
             times[name].append(time.perf_counter() - t)
@@ -74,9 +88,10 @@ def main() -> None:
     med = {n: float(np.median(v)) * 1000 for n, v in times.items()}
     for n, v in med.items():
         print(f"| {n} | {v:.1f} ms |")
-    base, prev, new = med.values()
-    print(f"| ratio (opencv / ours) | {base / new:.2f}x |")
-    print(f"| ratio (previous / ours) | {prev / new:.2f}x |")
+    base, prev, passes, new = med.values()
+    print(f"| ratio (opencv / one pass) | {base / new:.2f}x |")
+    print(f"| ratio (release before last / one pass) | {prev / new:.2f}x |")
+    print(f"| ratio (numpy passes / one pass) | {passes / new:.2f}x |")
 
 
 if __name__ == "__main__":

@@ -19,6 +19,12 @@ from scipy.spatial import cKDTree
 
 from worker.options import DEFAULTS
 
+try:  # compiled by pip install where a C++ compiler is (setup.py); else numpy's passes
+    from worker.localize import _nearest
+except ImportError:
+    _nearest = None
+NEAREST_MAX_K = 64  # _nearest.cpp's limit
+
 
 @dataclass(frozen=True)
 class MatchingConfig:
@@ -299,11 +305,20 @@ def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
         return Neighbours(np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32),
                           np.zeros(m, np.int64))
     sim = a.descriptors @ b.descriptors.T
+    k = min(k, m)
+    if _nearest is not None and k <= NEAREST_MAX_K:
+        # One pass for the rows' top k and the columns' argmax (the passes below cost about as
+        # much as the product; bench/matching_speed.py), the same answer.
+        index = np.empty((n, k), np.int64)
+        best = np.empty((n, k), np.float32)
+        back = np.empty(m, np.int64)
+        _nearest.nearest(np.ascontiguousarray(sim, np.float32), n, m, k, index, best, back)
+        distance = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
+        return Neighbours(index, distance, back)
     # Each tile keypoint's nearest render keypoint from the column maxima: numpy's argmax over
     # axis 0 of a row-major matrix is a strided scan (88 ms at 2500 x 4000 against 5 ms for
     # the maxima, bench/matching_speed.py); the row attaining it is found only where asked.
     back = _column_argmax(sim)
-    k = min(k, m)
     rows = np.arange(n)
     index = np.empty((n, k), np.int64)
     best = np.empty((n, k), np.float32)
