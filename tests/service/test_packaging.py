@@ -41,7 +41,8 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     assert "service/migrations/env.py" in names
     assert "service/migrations/script.py.mako" in names
     assert any(n.startswith("service/migrations/versions/0004_") for n in names)
-    assert any(n.startswith("worker/splat/_composite.") and n.endswith(".so") for n in names)
+    for ext in ("worker/splat/_composite.", "worker/localize/_nearest."):
+        assert any(n.startswith(ext) and n.endswith(".so") for n in names), ext
 
     venv = tmp_path / "venv"
     subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], **run)
@@ -58,9 +59,11 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
                             "print(d.migrations_dir())"], cwd=tmp_path, **run).stdout.split()
     assert all(Path(w).is_relative_to(venv) for w in where), where
     compiled = subprocess.run([str(py), "-c", "from worker.splat import _cpu; "
+                               "from worker.localize import _nearest; "
                                "m = _cpu.compiled_compositing(); print(m.__file__ if m else "
-                               "_cpu.compiled_unavailable())"], cwd=tmp_path, **run).stdout.strip()
-    assert Path(compiled).is_relative_to(venv), compiled
+                               "_cpu.compiled_unavailable()); print(_nearest.__file__)"],
+                              cwd=tmp_path, **run).stdout.split()
+    assert all(Path(c).is_relative_to(venv) for c in compiled), compiled
 
     port = _free_port()
     env = {k: v for k, v in os.environ.items() if not k.startswith("GEOLOC_")}
