@@ -10,8 +10,9 @@ builds them) is localized from scratch (SfM, training, retrieval) once per confi
 the configurations interleaved per scene so machine load hits them alike. ``previous`` is the
 release before the speed work: COLMAP's guided matching always on, splats trained on the full
 working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0, the
-numba compositing kernels; ``numba`` is today's defaults with the numba compositing kernels
-instead of the compiled ones (what an install without a C++ compiler runs).
+numba compositing kernels; ``no-extensions`` is today's defaults without the two C++ extensions
+(numba compositing, numpy's neighbour passes): what an install without a C++ compiler runs, and
+the code paths of the release before this one.
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -47,38 +48,38 @@ def previous_release() -> Iterator[None]:
     import worker.localize.matching_verification as mv
     import worker.pipeline as pipeline
     from worker.sfm import SfMConfig
-    from worker.splat import _cpu
 
     column_argmax, sfm_config = mv._column_argmax, pipeline.SfMConfig
-    compositing = _cpu.COMPOSITING
 
     def guided_always(**kw: Any) -> SfMConfig:
         return SfMConfig(guided_matching="always", **kw)
 
     mv._column_argmax = lambda sim: sim.argmax(axis=0)
     pipeline.SfMConfig = guided_always  # type: ignore[assignment, misc]
-    _cpu.COMPOSITING = "numba"
     try:
-        yield
+        with no_extensions():
+            yield
     finally:
         mv._column_argmax, pipeline.SfMConfig = column_argmax, sfm_config
-        _cpu.COMPOSITING = compositing
 
 
 @contextmanager
-def numba_compositing() -> Iterator[None]:
+def no_extensions() -> Iterator[None]:
+    """The numba compositing kernels and numpy's neighbour passes, as without a compiler."""
+    import worker.localize.matching_verification as mv
     from worker.splat import _cpu
 
-    compositing, _cpu.COMPOSITING = _cpu.COMPOSITING, "numba"
+    compositing, nearest = _cpu.COMPOSITING, mv._nearest
+    _cpu.COMPOSITING, mv._nearest = "numba", None
     try:
         yield
     finally:
-        _cpu.COMPOSITING = compositing
+        _cpu.COMPOSITING, mv._nearest = compositing, nearest
 
 
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
-    "numba": ({}, numba_compositing),
+    "no-extensions": ({}, no_extensions),
     "today": ({}, None),
 }
 
@@ -98,7 +99,7 @@ def warm_up() -> None:
     view = TrainView(rng.random((32, 32, 3), dtype=np.float32),
                      look_at(torch.tensor([0.0, -4.0, 3.0]), torch.zeros(3)),
                      intrinsics(30.0, 30.0, 16.0, 16.0), 32, 32)
-    for compositing in (numba_compositing, nullcontext):  # both kernels: previous, numba
+    for compositing in (no_extensions, nullcontext):  # both compositing kernels
         with compositing():
             model = train([view], init, TrainConfig(iterations=3))
             with torch.no_grad():
@@ -173,7 +174,7 @@ def main() -> None:
     print("\n| config | median wall s |\n| --- | --- |")
     for n, v in med.items():
         print(f"| {n} | {v:.1f} |")
-    for base in ("previous", "numba"):
+    for base in ("previous", "no-extensions"):
         if base in med and "today" in med:
             print(f"| ratio ({base} / today) | {med[base] / med['today']:.2f}x |")
 
