@@ -24,7 +24,6 @@ def main() -> None:
     from worker.localize.matching_verification import (
         MatchingConfig,
         _good_matches,
-        _knn,
         extract_local_features,
     )
     from worker.synth import DRONE_LIGHTING, SATELLITE_LIGHTING, make_town, render_topdown
@@ -48,29 +47,30 @@ def main() -> None:
         back = {m.queryIdx: m.trainIdx for m in bf.match(tile.descriptors, render.descriptors)}
         return sum(back.get(m.trainIdx) == m.queryIdx for m in good)
 
-    import worker.localize.matching_verification as mv
+    import worker.localize.nearest as nn
 
-    compiled = mv._nearest
+    compiled = nn._nearest
     if compiled is None:
         raise SystemExit("worker.localize._nearest is not built (pip install -e . compiles it)")
 
     def ours() -> int:
-        return len(_good_matches(cfg, _knn(render, tile, args.k))[0])
+        knn = nn.nearest_neighbours(render.descriptors, tile.descriptors, args.k)
+        return len(_good_matches(cfg, knn)[0])
 
     def numpy_passes() -> int:  # without the extension: k argmax passes, column maxima
-        mv._nearest = None
+        nn._nearest = None
         try:
             return ours()
         finally:
-            mv._nearest = compiled
+            nn._nearest = compiled
 
     def previous() -> int:  # the release before last: numpy's strided argmax over axis 0
-        fast = mv._column_argmax
-        mv._column_argmax = lambda sim: sim.argmax(axis=0)
+        fast = nn.column_argmax
+        nn.column_argmax = lambda sim: sim.argmax(axis=0)
         try:
             return numpy_passes()
         finally:
-            mv._column_argmax = fast
+            nn.column_argmax = fast
 
     assert abs(baseline() - ours()) <= 2, (baseline(), ours())
     assert previous() == numpy_passes() == ours()

@@ -49,7 +49,7 @@ SUBSTAGES: list[tuple[str, str, str]] = [
     ("  tile features (cache misses, incl. reading)", "worker/localize/matching_verification.py",
      "get"),
     ("  tile images read + resized", "worker/localize/adapters.py", "tile_image"),
-    ("  descriptor kNN (render -> tile)", "worker/localize/matching_verification.py", "_knn"),
+    ("  descriptor kNN (render -> tile)", "worker/localize/nearest.py", "nearest_neighbours"),
     ("  ratio test + mutual check (tile -> render pass)",
      "worker/localize/matching_verification.py", "_good_matches"),
     ("  RANSAC", "worker/localize/matching_verification.py", "_ransac"),

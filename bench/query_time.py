@@ -45,36 +45,36 @@ def _profile_query() -> Any:
 @contextmanager
 def previous_release() -> Iterator[None]:
     """The code paths the speed work replaced, restored for the duration."""
-    import worker.localize.matching_verification as mv
+    import worker.localize.nearest as nn
     import worker.pipeline as pipeline
     from worker.sfm import SfMConfig
 
-    column_argmax, sfm_config = mv._column_argmax, pipeline.SfMConfig
+    column_argmax, sfm_config = nn.column_argmax, pipeline.SfMConfig
 
     def guided_always(**kw: Any) -> SfMConfig:
         return SfMConfig(guided_matching="always", **kw)
 
-    mv._column_argmax = lambda sim: sim.argmax(axis=0)
+    nn.column_argmax = lambda sim: sim.argmax(axis=0)
     pipeline.SfMConfig = guided_always  # type: ignore[assignment, misc]
     try:
         with no_extensions():
             yield
     finally:
-        mv._column_argmax, pipeline.SfMConfig = column_argmax, sfm_config
+        nn.column_argmax, pipeline.SfMConfig = column_argmax, sfm_config
 
 
 @contextmanager
 def no_extensions() -> Iterator[None]:
     """The numba compositing kernels and numpy's neighbour passes, as without a compiler."""
-    import worker.localize.matching_verification as mv
+    import worker.localize.nearest as nn
     from worker.splat import _cpu
 
-    compositing, nearest = _cpu.COMPOSITING, mv._nearest
-    _cpu.COMPOSITING, mv._nearest = "numba", None
+    compositing, nearest = _cpu.COMPOSITING, nn._nearest
+    _cpu.COMPOSITING, nn._nearest = "numba", None
     try:
         yield
     finally:
-        _cpu.COMPOSITING, mv._nearest = compositing, nearest
+        _cpu.COMPOSITING, nn._nearest = compositing, nearest
 
 
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {

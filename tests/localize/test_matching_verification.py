@@ -165,11 +165,11 @@ def test_frame_check_removes_random_inliers_and_keeps_true_ones() -> None:
 def test_nearest_neighbours_from_one_product_equal_brute_force() -> None:
     # The kNN and the mutual check come from one descriptor product; they must be what
     # OpenCV's exact brute-force matcher finds both ways.
-    from worker.localize.matching_verification import _knn
+    from worker.localize.nearest import nearest_neighbours
 
     a = extract_local_features(cv2.GaussianBlur(_texture(0), (0, 0), 2.0))
     b = extract_local_features(_texture(0))
-    knn = _knn(a, b, 3)
+    knn = nearest_neighbours(a.descriptors, b.descriptors, 3)
     bf = cv2.BFMatcher(cv2.NORM_L2)
     ref = bf.knnMatch(a.descriptors, b.descriptors, k=3)
     same = np.array([[m.trainIdx for m in row] for row in ref]) == knn.index

@@ -8,38 +8,36 @@ import os
 import numpy as np
 import pytest
 
-from worker.localize import matching_verification as mv
+from worker.localize import nearest as nn
 
 
 @pytest.fixture(scope="module")
 def nearest():
-    if mv._nearest is None:
+    if nn._nearest is None:
         if os.environ.get("CI"):
             pytest.fail("worker.localize._nearest was not built (make install compiles it)")
         pytest.skip("worker.localize._nearest not built")
-    return mv._nearest
+    return nn._nearest
 
 
-def _features(n: int, seed: int, dup: int = 0) -> mv.LocalFeatures:
+def _descriptors(n: int, seed: int, dup: int = 0) -> np.ndarray:
     rng = np.random.default_rng(seed)
     d = rng.random((n, 128)).astype(np.float32)
     if dup:  # repeated descriptors: equal similarities, ties in both directions
         d[-dup:] = d[:dup]
-    d /= np.linalg.norm(d, axis=1, keepdims=True)
-    z = np.zeros(n, np.float32)
-    return mv.LocalFeatures(rng.random((n, 2)).astype(np.float32) * 384, d, z, z + 4)
+    return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
 @pytest.mark.parametrize(("n", "m", "k"), [(700, 650, 10), (37, 1203, 2), (9, 5, 5),
                                            (300, 13, 10), (4, 4, 2)])
 @pytest.mark.parametrize("dup", [0, 3])
 def test_compiled_neighbours_equal_numpys(monkeypatch, nearest, n, m, k, dup):
-    a, b = _features(n, 1, dup), _features(m, 2, min(dup, m - 1))
+    a, b = _descriptors(n, 1, dup), _descriptors(m, 2, min(dup, m - 1))
     if dup:  # the same descriptors on both sides too
-        b.descriptors[:dup] = a.descriptors[:dup]
-    got = mv._knn(a, b, k)
-    monkeypatch.setattr(mv, "_nearest", None)
-    want = mv._knn(a, b, k)
+        b[:dup] = a[:dup]
+    got = nn.nearest_neighbours(a, b, k)
+    monkeypatch.setattr(nn, "_nearest", None)
+    want = nn.nearest_neighbours(a, b, k)
     np.testing.assert_array_equal(got.index, want.index)
     np.testing.assert_array_equal(got.distance, want.distance)
     np.testing.assert_array_equal(got.back, want.back)

@@ -17,13 +17,8 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
+from worker.localize.nearest import Neighbours, nearest_neighbours
 from worker.options import DEFAULTS
-
-try:  # compiled by pip install where a C++ compiler is (setup.py); else numpy's passes
-    from worker.localize import _nearest
-except ImportError:
-    _nearest = None
-NEAREST_MAX_K = 64  # _nearest.cpp's limit
 
 
 @dataclass(frozen=True)
@@ -199,7 +194,7 @@ def fit_similarity(
     empty = np.zeros((0, 2), np.float32)
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return InlierPairs(empty, empty, 0, None)
-    knn = _knn(a, b, max(2, config.guided_k))
+    knn = nearest_neighbours(a.descriptors, b.descriptors, max(2, config.guided_k))
     qi, ti = _good_matches(config, knn)
     matches = len(qi)  # the guided pass adds pairs, not ratio-test matches
     if matches < 3:
@@ -287,57 +282,6 @@ class TileFeatureCache:
         return feats
 
 
-@dataclass(frozen=True)
-class Neighbours:
-    """Render -> tile nearest descriptors, and each tile keypoint's nearest render keypoint."""
-
-    index: np.ndarray  # [N, k] tile keypoints, nearest first
-    distance: np.ndarray  # [N, k] their L2 descriptor distances
-    back: np.ndarray  # [M] nearest render keypoint of each tile keypoint
-
-
-def _knn(a: LocalFeatures, b: LocalFeatures, k: int) -> Neighbours:
-    """Exact nearest neighbours both ways from one product: RootSIFT descriptors have unit L2
-    norm, so the distance is sqrt(2 - 2 a.b) and the nearest is the largest dot product (one
-    BLAS product instead of two brute-force passes, bench/profile_query.py)."""
-    n, m = len(a.keypoints), len(b.keypoints)
-    if n < 3 or m < 3:
-        return Neighbours(np.zeros((n, 0), np.int64), np.zeros((n, 0), np.float32),
-                          np.zeros(m, np.int64))
-    sim = a.descriptors @ b.descriptors.T
-    k = min(k, m)
-    if _nearest is not None and k <= NEAREST_MAX_K:
-        # One pass for the rows' top k and the columns' argmax (the passes below cost about as
-        # much as the product; bench/matching_speed.py), the same answer.
-        index = np.empty((n, k), np.int64)
-        best = np.empty((n, k), np.float32)
-        back = np.empty(m, np.int64)
-        _nearest.nearest(np.ascontiguousarray(sim, np.float32), n, m, k, index, best, back)
-        distance = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
-        return Neighbours(index, distance, back)
-    # Each tile keypoint's nearest render keypoint from the column maxima: numpy's argmax over
-    # axis 0 of a row-major matrix is a strided scan (88 ms at 2500 x 4000 against 5 ms for
-    # the maxima, bench/matching_speed.py); the row attaining it is found only where asked.
-    back = _column_argmax(sim)
-    rows = np.arange(n)
-    index = np.empty((n, k), np.int64)
-    best = np.empty((n, k), np.float32)
-    for j in range(k):  # k is 2-10: k argmax passes beat a partition of the whole matrix
-        col = sim.argmax(axis=1)
-        index[:, j], best[:, j] = col, sim[rows, col]
-        sim[rows, col] = -np.inf
-    distance = np.sqrt(np.maximum(2.0 - 2.0 * best, 0.0)).astype(np.float32)
-    return Neighbours(index, distance, back)
-
-
-def _column_argmax(sim: np.ndarray) -> np.ndarray:
-    """``sim.argmax(axis=0)``, exact, from a vectorised column maximum and one row scan."""
-    rows, cols = np.divmod(np.flatnonzero(sim == sim.max(axis=0)), sim.shape[1])
-    back = np.zeros(sim.shape[1], np.int64)  # row-major order: rows ascending
-    back[cols[::-1]] = rows[::-1]  # the last write wins: a tie keeps its first row
-    return back
-
-
 def _good_matches(config: MatchingConfig, knn: Neighbours) -> tuple[np.ndarray, np.ndarray]:
     """(render kp, tile kp) index pairs that pass Lowe's ratio test (and are mutual)."""
     if knn.index.shape[1] < 2:
@@ -377,7 +321,7 @@ def match_views_pooled(
     to_ref = [(ref_inv @ np.vstack([a, [0.0, 0.0, 1.0]]))[:2] for _, a in views]
     src, dst, tile_idx, view_idx = [], [], [], []
     for k, (feats, _) in enumerate(views):
-        qi, ti = _good_matches(config, _knn(feats, tile, 2))
+        qi, ti = _good_matches(config, nearest_neighbours(feats.descriptors, tile.descriptors, 2))
         if not len(qi):
             continue
         px = feats.keypoints[qi].astype(np.float64)
