@@ -292,7 +292,10 @@ OPTIONS: tuple[Option, ...] = (
            special={0: "the working images' size"},
            help="3DGS trains on the working images downscaled to at most this side, px (the "
                 "renders it must serve are top-down views of the whole scene)."),
-    Option("splat_stop_change", "float", 0.0, min=0.0, max=1.0,
+    # 0.008: the suite's base, tall-oblique, sparse-small and hills (16 scenes) and the real
+    # University-1652 buildings kept R@1 and their inliers with 6-25 % fewer steps (README,
+    # "Performance"; bench/README.md, "Training early stop").
+    Option("splat_stop_change", "float", 0.008, min=0.0, max=1.0,
            special={0.0: "train every step"},
            help="End 3DGS training early, once densification is over, when the top-down render "
                 "changed by less than this mean absolute difference (0..1 per channel) over "
