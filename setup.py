@@ -12,11 +12,12 @@ from setuptools import Extension, find_packages, setup
 # No -mavx2 for whole files: only the kernels are compiled for AVX2 (a pragma), so the modules
 # still import on a CPU without it (and fall back or say so).
 FLAGS = ["-O3", "-std=c++17", "-fno-math-errno", "-pthread"]
+SHARED = {"include_dirs": ["worker"], "depends": ["worker/_pybuffer.h"], "language": "c++",
+          "optional": True}
 composite = Extension("worker.splat._composite", sources=["worker/splat/_composite.cpp"],
-                      extra_compile_args=FLAGS, extra_link_args=["-pthread"], language="c++",
-                      optional=True)
+                      extra_compile_args=FLAGS, extra_link_args=["-pthread"], **SHARED)
 nearest = Extension("worker.localize._nearest", sources=["worker/localize/_nearest.cpp"],
-                    extra_compile_args=FLAGS, language="c++", optional=True)
+                    extra_compile_args=FLAGS, **SHARED)
 
 setup(
     packages=[*find_packages(include=["service*", "worker*"]),

@@ -81,7 +81,7 @@ def _follow(base: str, job_id: str, timeout_s: float) -> dict[str, Any]:
 # The demo's scene. SfM on the synthetic orbit needs about 20 views at 256 px
 # (bench/reconstruct.py): fewer fail and the job falls back to the single-image path. The job is
 # submitted with the default configuration (worker/options.py) and nothing else but the views;
-# tests/test_demo.py localizes this same scene with it and asserts the true tile at rank 1.
+# tests/test_cli.py runs `geoloc demo` on a fresh data folder and asserts the true tile at rank 1.
 DEMO_VIEWS = 24
 DEMO_SIZE = 256
 

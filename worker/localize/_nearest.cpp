@@ -7,8 +7,7 @@
 // The AVX2 path skips eight columns at a time while none beats the row's current k-th value;
 // a plain loop runs elsewhere. The GIL is released while it runs.
 
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "_pybuffer.h"  // worker/ (setup.py include_dirs)
 
 #include <cstdint>
 #include <cstring>
@@ -31,30 +30,42 @@ inline void insert(float* vals, int64_t* idx, int k, float v, int64_t j) {
     idx[p] = j;
 }
 
+// Row i's list, emptied.
+inline void start_row(int64_t i, int k, int64_t* index, float* best, float*& vals,
+                      int64_t*& idx) {
+    vals = best + i * k;
+    idx = index + i * k;
+    for (int q = 0; q < k; ++q) {
+        vals[q] = -std::numeric_limits<float>::infinity();
+        idx[q] = 0;
+    }
+}
+
+// Column j of row i in plain code: into the row's list (unconditionally while it fills) and the
+// column's maximum (a strictly larger value takes it: ties keep the lower row).
+inline void step(float v, int64_t j, int64_t i, int k, int& filled, float* vals, int64_t* idx,
+                 float* colmax, int64_t* back) {
+    if (filled < k) {
+        insert(vals, idx, filled + 1, v, j);
+        ++filled;
+    } else if (v > vals[k - 1]) {
+        insert(vals, idx, k, v, j);
+    }
+    if (v > colmax[j]) {
+        colmax[j] = v;
+        back[j] = i;
+    }
+}
+
 void rows_plain(const float* sim, int64_t n, int64_t m, int k, int64_t* index, float* best,
                 float* colmax, int64_t* back) {
     for (int64_t i = 0; i < n; ++i) {
         const float* row = sim + i * m;
-        float* vals = best + i * k;
-        int64_t* idx = index + i * k;
-        for (int q = 0; q < k; ++q) {
-            vals[q] = -std::numeric_limits<float>::infinity();
-            idx[q] = 0;
-        }
+        float* vals;
+        int64_t* idx;
+        start_row(i, k, index, best, vals, idx);
         int filled = 0;
-        for (int64_t j = 0; j < m; ++j) {
-            const float v = row[j];
-            if (filled < k) {
-                insert(vals, idx, filled + 1, v, j);
-                ++filled;
-            } else if (v > vals[k - 1]) {
-                insert(vals, idx, k, v, j);
-            }
-            if (v > colmax[j]) {
-                colmax[j] = v;
-                back[j] = i;
-            }
-        }
+        for (int64_t j = 0; j < m; ++j) step(row[j], j, i, k, filled, vals, idx, colmax, back);
     }
 }
 
@@ -73,31 +84,15 @@ void rows_avx2(const float* sim, int64_t n, int64_t m, int k, int64_t* index, fl
     const int64_t m8 = m - m % 8;
     for (int64_t i = 0; i < n; ++i) {
         const float* row = sim + i * m;
-        float* vals = best + i * k;
-        int64_t* idx = index + i * k;
-        for (int q = 0; q < k; ++q) {
-            vals[q] = -std::numeric_limits<float>::infinity();
-            idx[q] = 0;
-        }
-        // The first k columns fill the list; from there only a value above the k-th enters.
+        float* vals;
+        int64_t* idx;
+        start_row(i, k, index, best, vals, idx);
+        // Plain steps until the list is full and j is a multiple of 8; then eight columns at
+        // a time, where only a value above the k-th enters the list.
         int filled = 0;
         int64_t j = 0;
-        for (; j < m && filled < k; ++j) {
-            insert(vals, idx, filled + 1, row[j], j);
-            ++filled;
-            if (row[j] > colmax[j]) {
-                colmax[j] = row[j];
-                back[j] = i;
-            }
-        }
-        for (; j < m && j % 8; ++j) {
-            const float v = row[j];
-            if (v > vals[k - 1]) insert(vals, idx, k, v, j);
-            if (v > colmax[j]) {
-                colmax[j] = v;
-                back[j] = i;
-            }
-        }
+        for (; j < m && (filled < k || j % 8); ++j)
+            step(row[j], j, i, k, filled, vals, idx, colmax, back);
         const __m256i iv = _mm256_set1_epi64x(i);
         for (; j < m8; j += 8) {
             const __m256 v = _mm256_loadu_ps(row + j);
@@ -125,14 +120,7 @@ void rows_avx2(const float* sim, int64_t n, int64_t m, int k, int64_t* index, fl
                 above &= above - 1;
             }
         }
-        for (; j < m; ++j) {
-            const float v = row[j];
-            if (v > vals[k - 1]) insert(vals, idx, k, v, j);
-            if (v > colmax[j]) {
-                colmax[j] = v;
-                back[j] = i;
-            }
-        }
+        for (; j < m; ++j) step(row[j], j, i, k, filled, vals, idx, colmax, back);
     }
 }
 
@@ -153,36 +141,11 @@ static bool avx2_ok() { return false; }
 
 namespace {
 
-struct Buf {
-    Py_buffer view{};
-    bool held = false;
-    ~Buf() {
-        if (held) PyBuffer_Release(&view);
-    }
-};
+using pybuffer::Buf;
 
 bool get(PyObject* obj, Buf& b, const char* name, Py_ssize_t itemsize, const char* kinds,
          bool writable, Py_ssize_t items) {
-    const int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &b.view, flags) != 0) {
-        PyErr_Format(PyExc_TypeError, "%s: needs a C-contiguous%s array", name,
-                     writable ? " writable" : "");
-        return false;
-    }
-    b.held = true;
-    const char* fmt = b.view.format ? b.view.format : "B";
-    const char code = fmt[std::strlen(fmt) - 1];
-    if (b.view.itemsize != itemsize || std::strchr(kinds, code) == nullptr) {
-        PyErr_Format(PyExc_TypeError, "%s: item type '%s', want %zd-byte [%s]", name, fmt,
-                     itemsize, kinds);
-        return false;
-    }
-    if (b.view.len / itemsize != items) {
-        PyErr_Format(PyExc_ValueError, "%s: %zd items, want %zd", name, b.view.len / itemsize,
-                     items);
-        return false;
-    }
-    return true;
+    return pybuffer::get(obj, b, name, itemsize, kinds, writable, items, true);
 }
 
 // nearest(sim, n, m, k, index, best, back): sim [n, m] float32; index [n, k] int64 and best

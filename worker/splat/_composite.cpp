@@ -16,8 +16,7 @@
 // numpy headers at build time); the GIL is released while the kernels run; tiles are shared out
 // dynamically over n_threads std::threads.
 
-#define PY_SSIZE_T_CLEAN
-#include <Python.h>
+#include "_pybuffer.h"  // worker/ (setup.py include_dirs)
 
 #include <algorithm>
 #include <atomic>
@@ -483,36 +482,11 @@ static bool cpu_ok() { return false; }
 
 namespace {
 
-struct Buf {
-    Py_buffer view{};
-    bool held = false;
-    ~Buf() {
-        if (held) PyBuffer_Release(&view);
-    }
-};
+using pybuffer::Buf;
 
 bool get_buf(PyObject* obj, Buf& b, const char* name, Py_ssize_t itemsize, const char* kinds,
              bool writable, Py_ssize_t min_items) {
-    int flags = PyBUF_C_CONTIGUOUS | PyBUF_FORMAT | (writable ? PyBUF_WRITABLE : 0);
-    if (PyObject_GetBuffer(obj, &b.view, flags) != 0) {
-        PyErr_Format(PyExc_TypeError, "%s: needs a C-contiguous%s array", name,
-                     writable ? " writable" : "");
-        return false;
-    }
-    b.held = true;
-    const char* fmt = b.view.format ? b.view.format : "B";
-    char code = fmt[std::strlen(fmt) - 1];
-    if (b.view.itemsize != itemsize || std::strchr(kinds, code) == nullptr) {
-        PyErr_Format(PyExc_TypeError, "%s: item type '%s' of %zd bytes, want %zd-byte [%s]", name,
-                     fmt, b.view.itemsize, itemsize, kinds);
-        return false;
-    }
-    if (b.view.len / itemsize < min_items) {
-        PyErr_Format(PyExc_ValueError, "%s: %zd items, needs at least %zd", name,
-                     b.view.len / itemsize, min_items);
-        return false;
-    }
-    return true;
+    return pybuffer::get(obj, b, name, itemsize, kinds, writable, min_items, false);
 }
 
 template <typename T>
@@ -571,6 +545,25 @@ bool common(Common& c, PyObject* m2, PyObject* cn, PyObject* op, PyObject* col, 
     return true;
 }
 
+// Prepares the Gaussians and runs a kernel without the GIL; allocation or thread-start
+// failures come back as MemoryError.
+template <typename Args>
+PyObject* run(Common& c, Args& A, int n_threads, void (*kernel)(const Args&, int)) {
+    bool ok = true;
+    Py_BEGIN_ALLOW_THREADS
+    try {
+        const std::vector<Prep> prep =
+            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
+        A.prep = prep.data();
+        kernel(A, n_threads);
+    } catch (const std::exception&) {
+        ok = false;
+    }
+    Py_END_ALLOW_THREADS
+    if (!ok) return PyErr_NoMemory();
+    Py_RETURN_NONE;
+}
+
 PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     PyObject *m2, *cn, *op, *col, *off, *ids, *oc, *ot, *ol, *ru;
     int width, height, dch, n_threads;
@@ -589,19 +582,7 @@ PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     FwdArgs A{nullptr, ptr<float>(c.col),
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint16_t>(b_ru)};
-    bool ok = true;
-    Py_BEGIN_ALLOW_THREADS
-    try {
-        const std::vector<Prep> prep =
-            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
-        A.prep = prep.data();
-        raster_fwd_avx2(A, n_threads);
-    } catch (const std::exception&) {  // allocation or thread start failed
-        ok = false;
-    }
-    Py_END_ALLOW_THREADS
-    if (!ok) return PyErr_NoMemory();
-    Py_RETURN_NONE;
+    return run(c, A, n_threads, raster_fwd_avx2);
 }
 
 PyObject* py_raster_bwd(PyObject*, PyObject* args) {
@@ -639,19 +620,7 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint16_t>(b_ru), ptr<float>(b_gc),
               ptr<float>(b_ga), ptr<float>(b_gi)};
-    bool ok = true;
-    Py_BEGIN_ALLOW_THREADS
-    try {
-        const std::vector<Prep> prep =
-            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
-        A.prep = prep.data();
-        raster_bwd_avx2(A, n_threads);
-    } catch (const std::exception&) {  // allocation or thread start failed
-        ok = false;
-    }
-    Py_END_ALLOW_THREADS
-    if (!ok) return PyErr_NoMemory();
-    Py_RETURN_NONE;
+    return run(c, A, n_threads, raster_bwd_avx2);
 }
 
 PyObject* py_available(PyObject*, PyObject*) { return PyBool_FromLong(cpu_ok()); }
