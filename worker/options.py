@@ -293,8 +293,8 @@ OPTIONS: tuple[Option, ...] = (
            help="3DGS trains on the working images downscaled to at most this side, px (the "
                 "renders it must serve are top-down views of the whole scene)."),
     # 0.008: the suite's base, tall-oblique, sparse-small and hills (16 scenes) and the real
-    # University-1652 buildings kept R@1 and their inliers with 6-25 % fewer steps (README,
-    # "Performance"; bench/README.md, "Training early stop").
+    # University-1652 buildings kept R@1 and their inliers with 0-25 % fewer steps (mean 16 %;
+    # not run on the grid settings; bench/README.md, "Training early stop").
     Option("splat_stop_change", "float", 0.008, min=0.0, max=1.0,
            special={0.0: "train every step"},
            help="End 3DGS training early, once densification is over, when the top-down render "
