@@ -215,6 +215,7 @@ PAPER: dict[str, Any] = {
     "interpolation": 0.8,
     "lambda_s": 0.5,
     "top_k": 10,
+    "fusion_k": 0,  # every survivor of the K verified
     "min_inliers": 50,
     "iterations": 2,
     "render_size": 384,
@@ -270,6 +271,9 @@ OPTIONS: tuple[Option, ...] = (
            help="N_m: RANSAC inliers for a candidate to count as verified."),
     Option("fusion", "choice", "both", choices=FUSIONS,
            help="Consistency terms of the feature fusion (Eq. 11)."),
+    Option("fusion_k", "int", 10, min=1, max=1000, special={0: "all"},
+           help="Verified candidates (most inliers first) rendered and fused per iteration "
+                "(Eq. 11)."),
     Option("interpolation", "float", 0.8, min=0.0, max=1.0,
            help="a of Eq. 9: how far the camera moves towards a verified candidate."),
     Option("lambda_s", "float", 0.5, min=0.0, max=1.0,
@@ -286,6 +290,11 @@ OPTIONS: tuple[Option, ...] = (
            help="3DGS Gaussian budget."),
     Option("work_size", "int", 512, min=64, max=8192,
            help="Drone images are downscaled to this side for SfM and training, px."),
+    # On: native-size SIFT made SfM on the real University-1652 buildings (512 px) 4x faster
+    # but their true-tile inliers fell 20-60 % (bench/README.md "SfM").
+    Option("sfm_upsample", "bool", True,
+           help="SfM's SIFT works on the images upsampled 2x (COLMAP's default): slower, and "
+                "more of the small features the splats are seeded from."),
     # 256: on the real University-1652 buildings (512 px views) the same inliers as full-size
     # training at ~60 % of its time (bench/real_scenes.py; README "Real scenes").
     Option("splat_train_size", "int", 256, min=64, max=8192,

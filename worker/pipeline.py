@@ -19,6 +19,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -78,7 +79,9 @@ def localize_scene(
     run = Run(cfg, MODE_PLANS[cfg.mode], Path(work_dir), progress or (lambda *_: None), device)
     log.info("localize %s with %s", images_dir, cfg)
     tiles, extractor = _open_gallery(gallery, extractor, cfg)
-    sfm_cfg = SfMConfig() if threads is None else SfMConfig(num_threads=threads)
+    sfm_cfg = SfMConfig(upsample=cfg.sfm_upsample)
+    if threads is not None:
+        sfm_cfg = replace(sfm_cfg, num_threads=threads)
     stamp = stamp_of(images_dir, cfg, sfm_cfg, device)
     record, model, images = reconstruct(run, Path(images_dir), stamp, sfm_cfg)
     query, drone_mean = drone_features(run, extractor, images)

@@ -20,6 +20,7 @@ import numpy as np
 
 from worker.errors import ReconstructionError
 from worker.images import image_files
+from worker.options import DEFAULTS
 
 log = logging.getLogger(__name__)
 
@@ -58,6 +59,10 @@ class SfMConfig:
     # >= 100 inliers at >= 16 deg, 30 inliers per new image) register too few of their views;
     # these values register them all (bench/modes.py --suite: bench/README.md, "SfM").
     sift_peak_threshold: float = 0.003  # weaker SIFT peaks kept: more features on small images
+    # SIFT on the images upsampled 2x (COLMAP's first octave -1, its default). At their own
+    # size SfM on the real 512 px University-1652 buildings took 11 s instead of 40 s, but the
+    # splats then verified 20-60 % fewer true-tile inliers (bench/README.md "SfM").
+    upsample: bool = DEFAULTS["sfm_upsample"]
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map
     # anew). On CPU guided matching is a brute-force pass per pair: at 512 px (8192 features)
@@ -100,6 +105,7 @@ class SfMResult:
     mean_reproj_error: float
     matcher: str
     elapsed_s: float
+    first_octave: int  # COLMAP's first SIFT octave: -1 the images were upsampled 2x
     reconstruction: object = field(repr=False)  # pycolmap.Reconstruction
 
     def points(self) -> tuple[np.ndarray, np.ndarray]:
@@ -115,6 +121,7 @@ class SfMResult:
             "num_points": self.num_points,
             "mean_reproj_error_px": self.mean_reproj_error,
             "matcher": self.matcher,
+            "sift_first_octave": self.first_octave,
             "elapsed_s": round(self.elapsed_s, 3),
         }
 
@@ -156,7 +163,8 @@ def _run_sfm(
             total=len(names),
         )
     db, sparse = _fresh_workspace(work_dir)
-    _extract(pycolmap, db, image_dir, names, cfg)
+    octave = -1 if cfg.upsample else 0
+    _extract(pycolmap, db, image_dir, names, cfg, octave)
     def match_and_map(guided: bool) -> tuple[str, int, Any]:
         matcher = _match(pycolmap, db, len(names), cfg, guided)
         models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
@@ -188,6 +196,7 @@ def _run_sfm(
         mean_reproj_error=float(rec.compute_mean_reprojection_error()),
         matcher=matcher + (" guided" if guided else ""),
         elapsed_s=time.perf_counter() - t0,
+        first_octave=octave,
         reconstruction=rec,
     )
     log.info("sfm done: %s (model %s)", res.summary(), best_id)
@@ -206,7 +215,8 @@ def _fresh_workspace(work_dir: Path) -> tuple[Path, Path]:
     return db, sparse
 
 
-def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: SfMConfig) -> None:
+def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: SfMConfig,
+             octave: int) -> None:
     """SIFT features of every image into the database."""
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
@@ -215,6 +225,7 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
     extraction.num_threads = cfg.num_threads
     extraction.sift.max_num_features = cfg.max_num_features
     extraction.sift.peak_threshold = cfg.sift_peak_threshold
+    extraction.sift.first_octave = octave
     pycolmap.extract_features(
         db,
         image_dir,

@@ -255,15 +255,11 @@ def test_companion_views_verify_what_a_blurred_render_cannot(world) -> None:  # 
     assert not any(v.verified for v in verify_candidates(bare, gallery, TileFeatureCache(), cfg))
 
 
-def test_tiles_that_share_the_scene_back_each_other(world) -> None:  # type: ignore[no-untyped-def]
-    # A grid-cut map: the scene straddles the border of two tiles, each showing half of it. Both
-    # alignments put the scene at the same ground position, so neither vetoes the other by the
-    # margin (the old rule verified the stronger alone), and the tile holding the centre is
-    # found from the fix. An alignment that puts the scene elsewhere is still a rival.
+def _border_scene(world):  # type: ignore[no-untyped-def]
+    """Two tiles of a grid-cut map share the scene across their border (and one far tile):
+    the gallery, the T=0 state with all three as candidates, and the scene centre."""
     from worker.features import get_extractor
-    from worker.localize.ground_consensus import containing_tile, support
     from worker.synth import SATELLITE_LIGHTING, render_topdown
-    from worker.synth.geometry import latlon_to_xy
 
     town, true_xy, _, _ = world
     west, east = (true_xy[0] - 70.0, true_xy[1]), (true_xy[0] + 170.0, true_xy[1])  # 240 m apart
@@ -278,6 +274,47 @@ def test_tiles_that_share_the_scene_back_each_other(world) -> None:  # type: ign
     state = _start(town, extractor, gallery, cam)
     state.extra = [Hit(t, 0.0) for t in ids]
     state.centre_xy = np.array(scene_xy)
+    return gallery, state, scene_xy
+
+
+class CountingRenderer(IdealRenderer):
+    calls = 0
+
+    def render(self, camera: VirtualCamera) -> Render:
+        self.calls += 1
+        return super().render(camera)
+
+
+def test_fusion_k_renders_only_the_survivors_with_most_inliers(world) -> None:  # type: ignore[no-untyped-def]
+    town, _, _, extractor = world
+    gallery, state, _ = _border_scene(world)
+    cfg = RefinementConfig(iterations=1, render_size=SIZE, margin=1.3,
+                           matching=MatchingConfig(min_inliers=8))
+    runs = {}
+    for k in (0, 1):
+        renderer = CountingRenderer(town)
+        start = replace(state, checks=None)
+        states = refine(start, renderer, extractor, gallery, replace(cfg, fusion_k=k))
+        runs[k] = (renderer.calls, states[1], start.checks)
+    (all_calls, all_state, _), (one_calls, one_state, checks) = runs[0], runs[1]
+    assert sorted(all_state.accepted) == sorted(one_state.accepted) == ["east", "west"]
+    assert (all_calls, one_calls) == (2, 1)  # one render per fused candidate
+    # The one candidate fused is the survivor with the most inliers: the camera moved onto it.
+    best = max((v for v in checks if v.camera is not None), key=lambda v: v.match.inliers)
+    want = best.view.interpolate(best.camera, cfg.interpolation)
+    np.testing.assert_allclose(one_state.camera.center_xy, want.center_xy)
+
+
+def test_tiles_that_share_the_scene_back_each_other(world) -> None:  # type: ignore[no-untyped-def]
+    # A grid-cut map: the scene straddles the border of two tiles, each showing half of it. Both
+    # alignments put the scene at the same ground position, so neither vetoes the other by the
+    # margin (the old rule verified the stronger alone), and the tile holding the centre is
+    # found from the fix. An alignment that puts the scene elsewhere is still a rival.
+    from worker.localize.ground_consensus import containing_tile, support
+    from worker.synth.geometry import latlon_to_xy
+
+    gallery, state, scene_xy = _border_scene(world)
+    ids = gallery.ids
     cfg = RefinementConfig(render_size=SIZE, margin=1.3, matching=MatchingConfig(min_inliers=8))
     checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
     w, e = checks["west"], checks["east"]

@@ -138,3 +138,24 @@ def test_missing_record_is_explained(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="scene.json"):
         SceneRecord.load(tmp_path)
     shutil.rmtree(tmp_path)
+
+
+@pytest.mark.slow
+def test_sift_upsampling_reaches_colmap(synth_scene, tmp_path: Path) -> None:
+    import sqlite3
+
+    folder, _ = synth_scene
+    d = tmp_path / "views"
+    d.mkdir()
+    for p in sorted(folder.iterdir())[:8]:
+        shutil.copy(p, d / p.name)
+
+    def keypoints(work: Path) -> int:
+        with sqlite3.connect(work / "database.db") as db:
+            return int(db.execute("SELECT SUM(rows) FROM keypoints").fetchone()[0])
+
+    up = run_sfm(d, tmp_path / "up", SfMConfig())
+    flat = run_sfm(d, tmp_path / "flat", SfMConfig(upsample=False))
+    assert up.summary()["sift_first_octave"] == -1 and flat.summary()["sift_first_octave"] == 0
+    # The upsampled octave finds the small-scale features: several times as many.
+    assert keypoints(tmp_path / "up") > 2 * keypoints(tmp_path / "flat")

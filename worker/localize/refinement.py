@@ -75,6 +75,10 @@ class RefinementConfig:
     interpolation: float = DEFAULTS["interpolation"]  # a of Eq. 9
     lambda_s: float = DEFAULTS["lambda_s"]  # λ_s of Eq. 11
     fusion: FusionMode = DEFAULTS["fusion"]
+    # At most this many survivors (most inliers first) are rendered and fused (Eq. 11); 0: all.
+    # The paper verifies K = 10, so it never fuses more; with K = 100 a grid of tiles around
+    # the scene can make every fused candidate a render and a global feature.
+    fusion_k: int = DEFAULTS["fusion_k"]
     max_offset: float = 0.75  # Δd threshold, in previous footprints
     max_angle_deg: float = 10.0  # Δθ threshold
     matching: MatchingConfig = field(default_factory=MatchingConfig)
@@ -298,13 +302,16 @@ def refine(
                 views=prev.views, extra=prev.extra, centre_xy=prev.centre_xy, checks=checks,
             )
         else:
+            fused_from = survivors
+            if config.fusion_k and len(survivors) > config.fusion_k:
+                fused_from = sorted(survivors, key=lambda v: -v.match.inliers)[:config.fusion_k]
             cams = [
                 (v.view or prev.camera).interpolate(v.camera, config.interpolation)
-                for v in survivors
+                for v in fused_from
             ]
             renders = [renderer.render(c) for c in cams]
             feats = extractor.extract([r.image for r in renders])
-            refs = gallery.vectors_of([v.tile_id for v in survivors])
+            refs = gallery.vectors_of([v.tile_id for v in fused_from])
             fused = fuse(feats, prev.feature, refs, config.lambda_s, config.fusion)
             ranking = gallery.search(fused.feature[None], config.ranking_size)[0]
             state = IterationState(
@@ -320,11 +327,12 @@ def refine(
                 centre_xy=prev.centre_xy,
             )
             log.info(
-                "iteration %d: %d/%d candidates survived, best %s (αβ=%.3f)",
+                "iteration %d: %d/%d candidates survived, %d fused, best %s (αβ=%.3f)",
                 t,
                 len(survivors),
                 len(checks),
-                survivors[fused.best].tile_id,
+                len(fused_from),
+                fused_from[fused.best].tile_id,
                 float(fused.alpha[fused.best] * fused.beta[fused.best]),
             )
         states.append(state)

@@ -28,6 +28,7 @@ class PipelineConfig:
     top_k: int = DEFAULTS["top_k"]
     min_inliers: int = DEFAULTS["min_inliers"]
     fusion: str = DEFAULTS["fusion"]
+    fusion_k: int = DEFAULTS["fusion_k"]  # 0: every survivor
     interpolation: float = DEFAULTS["interpolation"]
     lambda_s: float = DEFAULTS["lambda_s"]
     rerank: str = DEFAULTS["rerank"]
@@ -36,6 +37,7 @@ class PipelineConfig:
     splat_iterations: int | None = DEFAULTS["splat_iterations"]
     splat_max_gaussians: int | None = DEFAULTS["splat_max_gaussians"]
     work_size: int = DEFAULTS["work_size"]
+    sfm_upsample: bool = DEFAULTS["sfm_upsample"]
     splat_train_size: int = DEFAULTS["splat_train_size"]  # 0: the working images' size
     splat_stop_change: float = DEFAULTS["splat_stop_change"]  # 0: train every step
     seed: int = DEFAULTS["seed"]
@@ -77,6 +79,7 @@ class PipelineConfig:
             interpolation=self.interpolation,
             lambda_s=self.lambda_s,
             fusion=self.fusion,  # type: ignore[arg-type]  # one of FUSIONS, checked by the table
+            fusion_k=self.fusion_k,
             matching=MatchingConfig(
                 min_inliers=self.min_inliers, clahe=self.match_clahe, mutual=self.match_mutual,
                 ratio=self.match_ratio, tile_blur=self.match_tile_blur,
