@@ -11,8 +11,9 @@ the configurations interleaved per scene so machine load hits them alike. ``prev
 release before the speed work: COLMAP's guided matching always on, splats trained on the full
 working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0, the
 numba compositing kernels; ``no-extensions`` is today's defaults without the two C++ extensions
-(numba compositing, numpy's neighbour passes): what an install without a C++ compiler runs, and
-the code paths of the release before this one.
+(numba compositing, numpy's neighbour passes): what an install without a C++ compiler runs;
+``fuse-all`` is today's defaults with every survivor of an iteration rendered and fused
+(``fusion_k`` 0: the release before ``fusion_k``).
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -80,6 +81,8 @@ def no_extensions() -> Iterator[None]:
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
     "no-extensions": ({}, no_extensions),
+    # The release before fusion_k: every survivor of an iteration rendered and fused.
+    "fuse-all": ({"fusion_k": 0}, None),
     "today": ({}, None),
 }
 
@@ -174,7 +177,7 @@ def main() -> None:
     print("\n| config | median wall s |\n| --- | --- |")
     for n, v in med.items():
         print(f"| {n} | {v:.1f} |")
-    for base in ("previous", "no-extensions"):
+    for base in ("previous", "no-extensions", "fuse-all"):
         if base in med and "today" in med:
             print(f"| ratio ({base} / today) | {med[base] / med['today']:.2f}x |")
 

@@ -31,6 +31,7 @@ from worker.localize.run import MODE_PLANS, PipelineError, Progress, Run
 from worker.localize.run_config import PipelineConfig
 from worker.localize.scene_fix import fix_scene
 from worker.localize.steps import (
+    EarlyDroneFeatures,
     drone_features,
     final_ranking,
     initial_state,
@@ -83,8 +84,10 @@ def localize_scene(
     if threads is not None:
         sfm_cfg = replace(sfm_cfg, num_threads=threads)
     stamp = stamp_of(images_dir, cfg, sfm_cfg, device)
-    record, model, images = reconstruct(run, Path(images_dir), stamp, sfm_cfg)
-    query, drone_mean = drone_features(run, extractor, images)
+    with EarlyDroneFeatures(run, extractor) as early:
+        record, model, images = reconstruct(run, Path(images_dir), stamp, sfm_cfg,
+                                            on_ingested=early.start)
+        query, drone_mean = drone_features(run, extractor, images, early)
     if record is None:  # no scene: the drone images are all the evidence (paper §III-A.1)
         return retrieve_from_drone_images(run, tiles, query, drone_mean)
     if model is None:

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
@@ -143,14 +144,18 @@ def reconstruct_scene(
     sfm_cfg: SfMConfig | None = None,
     plane_cfg: PlaneConfig | None = None,
     camera_cfg: VirtualCameraConfig | None = None,
+    on_ingested: Callable[[list[Path]], object] | None = None,
 ) -> SceneRecord:
     """Stage chain ingest -> SfM -> ground plane -> T_0, saved under ``job_dir``.
 
-    Raises :class:`worker.ingest.IngestError` or :class:`worker.sfm.SfMFailure` (the caller's
-    cue for the single-image fallback)."""
+    ``on_ingested(images)`` is told the working images before SfM starts (work that needs only
+    the images can run beside it). Raises :class:`worker.ingest.IngestError` or
+    :class:`worker.sfm.SfMFailure` (the caller's cue for the single-image fallback)."""
     job_dir = Path(job_dir)
     log.info("reconstruct %s into %s", source, job_dir)
     ing: IngestResult = ingest_images(source, job_dir, ingest_cfg)
+    if on_ingested is not None:
+        on_ingested(list(ing.images))
     sfm_cfg = sfm_cfg or SfMConfig()
     if not ing.uniform_size and sfm_cfg.single_camera:
         log.warning("images differ in size: one camera per image instead of a shared one")

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import logging
 import time
+from collections.abc import Callable
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,11 +32,13 @@ UNBOUNDED_GAUSSIANS = 2**62  # the trainer's cap when splat_max_gaussians is 0 (
 
 
 def reconstruct(
-    run: Run, images_dir: Path, stamp: dict[str, Any], sfm_cfg: SfMConfig
+    run: Run, images_dir: Path, stamp: dict[str, Any], sfm_cfg: SfMConfig,
+    on_ingested: Callable[[list[Path]], object] | None = None,
 ) -> tuple[SceneRecord | None, GaussianModel | None, list[Path]]:
     """Stage 1 (ingest → SfM → ground plane → T_0, Eq. 7): the scene record, the splats of an
     earlier identical run, and the working images. Without a scene (modes ``single`` /
     ``mean``, or a reconstruction that failed) the record is None and only the images remain.
+    ``on_ingested``: told the working images before SfM runs on them.
     """
     cfg, recon_dir = run.cfg, run.work_dir / "recon"
     ingest_cfg = IngestConfig(n_views=cfg.views, max_size=cfg.work_size)
@@ -55,7 +58,8 @@ def reconstruct(
                 {**stamp, **dict.fromkeys(SPLAT_KEYS, "training")}))
     if run.plan.reconstructs and record is None:
         (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
-        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes)
+        record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes,
+                                           on_ingested)
     try:
         images = ([v.path for v in record.views] if record is not None
                   else ingest_images(images_dir, recon_dir, ingest_cfg).images)
@@ -66,12 +70,15 @@ def reconstruct(
     return record, model, images
 
 
-def _reconstruct_or_fall_back(images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig,
-                              sfm_cfg: SfMConfig, notes: list[str]) -> SceneRecord | None:
+def _reconstruct_or_fall_back(
+    images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig, sfm_cfg: SfMConfig,
+    notes: list[str], on_ingested: Callable[[list[Path]], object] | None = None,
+) -> SceneRecord | None:
     """The scene record, or None with a note when the scene cannot be reconstructed (SfM, the
     ground plane or the virtual camera failed): the paper's single-image path takes over."""
     try:
-        return reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg)
+        return reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg,
+                                 on_ingested=on_ingested)
     except ReconstructionError as exc:
         what = "SfM" if isinstance(exc, SfMFailure) else type(exc).__name__
         notes.append(f"{what} failed ({exc}); retrieval from the drone images alone")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import replace
 from pathlib import Path
 
@@ -39,25 +40,81 @@ def unit(v: np.ndarray) -> np.ndarray:
     return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
 
 
-def drone_features(run: Run, extractor: Extractor,
-                   images: list[Path]) -> tuple[np.ndarray, np.ndarray | None]:
+def _needs_mean(run: Run) -> bool:
+    """Whether the mode or the fusion needs the mean feature of all the drone images."""
+    cfg, plan = run.cfg, run.plan
+    return plan.mean_query or (
+        plan.reconstructs and (cfg.initial == "mean" or cfg.drone_candidates
+                               or cfg.fallback == "rrf")
+    )
+
+
+def drone_features(run: Run, extractor: Extractor, images: list[Path],
+                   early: EarlyDroneFeatures | None = None) -> tuple[np.ndarray, np.ndarray | None]:
     """f_0 (one drone image, drawn with the seed, or their mean) and the drone images' mean
-    feature when a mode or the fusion needs it."""
+    feature when a mode or the fusion needs it; ``early``: rows extracted beside SfM."""
     cfg, plan = run.cfg, run.plan
     t0 = time.perf_counter()
     f0_index = int(np.random.default_rng(cfg.seed).integers(len(images)))
     drone_mean = None
-    if plan.mean_query or (
-        plan.reconstructs and (cfg.initial == "mean" or cfg.drone_candidates
-                               or cfg.fallback == "rrf")
-    ):
-        drone_mean = unit(extractor.extract([read_rgb(p) for p in images]).mean(axis=0))
+    if _needs_mean(run):
+        rows = early.rows(images) if early is not None else None
+        if rows is None:
+            rows = extractor.extract([read_rgb(p) for p in images])
+        drone_mean = unit(rows.mean(axis=0))
     if drone_mean is not None and (plan.mean_query or cfg.initial == "mean"):
         query = drone_mean
     else:
         query = extractor.extract([read_rgb(images[f0_index])])[0]
     run.timings["drone_features_s"] = time.perf_counter() - t0
     return query, drone_mean
+
+
+class EarlyDroneFeatures:
+    """The drone images' global features extracted in a thread while SfM runs on them: COLMAP
+    and the extractors' OpenCV / torch kernels release the GIL, and SfM's mapping leaves a core
+    idle. ``start`` is the ``on_ingested`` hook of the reconstruction; ``rows`` picks the
+    images SfM registered. A context manager: leaving it waits for the thread."""
+
+    def __init__(self, run: Run, extractor: Extractor) -> None:
+        self.run, self.extractor = run, extractor
+        self._pool: ThreadPoolExecutor | None = None
+        self._future: Future[np.ndarray] | None = None
+        self._index: dict[Path, int] = {}
+
+    def start(self, images: list[Path]) -> None:
+        if self._future is not None or not _needs_mean(self.run):
+            return
+        self._index = {Path(p).resolve(): i for i, p in enumerate(images)}
+        # Decoded here, not in the thread: a failed SfM ingests the folder again for its
+        # fallback while the thread would still be reading it.
+        pixels = [read_rgb(p) for p in images]
+        self._pool = ThreadPoolExecutor(1, thread_name_prefix="drone-features")
+        self._future = self._pool.submit(self._extract, pixels)
+
+    def _extract(self, pixels: list[np.ndarray]) -> np.ndarray:
+        t0 = time.perf_counter()
+        rows = self.extractor.extract(pixels)
+        self.run.timings["drone_features_beside_sfm_s"] = time.perf_counter() - t0
+        return rows
+
+    def rows(self, images: list[Path]) -> np.ndarray | None:
+        """The features of ``images`` (their errors raised here), or None when they were not
+        all among the images extracted early."""
+        if self._future is None:
+            return None
+        rows = self._future.result()
+        idx = [self._index.get(Path(p).resolve()) for p in images]
+        if any(i is None for i in idx):
+            return None
+        return rows[np.asarray(idx, dtype=np.int64)]
+
+    def __enter__(self) -> EarlyDroneFeatures:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
 
 
 def retrieve_from_drone_images(run: Run, tiles: GalleryTiles, query: np.ndarray,
