@@ -12,8 +12,9 @@ release before the speed work: COLMAP's guided matching always on, splats traine
 working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0, the
 numba compositing kernels; ``no-extensions`` is today's defaults without the two C++ extensions
 (numba compositing, numpy's neighbour passes): what an install without a C++ compiler runs;
-``fuse-all`` is today's defaults with every survivor of an iteration rendered and fused
-(``fusion_k`` 0: the release before ``fusion_k``).
+``last-release`` is today's code as the release before this one ran it: every survivor of an
+iteration rendered and fused (``fusion_k`` 0) and the drone images' features extracted after
+SfM, not beside it.
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -78,11 +79,23 @@ def no_extensions() -> Iterator[None]:
         _cpu.COMPOSITING, nn._nearest = compositing, nearest
 
 
+@contextmanager
+def last_release() -> Iterator[None]:
+    """The drone images' features extracted after SfM (no early extraction)."""
+    from worker.localize import steps
+
+    start = steps.EarlyDroneFeatures.start
+    steps.EarlyDroneFeatures.start = lambda self, images: None  # type: ignore[method-assign]
+    try:
+        yield
+    finally:
+        steps.EarlyDroneFeatures.start = start  # type: ignore[method-assign]
+
+
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
     "no-extensions": ({}, no_extensions),
-    # The release before fusion_k: every survivor of an iteration rendered and fused.
-    "fuse-all": ({"fusion_k": 0}, None),
+    "last-release": ({"fusion_k": 0}, last_release),
     "today": ({}, None),
 }
 
@@ -177,7 +190,7 @@ def main() -> None:
     print("\n| config | median wall s |\n| --- | --- |")
     for n, v in med.items():
         print(f"| {n} | {v:.1f} |")
-    for base in ("previous", "no-extensions", "fuse-all"):
+    for base in ("previous", "no-extensions", "last-release"):
         if base in med and "today" in med:
             print(f"| ratio ({base} / today) | {med[base] / med['today']:.2f}x |")
 
