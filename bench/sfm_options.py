@@ -42,11 +42,12 @@ VARIANTS = {
     "f2048-noguided": SfMConfig(max_num_features=2048, guided_matching="never"),
     "f1024": SfMConfig(max_num_features=1024, guided_matching="always"),
     # SIFT on the images upsampled 2x (COLMAP's first octave -1) or at their own size (0).
-    "upsampled": SfMConfig(upsample=True),
-    "native": SfMConfig(upsample=False),
-    "upsampled-f4096": SfMConfig(upsample=True, max_num_features=4096),
-    "upsampled-f2048": SfMConfig(upsample=True, max_num_features=2048),
-    "native-peak0015": SfMConfig(upsample=False, sift_peak_threshold=0.0015),
+    "upsampled": SfMConfig(sift="colmap"),
+    "native": SfMConfig(sift="colmap-native"),
+    "upsampled-f4096": SfMConfig(sift="colmap", max_num_features=4096),
+    "upsampled-f2048": SfMConfig(sift="colmap", max_num_features=2048),
+    "native-peak0015": SfMConfig(sift="colmap-native", sift_peak_threshold=0.0015),
+    "opencv": SfMConfig(sift="opencv"),
 }
 
 

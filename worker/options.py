@@ -290,11 +290,12 @@ OPTIONS: tuple[Option, ...] = (
            help="3DGS Gaussian budget."),
     Option("work_size", "int", 512, min=64, max=8192,
            help="Drone images are downscaled to this side for SfM and training, px."),
-    # On: native-size SIFT made SfM on the real University-1652 buildings (512 px) 4x faster
+    # colmap: at its own size SfM on the real University-1652 buildings (512 px) was 4x faster
     # but their true-tile inliers fell 20-60 % (bench/README.md "SfM").
-    Option("sfm_upsample", "bool", True,
-           help="SfM's SIFT works on the images upsampled 2x (COLMAP's default): slower, and "
-                "more of the small features the splats are seeded from."),
+    Option("sfm_sift", "choice", "colmap", choices=("colmap", "colmap-native", "opencv"),
+           help="SIFT of SfM: COLMAP's on the images upsampled 2x (its default), COLMAP's at "
+                "the images' size (4x faster, fewer small features to seed the splats), or "
+                "OpenCV's, also upsampled (~3x faster extraction); COLMAP matches and maps."),
     # 256: on the real University-1652 buildings (512 px views) the same inliers as full-size
     # training at ~60 % of its time (bench/real_scenes.py; README "Real scenes").
     Option("splat_train_size", "int", 256, min=64, max=8192,

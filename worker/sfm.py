@@ -12,14 +12,16 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
+import cv2
 import numpy as np
 
 from worker.errors import ReconstructionError
-from worker.images import image_files
+from worker.images import image_files, read_image
 from worker.options import DEFAULTS
 
 log = logging.getLogger(__name__)
@@ -59,10 +61,12 @@ class SfMConfig:
     # >= 100 inliers at >= 16 deg, 30 inliers per new image) register too few of their views;
     # these values register them all (bench/modes.py --suite: bench/README.md, "SfM").
     sift_peak_threshold: float = 0.003  # weaker SIFT peaks kept: more features on small images
-    # SIFT on the images upsampled 2x (COLMAP's first octave -1, its default). At their own
-    # size SfM on the real 512 px University-1652 buildings took 11 s instead of 40 s, but the
-    # splats then verified 20-60 % fewer true-tile inliers (bench/README.md "SfM").
-    upsample: bool = DEFAULTS["sfm_upsample"]
+    # Whose SIFT finds the features COLMAP matches and maps (worker.options' sfm_sift):
+    # "colmap" (its own, on the images upsampled 2x: first octave -1, COLMAP's default),
+    # "colmap-native" (its own at the images' size: 4x faster, but on the real 512 px
+    # University-1652 buildings the splats then verified 20-60 % fewer true-tile inliers) or
+    # "opencv" (OpenCV's, also upsampled, ~3x faster on the CPU; bench/README.md "SfM").
+    sift: Literal["colmap", "colmap-native", "opencv"] = DEFAULTS["sfm_sift"]
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map
     # anew). On CPU guided matching is a brute-force pass per pair: at 512 px (8192 features)
@@ -163,7 +167,7 @@ def _run_sfm(
             total=len(names),
         )
     db, sparse = _fresh_workspace(work_dir)
-    octave = -1 if cfg.upsample else 0
+    octave = 0 if cfg.sift == "colmap-native" else -1
     _extract(pycolmap, db, image_dir, names, cfg, octave)
     def match_and_map(guided: bool) -> tuple[str, int, Any]:
         matcher = _match(pycolmap, db, len(names), cfg, guided)
@@ -217,7 +221,10 @@ def _fresh_workspace(work_dir: Path) -> tuple[Path, Path]:
 
 def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: SfMConfig,
              octave: int) -> None:
-    """SIFT features of every image into the database."""
+    """SIFT features of every image into the database (cameras, rigs, frames and images too)."""
+    if cfg.sift == "opencv":
+        _extract_opencv(pycolmap, db, image_dir, names, cfg)
+        return
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -235,6 +242,73 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
+
+
+# OpenCV divides its contrast threshold by the layers per octave (3) before comparing it with the
+# DoG response, VLFeat (COLMAP) compares its peak threshold directly.
+OPENCV_CONTRAST_PER_PEAK = 3.0
+COLMAP_DESCRIPTOR_SCALE = 512.0  # COLMAP's unit-norm float descriptor -> uint8
+
+
+def _extract_opencv(pycolmap: Any, db: Path, image_dir: Path, names: list[str],
+                    cfg: SfMConfig) -> None:
+    """OpenCV's SIFT (its first octave also upsamples) written into the database as COLMAP's
+    own would be: COLMAP registers cameras, rigs, frames and images from a thumbnail-sized
+    extraction (its keypoints then replaced), keypoints in its pixel convention (centre of the
+    top-left pixel at 0.5), descriptors L1-root normalised and quantised as it does."""
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = cfg.camera_model
+    stub = pycolmap.FeatureExtractionOptions()
+    stub.max_image_size = 32  # the camera still takes the image's full size
+    stub.num_threads = cfg.num_threads
+    pycolmap.extract_features(
+        db, image_dir, image_names=names,
+        camera_mode=pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.AUTO,
+        reader_options=reader, extraction_options=stub, device=pycolmap.Device.cpu,
+    )
+    threads = cv2.getNumThreads()
+    cv2.setNumThreads(1)  # one image per thread beats OpenCV's own threads inside one image
+    try:
+        with ThreadPoolExecutor(max(1, cfg.num_threads)) as pool:
+            feats = dict(zip(names, pool.map(lambda n: opencv_sift(image_dir / n, cfg), names),
+                             strict=True))
+    finally:
+        cv2.setNumThreads(threads)
+    database = pycolmap.Database.open(str(db))
+    try:
+        database.clear_keypoints()
+        database.clear_descriptors()
+        for image in database.read_all_images():
+            kp, desc = feats[image.name]
+            database.write_keypoints(image.image_id, kp)
+            database.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(
+                pycolmap.FeatureExtractorType.SIFT, desc))
+    finally:
+        database.close()
+
+
+def opencv_sift(path: Path, cfg: SfMConfig) -> tuple[np.ndarray, np.ndarray]:
+    """COLMAP keypoints [N, 4] (x, y, scale, orientation in radians) and uint8 descriptors
+    [N, 128] of one image by OpenCV's SIFT at the config's feature budget and peak threshold."""
+    gray = read_image(path, cv2.IMREAD_GRAYSCALE)
+    if gray is None:
+        raise SfMFailure(f"cannot read image {path.name}")
+    scale = min(1.0, cfg.max_image_size / max(gray.shape))
+    if scale < 1.0:
+        size = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
+        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
+    sift = cv2.SIFT_create(nfeatures=cfg.max_num_features,
+                           contrastThreshold=OPENCV_CONTRAST_PER_PEAK * cfg.sift_peak_threshold)
+    kps, desc = sift.detectAndCompute(gray, None)
+    if desc is None or not kps:
+        return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
+    kp = np.array([(k.pt[0], k.pt[1], k.size / 2, -np.deg2rad(k.angle)) for k in kps],
+                  np.float32)
+    kp[:, :3] /= scale
+    kp[:, :2] += 0.5 / scale
+    d = desc.astype(np.float32)
+    d = np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12))
+    return kp, np.clip(np.round(COLMAP_DESCRIPTOR_SCALE * d), 0, 255).astype(np.uint8)
 
 
 def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool) -> str:

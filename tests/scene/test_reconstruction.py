@@ -155,7 +155,7 @@ def test_sift_upsampling_reaches_colmap(synth_scene, tmp_path: Path) -> None:
             return int(db.execute("SELECT SUM(rows) FROM keypoints").fetchone()[0])
 
     up = run_sfm(d, tmp_path / "up", SfMConfig())
-    flat = run_sfm(d, tmp_path / "flat", SfMConfig(upsample=False))
+    flat = run_sfm(d, tmp_path / "flat", SfMConfig(sift="colmap-native"))
     assert up.summary()["sift_first_octave"] == -1 and flat.summary()["sift_first_octave"] == 0
     # The upsampled octave finds the small-scale features: several times as many.
     assert keypoints(tmp_path / "up") > 2 * keypoints(tmp_path / "flat")

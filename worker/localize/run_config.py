@@ -37,7 +37,7 @@ class PipelineConfig:
     splat_iterations: int | None = DEFAULTS["splat_iterations"]
     splat_max_gaussians: int | None = DEFAULTS["splat_max_gaussians"]
     work_size: int = DEFAULTS["work_size"]
-    sfm_upsample: bool = DEFAULTS["sfm_upsample"]
+    sfm_sift: str = DEFAULTS["sfm_sift"]
     splat_train_size: int = DEFAULTS["splat_train_size"]  # 0: the working images' size
     splat_stop_change: float = DEFAULTS["splat_stop_change"]  # 0: train every step
     seed: int = DEFAULTS["seed"]
