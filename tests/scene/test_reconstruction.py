@@ -159,3 +159,41 @@ def test_sift_upsampling_reaches_colmap(synth_scene, tmp_path: Path) -> None:
     assert up.summary()["sift_first_octave"] == -1 and flat.summary()["sift_first_octave"] == 0
     # The upsampled octave finds the small-scale features: several times as many.
     assert keypoints(tmp_path / "up") > 2 * keypoints(tmp_path / "flat")
+
+
+def test_opencv_keypoints_follow_colmap_conventions(tmp_path: Path) -> None:
+    import cv2
+
+    from worker.sfm import opencv_sift
+
+    img = np.full((96, 128), 40, np.uint8)
+    cv2.circle(img, (70, 30), 6, 230, -1)  # one bright blob, centred on pixel (70, 30)
+    cv2.imwrite(str(tmp_path / "blob.png"), img)
+    kp, desc = opencv_sift(tmp_path / "blob.png", SfMConfig())
+    assert kp.shape[1] == 4 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8
+    # COLMAP puts the centre of the top-left pixel at (0.5, 0.5): the blob at (70.5, 30.5).
+    nearest = kp[np.argmin(np.hypot(kp[:, 0] - 70.5, kp[:, 1] - 30.5))]
+    assert np.hypot(nearest[0] - 70.5, nearest[1] - 30.5) < 0.5
+    # L1-root normalised and scaled by 512, as COLMAP stores its own: unit L2 norm after /512.
+    norms = np.linalg.norm(desc.astype(np.float64) / 512.0, axis=1)
+    np.testing.assert_allclose(norms, 1.0, atol=0.05)
+    # Larger than max_image_size: found on the downscaled image, reported at full size.
+    big = cv2.resize(img, (256, 192), interpolation=cv2.INTER_LINEAR)
+    cv2.imwrite(str(tmp_path / "big.png"), big)
+    kp2, _ = opencv_sift(tmp_path / "big.png", SfMConfig(max_image_size=128))
+    near2 = kp2[np.argmin(np.hypot(kp2[:, 0] - 141.0, kp2[:, 1] - 61.0))]
+    assert np.hypot(near2[0] - 141.0, near2[1] - 61.0) < 1.5
+
+
+@pytest.mark.slow
+def test_opencv_features_reconstruct_the_orbit(synth_scene, tmp_path: Path) -> None:
+    folder, _ = synth_scene
+    d = tmp_path / "views"
+    d.mkdir()
+    for p in sorted(folder.iterdir())[:8]:
+        shutil.copy(p, d / p.name)
+    res = run_sfm(d, tmp_path / "cv", SfMConfig(sift="opencv"))
+    assert res.registered == 8 and res.num_points > 300
+    assert res.mean_reproj_error < 1.0
+    cam = next(iter(res.reconstruction.cameras.values()))
+    assert (cam.width, cam.height) == (256, 256)  # the thumbnail extraction kept the full size
