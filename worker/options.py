@@ -291,7 +291,8 @@ OPTIONS: tuple[Option, ...] = (
     Option("work_size", "int", 512, min=64, max=8192,
            help="Drone images are downscaled to this side for SfM and training, px."),
     # colmap: at its own size SfM on the real University-1652 buildings (512 px) was 4x faster
-    # but their true-tile inliers fell 20-60 % (bench/README.md "SfM").
+    # but their true-tile inliers fell 20-60 %; OpenCV's SIFT made SfM ~25 % faster there and
+    # lost 4-20 % of them, all three lower (bench/README.md "SfM").
     Option("sfm_sift", "choice", "colmap", choices=("colmap", "colmap-native", "opencv"),
            help="SIFT of SfM: COLMAP's on the images upsampled 2x (its default), COLMAP's at "
                 "the images' size (4x faster, fewer small features to seed the splats), or "

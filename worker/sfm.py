@@ -65,7 +65,8 @@ class SfMConfig:
     # "colmap" (its own, on the images upsampled 2x: first octave -1, COLMAP's default),
     # "colmap-native" (its own at the images' size: 4x faster, but on the real 512 px
     # University-1652 buildings the splats then verified 20-60 % fewer true-tile inliers) or
-    # "opencv" (OpenCV's, also upsampled, ~3x faster on the CPU; bench/README.md "SfM").
+    # "opencv" (OpenCV's, also upsampled: extraction ~3x faster, SfM ~25 % at 512 px, and 4-20 %
+    # fewer true-tile inliers on those buildings; bench/README.md "SfM").
     sift: Literal["colmap", "colmap-native", "opencv"] = DEFAULTS["sfm_sift"]
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map
