@@ -12,16 +12,14 @@ from __future__ import annotations
 import logging
 import shutil
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
-import cv2
 import numpy as np
 
 from worker.errors import ReconstructionError
-from worker.images import image_files, read_image
+from worker.images import image_files
 from worker.options import DEFAULTS
 
 log = logging.getLogger(__name__)
@@ -223,9 +221,6 @@ def _fresh_workspace(work_dir: Path) -> tuple[Path, Path]:
 def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: SfMConfig,
              octave: int) -> None:
     """SIFT features of every image into the database (cameras, rigs, frames and images too)."""
-    if cfg.sift == "opencv":
-        _extract_opencv(pycolmap, db, image_dir, names, cfg)
-        return
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = cfg.camera_model
     extraction = pycolmap.FeatureExtractionOptions()
@@ -234,6 +229,8 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
     extraction.sift.max_num_features = cfg.max_num_features
     extraction.sift.peak_threshold = cfg.sift_peak_threshold
     extraction.sift.first_octave = octave
+    if cfg.sift == "opencv":  # COLMAP registers the images from thumbnails, at their full size
+        extraction.max_image_size = 32
     pycolmap.extract_features(
         db,
         image_dir,
@@ -243,73 +240,13 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
         extraction_options=extraction,
         device=pycolmap.Device.cpu,
     )
+    if cfg.sift == "opencv":
+        from worker import sfm_opencv
 
-
-# OpenCV divides its contrast threshold by the layers per octave (3) before comparing it with the
-# DoG response, VLFeat (COLMAP) compares its peak threshold directly.
-OPENCV_CONTRAST_PER_PEAK = 3.0
-COLMAP_DESCRIPTOR_SCALE = 512.0  # COLMAP's unit-norm float descriptor -> uint8
-
-
-def _extract_opencv(pycolmap: Any, db: Path, image_dir: Path, names: list[str],
-                    cfg: SfMConfig) -> None:
-    """OpenCV's SIFT (its first octave also upsamples) written into the database as COLMAP's
-    own would be: COLMAP registers cameras, rigs, frames and images from a thumbnail-sized
-    extraction (its keypoints then replaced), keypoints in its pixel convention (centre of the
-    top-left pixel at 0.5), descriptors L1-root normalised and quantised as it does."""
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = cfg.camera_model
-    stub = pycolmap.FeatureExtractionOptions()
-    stub.max_image_size = 32  # the camera still takes the image's full size
-    stub.num_threads = cfg.num_threads
-    pycolmap.extract_features(
-        db, image_dir, image_names=names,
-        camera_mode=pycolmap.CameraMode.SINGLE if cfg.single_camera else pycolmap.CameraMode.AUTO,
-        reader_options=reader, extraction_options=stub, device=pycolmap.Device.cpu,
-    )
-    threads = cv2.getNumThreads()
-    cv2.setNumThreads(1)  # one image per thread beats OpenCV's own threads inside one image
-    try:
-        with ThreadPoolExecutor(max(1, cfg.num_threads)) as pool:
-            feats = dict(zip(names, pool.map(lambda n: opencv_sift(image_dir / n, cfg), names),
-                             strict=True))
-    finally:
-        cv2.setNumThreads(threads)
-    database = pycolmap.Database.open(str(db))
-    try:
-        database.clear_keypoints()
-        database.clear_descriptors()
-        for image in database.read_all_images():
-            kp, desc = feats[image.name]
-            database.write_keypoints(image.image_id, kp)
-            database.write_descriptors(image.image_id, pycolmap.FeatureDescriptors(
-                pycolmap.FeatureExtractorType.SIFT, desc))
-    finally:
-        database.close()
-
-
-def opencv_sift(path: Path, cfg: SfMConfig) -> tuple[np.ndarray, np.ndarray]:
-    """COLMAP keypoints [N, 4] (x, y, scale, orientation in radians) and uint8 descriptors
-    [N, 128] of one image by OpenCV's SIFT at the config's feature budget and peak threshold."""
-    gray = read_image(path, cv2.IMREAD_GRAYSCALE)
-    if gray is None:
-        raise SfMFailure(f"cannot read image {path.name}")
-    scale = min(1.0, cfg.max_image_size / max(gray.shape))
-    if scale < 1.0:
-        size = (round(gray.shape[1] * scale), round(gray.shape[0] * scale))
-        gray = cv2.resize(gray, size, interpolation=cv2.INTER_AREA)
-    sift = cv2.SIFT_create(nfeatures=cfg.max_num_features,
-                           contrastThreshold=OPENCV_CONTRAST_PER_PEAK * cfg.sift_peak_threshold)
-    kps, desc = sift.detectAndCompute(gray, None)
-    if desc is None or not kps:
-        return np.zeros((0, 4), np.float32), np.zeros((0, 128), np.uint8)
-    kp = np.array([(k.pt[0], k.pt[1], k.size / 2, -np.deg2rad(k.angle)) for k in kps],
-                  np.float32)
-    kp[:, :3] /= scale
-    kp[:, :2] += 0.5 / scale
-    d = desc.astype(np.float32)
-    d = np.sqrt(d / np.maximum(d.sum(axis=1, keepdims=True), 1e-12))
-    return kp, np.clip(np.round(COLMAP_DESCRIPTOR_SCALE * d), 0, 255).astype(np.uint8)
+        found = sfm_opencv.opencv_features(image_dir, names, cfg.num_threads,
+                                           cfg.max_image_size, cfg.max_num_features,
+                                           cfg.sift_peak_threshold)
+        sfm_opencv.write_features(pycolmap, db, found)
 
 
 def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool) -> str:

@@ -67,6 +67,25 @@ class OptionType(click.ParamType):
         return parsed  # "auto" stays "auto": None would read as "not given"
 
 
+class OptionChoice(click.Choice):
+    """click's choice (its metavar and completion) refusing with the option's own sentence,
+    the one ``PipelineConfig`` and the API give."""
+
+    def __init__(self, option: Option) -> None:
+        super().__init__(option.choices)
+        self.option = option
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        try:
+            return super().convert(value, param, ctx)
+        except click.BadParameter:
+            try:
+                self.option.check(value)
+            except OptionError as exc:
+                self.fail(str(exc), param, ctx)
+            raise
+
+
 def _help(o: Option) -> str:
     text = o.help
     if o.kind in ("int", "float", "floats"):
@@ -81,7 +100,7 @@ def click_option(o: Option, multiple: bool = False) -> Callable[[F], F]:
     if o.kind == "bool":
         return click.option(f"{o.flag}/--no-{o.flag[2:]}", o.name, default=o.default,
                             show_default=True, help=_help(o))
-    ptype: click.ParamType = click.Choice(o.choices) if o.kind == "choice" else OptionType(o)
+    ptype: click.ParamType = OptionChoice(o) if o.kind == "choice" else OptionType(o)
     default: Any = (o.default,) if multiple else o.default
     show: bool | str = True if o.default is not None else (o.none_means or False)
     extra = " Repeat it for several." if multiple else ""

@@ -164,12 +164,14 @@ def test_sift_upsampling_reaches_colmap(synth_scene, tmp_path: Path) -> None:
 def test_opencv_keypoints_follow_colmap_conventions(tmp_path: Path) -> None:
     import cv2
 
-    from worker.sfm import opencv_sift
+    from worker.sfm_opencv import opencv_sift
 
     img = np.full((96, 128), 40, np.uint8)
     cv2.circle(img, (70, 30), 6, 230, -1)  # one bright blob, centred on pixel (70, 30)
     cv2.imwrite(str(tmp_path / "blob.png"), img)
-    kp, desc = opencv_sift(tmp_path / "blob.png", SfMConfig())
+    cfg = SfMConfig()
+    kp, desc = opencv_sift(tmp_path / "blob.png", cfg.max_image_size, cfg.max_num_features,
+                           cfg.sift_peak_threshold)
     assert kp.shape[1] == 4 and desc.shape == (len(kp), 128) and desc.dtype == np.uint8
     # COLMAP puts the centre of the top-left pixel at (0.5, 0.5): the blob at (70.5, 30.5).
     nearest = kp[np.argmin(np.hypot(kp[:, 0] - 70.5, kp[:, 1] - 30.5))]
@@ -180,7 +182,7 @@ def test_opencv_keypoints_follow_colmap_conventions(tmp_path: Path) -> None:
     # Larger than max_image_size: found on the downscaled image, reported at full size.
     big = cv2.resize(img, (256, 192), interpolation=cv2.INTER_LINEAR)
     cv2.imwrite(str(tmp_path / "big.png"), big)
-    kp2, _ = opencv_sift(tmp_path / "big.png", SfMConfig(max_image_size=128))
+    kp2, _ = opencv_sift(tmp_path / "big.png", 128, cfg.max_num_features, cfg.sift_peak_threshold)
     near2 = kp2[np.argmin(np.hypot(kp2[:, 0] - 141.0, kp2[:, 1] - 61.0))]
     assert np.hypot(near2[0] - 141.0, near2[1] - 61.0) < 1.5
 
