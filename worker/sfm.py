@@ -18,6 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
+from worker import sfm_opencv
 from worker.errors import ReconstructionError
 from worker.images import image_files
 from worker.options import DEFAULTS
@@ -241,8 +242,6 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
         device=pycolmap.Device.cpu,
     )
     if cfg.sift == "opencv":
-        from worker import sfm_opencv
-
         found = sfm_opencv.opencv_features(image_dir, names, cfg.num_threads,
                                            cfg.max_image_size, cfg.max_num_features,
                                            cfg.sift_peak_threshold)
