@@ -10,7 +10,7 @@ import cv2
 import numpy as np
 import pytest
 
-from worker.localize.run import MODE_PLANS, PipelineError, Run
+from worker.localize.run import MODE_PLANS, PipelineError, Run, read_rgb
 from worker.localize.run_config import PipelineConfig
 from worker.localize.steps import EarlyDroneFeatures, drone_features
 
@@ -97,3 +97,14 @@ def test_an_early_failure_is_raised_where_the_features_are_needed(tmp_path: Path
         early.start(images)
         with pytest.raises(PipelineError, match="extractor failed"):
             drone_features(run, MeanColour(), images, early)
+
+
+def test_a_single_image_f0_is_taken_from_the_rows_already_extracted(tmp_path: Path) -> None:
+    images = _images(tmp_path / "images", 5)
+    run = _run(tmp_path, initial="single")  # the drone candidates still need the mean
+    ex = MeanColour()
+    query, mean = drone_features(run, ex, images)
+    assert mean is not None and ex.images == 5  # not a sixth extraction for f_0
+    f0 = int(np.random.default_rng(run.cfg.seed).integers(len(images)))
+    alone = MeanColour().extract([read_rgb(images[f0])])[0]
+    np.testing.assert_allclose(query, alone, rtol=1e-6)

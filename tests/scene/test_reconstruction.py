@@ -43,6 +43,14 @@ def _gt_alignment(rec: SceneRecord, scene: dict) -> tuple[float, np.ndarray, np.
     return align_similarity(np.array(c_gt), np.array(c_sfm))
 
 
+def _first_views(folder: Path, dest: Path, n: int = 8) -> Path:
+    """A folder with the first ``n`` views of the orbit (a quick SfM)."""
+    dest.mkdir()
+    for p in sorted(folder.iterdir())[:n]:
+        shutil.copy(p, dest / p.name)
+    return dest
+
+
 @pytest.mark.slow
 def test_sfm_registers_and_plane_matches_truth(record: SceneRecord, synth_scene) -> None:
     _, scene = synth_scene
@@ -117,11 +125,7 @@ def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
                                                                   tmp_path: Path) -> None:
     import cv2
 
-    folder, _ = synth_scene
-    d = tmp_path / "views"
-    d.mkdir()
-    for p in sorted(folder.iterdir())[:8]:
-        shutil.copy(p, d / p.name)
+    d = _first_views(synth_scene[0], tmp_path / "views")
     complete = run_sfm(d, tmp_path / "a", SfMConfig())
     assert complete.registered == 8 and complete.matcher == "exhaustive"
     # An image of nothing in the scene stays unregistered: matched again with guidance.
@@ -144,11 +148,7 @@ def test_missing_record_is_explained(tmp_path: Path) -> None:
 def test_sift_upsampling_reaches_colmap(synth_scene, tmp_path: Path) -> None:
     import sqlite3
 
-    folder, _ = synth_scene
-    d = tmp_path / "views"
-    d.mkdir()
-    for p in sorted(folder.iterdir())[:8]:
-        shutil.copy(p, d / p.name)
+    d = _first_views(synth_scene[0], tmp_path / "views")
 
     def keypoints(work: Path) -> int:
         with sqlite3.connect(work / "database.db") as db:
@@ -189,11 +189,7 @@ def test_opencv_keypoints_follow_colmap_conventions(tmp_path: Path) -> None:
 
 @pytest.mark.slow
 def test_opencv_features_reconstruct_the_orbit(synth_scene, tmp_path: Path) -> None:
-    folder, _ = synth_scene
-    d = tmp_path / "views"
-    d.mkdir()
-    for p in sorted(folder.iterdir())[:8]:
-        shutil.copy(p, d / p.name)
+    d = _first_views(synth_scene[0], tmp_path / "views")
     res = run_sfm(d, tmp_path / "cv", SfMConfig(sift="opencv"))
     assert res.registered == 8 and res.num_points > 300
     assert res.mean_reproj_error < 1.0

@@ -56,14 +56,16 @@ def drone_features(run: Run, extractor: Extractor, images: list[Path],
     cfg, plan = run.cfg, run.plan
     t0 = time.perf_counter()
     f0_index = int(np.random.default_rng(cfg.seed).integers(len(images)))
-    drone_mean = None
+    rows = None
     if _needs_mean(run):
         rows = early.rows(images) if early is not None else None
         if rows is None:
             rows = extractor.extract([read_rgb(p) for p in images])
-        drone_mean = unit(rows.mean(axis=0))
+    drone_mean = None if rows is None else unit(rows.mean(axis=0))
     if drone_mean is not None and (plan.mean_query or cfg.initial == "mean"):
         query = drone_mean
+    elif rows is not None:  # f_0 is one of the rows already extracted
+        query = rows[f0_index]
     else:
         query = extractor.extract([read_rgb(images[f0_index])])[0]
     run.timings["drone_features_s"] = time.perf_counter() - t0
