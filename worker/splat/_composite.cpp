@@ -260,16 +260,16 @@ void fwd_tile(const FwdArgs& A, int t) {
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         uint32_t used = 0, done = 0;
-        for (uint32_t r = m; r; r &= r - 1) {
-            const int v = __builtin_ctz(r);
-            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const float dyf = p.my - (static_cast<float>(y0 + ly) + 0.5f);
+        auto alpha_of = [&](int v, __m256& sigma, __m256& a) {
+            const float dyf = p.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
             const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]);
-            const __m256 sigma = _mm256_fmadd_ps(
+            sigma = _mm256_fmadd_ps(
                 half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
                 _mm256_mul_ps(_mm256_mul_ps(cb, vset(dyf)), dx));
-            const __m256 a =
-                _mm256_min_ps(amax, _mm256_mul_ps(op, exp_neg(_mm256_max_ps(sigma, zero))));
+            a = _mm256_min_ps(amax, _mm256_mul_ps(op, exp_neg(_mm256_max_ps(sigma, zero))));
+        };
+        auto apply = [&](int v, __m256 sigma, __m256 a) {
+            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
             const __m256 t_old = _mm256_load_ps(tr + j);
             const __m256 t_new = _mm256_mul_ps(t_old, _mm256_sub_ps(one, a));
             const __m256 live = _mm256_and_ps(
@@ -292,6 +292,26 @@ void fwd_tile(const FwdArgs& A, int t) {
             if (_mm256_movemask_ps(term))  // a pixel ended here (rare): is the half-row done?
                 done |= static_cast<uint32_t>(
                             _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
+        };
+        // Two half-rows at a time, their exponentials first: each is a long dependent chain,
+        // and interleaving two gave the out-of-order core independent work (bench/README.md).
+        // Half-rows are distinct pixels, so the order of their updates does not matter.
+        for (uint32_t r = m; r;) {
+            const int v0 = __builtin_ctz(r);
+            r &= r - 1;
+            __m256 s0, a0;
+            if (r) {
+                const int v1 = __builtin_ctz(r);
+                r &= r - 1;
+                __m256 s1, a1;
+                alpha_of(v0, s0, a0);
+                alpha_of(v1, s1, a1);
+                apply(v0, s0, a0);
+                apply(v1, s1, a1);
+            } else {
+                alpha_of(v0, s0, a0);
+                apply(v0, s0, a0);
+            }
         }
         A.row_used[k] |= static_cast<uint16_t>(used);
         open &= ~done;
@@ -392,15 +412,18 @@ void bwd_tile(const BwdArgs& A, int t) {
         for (int i = 0; i < gw; ++i) acc[i] = zero;
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
-        for (uint32_t r = m; r; r &= r - 1) {
-            const int v = __builtin_ctz(r);
-            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const float dyf = p.my - (static_cast<float>(y0 + ly) + 0.5f);
+        auto gauss_of = [&](int v, __m256& sigma, __m256& gauss) {
+            const float dyf = p.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
             const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]), dy = vset(dyf);
-            const __m256 sigma = _mm256_fmadd_ps(
+            sigma = _mm256_fmadd_ps(
                 half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
                 _mm256_mul_ps(_mm256_mul_ps(cb, dy), dx));
-            const __m256 gauss = exp_neg(_mm256_max_ps(sigma, zero));
+            gauss = exp_neg(_mm256_max_ps(sigma, zero));
+        };
+        auto apply = [&](int v, __m256 sigma, __m256 gauss) {
+            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
+            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]),
+                         dy = vset(p.my - (static_cast<float>(y0 + ly) + 0.5f));
             const __m256 a_raw = _mm256_min_ps(amax, _mm256_mul_ps(op, gauss));
             const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
             const __m256 live = _mm256_and_ps(
@@ -433,6 +456,25 @@ void bwd_tile(const BwdArgs& A, int t) {
             acc[3] = _mm256_fmadd_ps(_mm256_mul_ps(dl_ds, dx), dy, acc[3]);
             acc[4] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dy), dy, acc[4]);
             acc[5] = _mm256_fmadd_ps(dl_da, gauss, acc[5]);
+        };
+        // As in the forward: two half-rows' exponentials first, then their updates in the
+        // order of one at a time (the sums are the same to the bit).
+        for (uint32_t r = m; r;) {
+            const int v0 = __builtin_ctz(r);
+            r &= r - 1;
+            __m256 s0, e0;
+            if (r) {
+                const int v1 = __builtin_ctz(r);
+                r &= r - 1;
+                __m256 s1, e1;
+                gauss_of(v0, s0, e0);
+                gauss_of(v1, s1, e1);
+                apply(v0, s0, e0);
+                apply(v1, s1, e1);
+            } else {
+                gauss_of(v0, s0, e0);
+                apply(v0, s0, e0);
+            }
         }
         if (gw >= 8) {
             _mm256_storeu_ps(out, sum8(acc));
