@@ -1,8 +1,9 @@
 """Benchmark: rasterize forward+backward, the CPU backend vs the naive pure-PyTorch reference.
 
-The CPU backend's compositing runs in numba or in the AVX2 kernels (``_composite.cpp``); the main
-table times both, interleaved, with the reference in the same run: ``compiled`` is what a query
-uses where the extension was built, ``numba`` the fallback.
+The CPU backend runs numba's kernels or the compiled ones (compositing in ``_composite.cpp``,
+AVX2; projection, its backward and the tile binning in ``_project.cpp``); the main table times
+both, interleaved, with the reference in the same run: ``compiled`` is what a query uses where
+the extensions were built, ``numba`` the fallback.
 
 Scene ("box", the main table): N random anisotropic Gaussians in a 2.4 x 2.4 x 2 box 3..5 units
 in front of the camera (scales 0.01..0.05, opacities 0.1..1, random rotations and colours).
@@ -125,6 +126,7 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
 
     kn = _cpu._kernels()
     simd = _cpu.compiled_compositing() if compositing == "compiled" else None
+    pj = _cpu.compiled_projection() if compositing == "compiled" else None
     threads = numba.get_num_threads()
     means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
     n, ortho = means.shape[0], model == "ortho"
@@ -144,10 +146,17 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
         m2, cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
         dep, rad, rects = np.zeros(n, np.float32), np.zeros(n, np.int32), np.zeros((n, 4), np.int32)
         t = time.perf_counter()
-        kn.project_fwd(m, q, sc, vm, fx, fy, cx, cy, size, size, 0.01, ortho, m2, cn, dep, rad,
-                       rects)  # fmt: skip
-        t = tick("project", t)
-        offsets, ids = kn.bin_tiles(rects, dep, rad, tiles * tiles, tiles)
+        if pj is None:
+            kn.project_fwd(m, q, sc, vm, fx, fy, cx, cy, size, size, 0.01, ortho, m2, cn, dep,
+                           rad, rects)  # fmt: skip
+            t = tick("project", t)
+            offsets, ids = kn.bin_tiles(rects, dep, rad, tiles * tiles, tiles)
+        else:
+            pj.project_fwd(m, q, sc, vm, fx, fy, cx, cy, size, size, 0.01, ortho, m2, cn, dep,
+                           rad, rects, threads)  # fmt: skip
+            t = tick("project", t)
+            offsets = np.empty(tiles * tiles + 1, np.int64)
+            ids = np.frombuffer(pj.bin_tiles(rects, dep, rad, tiles, tiles, offsets), np.int32)
         t = tick("bin+sort", t)
         color = np.zeros((size, size, 3), np.float32)
         final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
@@ -173,9 +182,13 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
         t = tick("reduce", t)
         gm, gq, gs = np.zeros((n, 3), np.float32), np.zeros((n, 4), np.float32), np.zeros(
             (n, 3), np.float32)
-        kn.project_bwd(m, q, sc, vm, fx, fy, cx, cy, size, size, ortho, rad,
-                       np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5]),
-                       gm, gq, gs)  # fmt: skip
+        bwd_args = (m, q, sc, vm, fx, fy, cx, cy, size, size, ortho, rad,
+                    np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5]),
+                    gm, gq, gs)  # fmt: skip
+        if pj is None:
+            kn.project_bwd(*bwd_args)
+        else:
+            pj.project_bwd(*bwd_args, threads)
         tick("project bwd", t)
     med = {k: statistics.median(v) for k, v in out.items()}
     total, _ = time_fwd_bwd(params, K, size, model, "cpu", reps, compositing)
@@ -301,6 +314,9 @@ def main() -> None:
 
     if "compiled" in args.compositing and _cpu.compiled_compositing() is None:
         raise SystemExit(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+    if "compiled" in args.compositing and _cpu.compiled_projection() is None:
+        raise SystemExit("compiled projection unavailable: "
+                         f"{_cpu.compiled_projection_unavailable()}")
     for comp in args.compositing:
         for model in ("pinhole", "ortho"):
             time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1, comp)

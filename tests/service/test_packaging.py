@@ -41,7 +41,7 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     assert "service/migrations/env.py" in names
     assert "service/migrations/script.py.mako" in names
     assert any(n.startswith("service/migrations/versions/0004_") for n in names)
-    for ext in ("worker/splat/_composite.", "worker/localize/_nearest."):
+    for ext in ("worker/splat/_composite.", "worker/splat/_project.", "worker/localize/_nearest."):
         assert any(n.startswith(ext) and n.endswith(".so") for n in names), ext
 
     venv = tmp_path / "venv"
@@ -61,7 +61,10 @@ def test_wheel_installs_and_serves_on_a_fresh_database(tmp_path: Path) -> None:
     compiled = subprocess.run([str(py), "-c", "from worker.splat import _cpu; "
                                "from worker.localize import _nearest; "
                                "m = _cpu.compiled_compositing(); print(m.__file__ if m else "
-                               "_cpu.compiled_unavailable()); print(_nearest.__file__)"],
+                               "_cpu.compiled_unavailable()); p = _cpu.compiled_projection(); "
+                               "print(p.__file__ if p else "
+                               "_cpu.compiled_projection_unavailable()); "
+                               "print(_nearest.__file__)"],
                               cwd=tmp_path, **run).stdout.split()
     assert all(Path(c).is_relative_to(venv) for c in compiled), compiled
 

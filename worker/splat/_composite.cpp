@@ -17,15 +17,13 @@
 // dynamically over n_threads std::threads.
 
 #include "_pybuffer.h"  // worker/ (setup.py include_dirs)
+#include "splat/_parallel.h"
 
 #include <algorithm>
-#include <atomic>
 #include <cmath>
 #include <cstdint>
 #include <cstring>
 #include <exception>
-#include <system_error>
-#include <thread>
 #include <vector>
 
 namespace {
@@ -64,27 +62,7 @@ void prepare(const float* m2, const float* cn, const float* opa, int64_t lo, int
     }
 }
 
-template <typename Body>
-void parallel_for(int n, int n_threads, Body body) {
-    n_threads = std::max(1, std::min(n_threads, n));
-    if (n_threads == 1) {
-        for (int t = 0; t < n; ++t) body(t);
-        return;
-    }
-    std::atomic<int> next{0};
-    auto work = [&]() {
-        for (int t = next.fetch_add(1); t < n; t = next.fetch_add(1)) body(t);
-    };
-    std::vector<std::thread> pool;
-    pool.reserve(n_threads - 1);
-    try {
-        for (int i = 1; i < n_threads; ++i) pool.emplace_back(work);
-    } catch (const std::system_error&) {
-        // No more threads: the ones started and this one share the work.
-    }
-    work();
-    for (auto& th : pool) th.join();
-}
+using splat::parallel_for;
 
 std::vector<Prep> prepare_all(const float* m2, const float* cn, const float* opa, int64_t n,
                               int n_threads) {

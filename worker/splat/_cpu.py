@@ -1,10 +1,14 @@
-"""CPU backend: autograd Functions around the numba kernels (imported lazily, compiled on use).
+"""CPU backend: autograd Functions around the compiled kernels, with numba's as the fallback
+(imported lazily, compiled on use).
 
-Compositing, forward and backward (85-90 % of a call), runs in the AVX2 kernels of
+Compositing, forward and backward (75-85 % of a call), runs in the AVX2 kernels of
 ``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA, else in numba's
-``raster_fwd`` / ``raster_bwd``; both give the same image and gradients to float rounding
-(tests/splat/test_composite.py). ``COMPOSITING`` picks: "auto" (compiled where possible),
-"numba" or "compiled" (an error where unavailable); bench/raster.py times both.
+``raster_fwd`` / ``raster_bwd``; projection, its backward and the tile binning in
+``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
+``project_fwd`` / ``project_bwd`` / ``bin_tiles``. Either gives the same image and gradients to
+float rounding (tests/splat/test_composite.py, test_projection.py). ``COMPOSITING`` picks for
+both: "auto" (compiled where possible), "numba" or "compiled" (an error where unavailable);
+bench/raster.py times both.
 """
 
 from __future__ import annotations
@@ -30,6 +34,8 @@ COMPOSITING: Literal["auto", "numba", "compiled"] = "auto"
 
 _compiled: ModuleType | None = None
 _compiled_error: str | None = None
+_projection_mod: ModuleType | None = None
+_projection_error: str | None = None
 
 
 def compiled_compositing() -> ModuleType | None:
@@ -52,6 +58,33 @@ def compiled_compositing() -> ModuleType | None:
 def compiled_unavailable() -> str | None:
     compiled_compositing()
     return _compiled_error
+
+
+def compiled_projection() -> ModuleType | None:
+    """The compiled projection and binning module, or None where it was not built
+    (``compiled_projection_unavailable()`` says why)."""
+    global _projection_mod, _projection_error
+    if _projection_mod is None and _projection_error is None:
+        try:
+            _projection_mod = importlib.import_module("worker.splat._project")
+        except ImportError as exc:
+            _projection_error = f"not built ({exc})"
+    return _projection_mod
+
+
+def compiled_projection_unavailable() -> str | None:
+    compiled_projection()
+    return _projection_error
+
+
+def _projection() -> ModuleType | None:
+    """The compiled projection module when ``COMPOSITING`` asks for it, else None (numba)."""
+    if COMPOSITING == "numba":
+        return None
+    mod = compiled_projection()
+    if mod is None and COMPOSITING == "compiled":
+        raise RuntimeError(f"compiled projection kernels unavailable: {_projection_error}")
+    return mod
 
 
 def _compositing() -> ModuleType | None:
@@ -88,7 +121,6 @@ class _Project(torch.autograd.Function):
                 near_plane: float, ortho: bool) -> tuple[torch.Tensor, ...]:  # fmt: skip
         """means [N, 3], quats [N, 4], scales [N, 3], viewmat [4, 4], K [3, 3] -> means2d [N, 2],
         conics [N, 3], depths [N], radii [N], tile rects [N, 4]."""
-        kn = _kernels()
         n = means.shape[0]
         means2d = np.zeros((n, 2), np.float32)
         conics = np.zeros((n, 3), np.float32)
@@ -97,11 +129,15 @@ class _Project(torch.autograd.Function):
         rects = np.zeros((n, 4), np.int32)
         fx, fy, cx, cy = _intrinsics(K)
         vm = _np(viewmat)
+        pj = _projection()
         if n:
-            kn.project_fwd(
-                _np(means), _np(quats), _np(scales), vm, fx, fy, cx, cy,
-                width, height, near_plane, ortho, means2d, conics, depths, radii, rects,
-            )  # fmt: skip
+            args = (_np(means), _np(quats), _np(scales), vm, fx, fy, cx, cy, width, height,
+                    near_plane, ortho, means2d, conics, depths, radii, rects)  # fmt: skip
+            if pj is not None:
+                pj.project_fwd(*args, _threads())
+            else:
+                _kernels().project_fwd(*args)
+        ctx.pj = pj
         ctx.save_for_backward(means, quats, scales)
         ctx.vm = vm
         ctx.radii = radii
@@ -131,10 +167,13 @@ class _Project(torch.autograd.Function):
         g_scales = np.zeros((n, 3), np.float32)
         fx, fy, cx, cy, width, height, ortho = ctx.cam
         if n:
-            _kernels().project_bwd(
-                _np(means), _np(quats), _np(scales), ctx.vm, fx, fy, cx, cy, width, height,
-                ortho, ctx.radii, _np(g_means2d), _np(g_conics), g_means, g_quats, g_scales,
-            )  # fmt: skip
+            args = (_np(means), _np(quats), _np(scales), ctx.vm, fx, fy, cx, cy, width, height,
+                    ortho, ctx.radii, _np(g_means2d), _np(g_conics), g_means, g_quats,
+                    g_scales)  # fmt: skip
+            if ctx.pj is not None:
+                ctx.pj.project_bwd(*args, _threads())
+            else:
+                _kernels().project_bwd(*args)
         dt = means.dtype
         return (
             torch.from_numpy(g_means).to(dt),
@@ -219,11 +258,14 @@ def rasterize_cpu(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str
     tiles_x = (width + TILE - 1) // TILE
     tiles_y = (height + TILE - 1) // TILE
     n_tiles = tiles_x * tiles_y
-    if x.means.shape[0]:
-        offsets, ids = _kernels().bin_tiles(
-            rects.numpy(), depths.detach().to(torch.float32).numpy(), radii.numpy(), n_tiles,
-            tiles_x,
-        )  # fmt: skip
+    pj = _projection()
+    if x.means.shape[0] and pj is not None:
+        offsets = np.empty(n_tiles + 1, np.int64)
+        ids = np.frombuffer(pj.bin_tiles(rects.numpy(), _np(depths), radii.numpy(), tiles_x,
+                                         tiles_y, offsets), np.int32)  # fmt: skip
+    elif x.means.shape[0]:
+        offsets, ids = _kernels().bin_tiles(rects.numpy(), _np(depths), radii.numpy(), n_tiles,
+                                            tiles_x)  # fmt: skip
     else:
         offsets, ids = np.zeros(n_tiles + 1, np.int64), np.zeros(0, np.int32)
     color, alpha = _Rasterize.apply(means2d, conics, x.opacities, x.colors, offsets, ids, width,
