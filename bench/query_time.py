@@ -10,8 +10,9 @@ builds them) is localized from scratch (SfM, training, retrieval) once per confi
 the configurations interleaved per scene so machine load hits them alike. ``previous`` is the
 release before the speed work: COLMAP's guided matching always on, splats trained on the full
 working images, the verification kNN's tile -> render pass by numpy's argmax over axis 0, the
-numba compositing kernels; ``no-extensions`` is today's defaults without the two C++ extensions
-(numba compositing, numpy's neighbour passes): what an install without a C++ compiler runs;
+numba compositing kernels; ``no-extensions`` is today's defaults without the C++ extensions
+(numba compositing and projection, numpy's neighbour passes): what an install without a C++
+compiler runs;
 ``last-release`` is today's code as the release before this one ran it: every survivor of an
 iteration rendered and fused (``fusion_k`` 0) and the drone images' features extracted after
 SfM, not beside it.
@@ -67,7 +68,7 @@ def previous_release() -> Iterator[None]:
 
 @contextmanager
 def no_extensions() -> Iterator[None]:
-    """The numba compositing kernels and numpy's neighbour passes, as without a compiler."""
+    """The numba rasterizer kernels and numpy's neighbour passes, as without a compiler."""
     import worker.localize.nearest as nn
     from worker.splat import _cpu
 

@@ -160,7 +160,7 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
         t = tick("bin+sort", t)
         color = np.zeros((size, size, 3), np.float32)
         final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
-        row_used = np.zeros(ids.shape[0], np.uint16)
+        row_used = np.zeros(ids.shape[0], np.uint16 if simd is None else np.uint32)
         g_isect = np.empty((ids.shape[0], 9), np.float32)
         ones = np.ones((size, size), np.float32)
         t = time.perf_counter()

@@ -51,7 +51,7 @@ def _run(impl, compiled, b, width, height, threads=2):
     color = np.zeros((height, width, dch), np.float32)
     final_t = np.ones((height, width), np.float32)
     last = np.zeros((height, width), np.int32)
-    row_used = np.zeros(ids.shape[0], np.uint16)
+    row_used = np.zeros(ids.shape[0], np.uint16 if impl == "numba" else np.uint32)
     g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
     kn = _cpu._kernels()
     if impl == "numba":
@@ -65,7 +65,17 @@ def _run(impl, compiled, b, width, height, threads=2):
                             row_used, g_color, g_alpha, g_isect, threads)  # fmt: skip
     g_all = np.zeros((m2.shape[0], 6 + dch), np.float32)
     kn.reduce_isect(ids, g_isect, g_all)
-    return color, final_t, last, row_used, g_all
+    return color, final_t, last, _rows(row_used), g_all
+
+
+def _rows(used):
+    """The compiled forward's half-row bits (2 r + h) as numba's row bits (r)."""
+    if used.dtype == np.uint16:
+        return used
+    rows = np.zeros(used.shape, np.uint16)
+    for r in range(16):
+        rows |= ((((used >> (2 * r)) | (used >> (2 * r + 1))) & 1) << r).astype(np.uint16)
+    return rows
 
 
 def _scene(kind, n, channels, seed):
@@ -132,13 +142,14 @@ def test_bad_arrays_are_refused_with_a_reason(compiled):
     color = np.zeros((height, width, 3), np.float32)
     final_t = np.ones((height, width), np.float32)
     last = np.zeros((height, width), np.int32)
-    row_used = np.zeros(ids.shape[0], np.uint16)
+    half_used = np.zeros(ids.shape[0], np.uint32)
 
     def fwd(**over):
-        a = dict(m2=m2, cn=cn, op=op, col=col, offsets=offsets, ids=ids, dch=3, color=color)
+        a = dict(m2=m2, cn=cn, op=op, col=col, offsets=offsets, ids=ids, dch=3, color=color,
+                 used=half_used)  # fmt: skip
         a.update(over)
         compiled.raster_fwd(a["m2"], a["cn"], a["op"], a["col"], a["offsets"], a["ids"], width,
-                            height, a["dch"], a["color"], final_t, last, row_used, 1)  # fmt: skip
+                            height, a["dch"], a["color"], final_t, last, a["used"], 1)  # fmt: skip
 
     with pytest.raises(TypeError, match="colors"):
         fwd(col=col.astype(np.float64))
@@ -154,6 +165,8 @@ def test_bad_arrays_are_refused_with_a_reason(compiled):
         fwd(ids=bad)
     with pytest.raises(ValueError, match="channels"):
         fwd(dch=65)
+    with pytest.raises(TypeError, match="half_used"):  # numba's 16-bit row masks
+        fwd(used=np.zeros(ids.shape[0], np.uint16))
     with pytest.raises(TypeError, match="out_color"):
         ro = color.copy()
         ro.flags.writeable = False
@@ -164,7 +177,7 @@ def test_bad_arrays_are_refused_with_a_reason(compiled):
     g_isect = np.empty((ids.shape[0], 9), np.float32)
     with pytest.raises(ValueError, match="last"):
         compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, 3, final_t, bad_last,
-                            row_used, g_color, g_alpha, g_isect, 1)  # fmt: skip
+                            half_used, g_color, g_alpha, g_isect, 1)  # fmt: skip
 
 
 def test_backend_falls_back_to_numba_where_the_kernels_cannot_run(monkeypatch, camera):

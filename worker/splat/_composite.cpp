@@ -1,6 +1,8 @@
 // Compositing kernels of the CPU rasterizer with explicit AVX2: the forward and backward of
-// worker/splat/_kernels.py (raster_fwd, raster_bwd), same inputs, outputs and conventions; the
-// numba kernels stay the fallback (no AVX2/FMA, no compiler at install time).
+// worker/splat/_kernels.py (raster_fwd, raster_bwd), same inputs, outputs and conventions but
+// one: the forward records per pair the half-rows it composited (numba's kernels: the rows), and
+// the backward runs exactly those; the numba kernels stay the fallback (no AVX2/FMA, no
+// compiler at install time).
 //
 // Why code of our own: at 256 px / 20k Gaussians 63 % (pinhole) and 52 % (ortho) of the 16-lane
 // row loops in the numba kernels composite nothing, and numba's vectoriser could not be made to
@@ -84,7 +86,7 @@ struct FwdArgs {
     float* out_color;
     float* out_t;
     int32_t* out_last;
-    uint16_t* row_used;
+    uint32_t* half_used;  // per pair: the half-rows where it composited a pixel
 };
 
 struct BwdArgs {
@@ -95,7 +97,7 @@ struct BwdArgs {
     int n_tiles, width, height, dch;
     const float* final_t;
     const int32_t* last;
-    const uint16_t* row_used;
+    const uint32_t* half_used;
     const float* g_color;
     const float* g_alpha;
     float* g_isect;
@@ -266,7 +268,7 @@ void fwd_tile(const FwdArgs& A, int t) {
             const __m256 w = _mm256_and_ps(_mm256_mul_ps(a, t_old), use);
             for (int d = 0; d < dch; ++d)
                 _mm256_store_ps(acc[d] + j, _mm256_fmadd_ps(w, cd[d], _mm256_load_ps(acc[d] + j)));
-            used |= static_cast<uint32_t>(_mm256_movemask_ps(use) != 0) << ly;
+            used |= static_cast<uint32_t>(_mm256_movemask_ps(use) != 0) << v;
             if (_mm256_movemask_ps(term))  // a pixel ended here (rare): is the half-row done?
                 done |= static_cast<uint32_t>(
                             _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
@@ -291,7 +293,7 @@ void fwd_tile(const FwdArgs& A, int t) {
                 apply(v0, s0, a0);
             }
         }
-        A.row_used[k] |= static_cast<uint16_t>(used);
+        A.half_used[k] |= used;
         open &= ~done;
     }
     for (int py = y0; py < y1; ++py) {
@@ -375,9 +377,9 @@ void bwd_tile(const BwdArgs& A, int t) {
         for (int i = 0; i < 4; ++i)
             alive |= static_cast<uint32_t>(_mm256_movemask_ps(_mm256_castsi256_ps(
                          _mm256_cmpgt_epi32(hmax_v[i], _mm256_set1_epi32(kk))))) << (8 * i);
-        const uint32_t m = p.ok && A.row_used[k]
-                               ? reach(p, x0, y0, row_bits & alive) & spread_rows(A.row_used[k])
-                               : 0;
+        // A pixel the backward gives pair kk a gradient at is one the forward composited it
+        // at, so the forward's half-rows are the ones to run: no ellipse test here.
+        const uint32_t m = A.half_used[k] & row_bits & alive;
         if (!m) {
             std::fill(out, out + gw, 0.0f);
             continue;
@@ -597,11 +599,11 @@ PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     if (!get_buf(oc, b_oc, "out_color", 4, "f", true, npx * dch) ||
         !get_buf(ot, b_ot, "out_t", 4, "f", true, npx) ||
         !get_buf(ol, b_ol, "out_last", 4, "i", true, npx) ||
-        !get_buf(ru, b_ru, "row_used", 2, "H", true, c.n_isect))
+        !get_buf(ru, b_ru, "half_used", 4, "I", true, c.n_isect))
         return nullptr;
     FwdArgs A{nullptr, ptr<float>(c.col),
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
-              ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint16_t>(b_ru)};
+              ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint32_t>(b_ru)};
     return run(c, A, n_threads, raster_fwd_avx2);
 }
 
@@ -617,7 +619,7 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
     Buf b_ft, b_l, b_ru, b_gc, b_ga, b_gi;
     if (!get_buf(ft, b_ft, "final_t", 4, "f", false, npx) ||
         !get_buf(lst, b_l, "last", 4, "i", false, npx) ||
-        !get_buf(ru, b_ru, "row_used", 2, "H", false, c.n_isect) ||
+        !get_buf(ru, b_ru, "half_used", 4, "I", false, c.n_isect) ||
         !get_buf(gcol, b_gc, "g_color", 4, "f", false, npx * dch) ||
         !get_buf(galpha, b_ga, "g_alpha", 4, "f", false, npx) ||
         !get_buf(gis, b_gi, "g_isect", 4, "f", true, c.n_isect * (6 + dch)))
@@ -638,7 +640,7 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
     }
     BwdArgs A{nullptr, ptr<float>(c.col),
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
-              ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint16_t>(b_ru), ptr<float>(b_gc),
+              ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint32_t>(b_ru), ptr<float>(b_gc),
               ptr<float>(b_ga), ptr<float>(b_gi)};
     return run(c, A, n_threads, raster_bwd_avx2);
 }
@@ -655,10 +657,12 @@ PyObject* py_constants(PyObject*, PyObject*) {
 PyMethodDef methods[] = {
     {"raster_fwd", py_raster_fwd, METH_VARARGS,
      "raster_fwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "out_color, out_t, out_last, row_used, n_threads): _kernels.raster_fwd with AVX2."},
+     "out_color, out_t, out_last, half_used, n_threads): _kernels.raster_fwd with AVX2 "
+     "(half_used: uint32 per pair, bit 2 r + h for half h of tile row r; numba's row_used has "
+     "bit r)."},
     {"raster_bwd", py_raster_bwd, METH_VARARGS,
      "raster_bwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "final_t, last, row_used, g_color, g_alpha, g_isect, n_threads): _kernels.raster_bwd "
+     "final_t, last, half_used, g_color, g_alpha, g_isect, n_threads): _kernels.raster_bwd "
      "with AVX2."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
     {"constants", py_constants, METH_NOARGS, "The thresholds compiled in (checked by a test)."},

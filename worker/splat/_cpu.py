@@ -196,11 +196,12 @@ class _Rasterize(torch.autograd.Function):
         final_t = np.ones((height, width), np.float32)
         last = np.zeros((height, width), np.int32)
         m2, cn, op, col = _np(means2d), _np(conics), _np(opacities), _np(colors)
-        row_used = np.zeros(ids.shape[0], np.uint16)
         # The backward must replay with the kernels that composited (same row decisions).
         simd = _compositing()
         if simd is not None and dch > simd.constants()["MAX_CHANNELS"]:
             simd = None
+        # Per pair, the rows (numba) or half-rows (compiled) it composited a pixel in.
+        row_used = np.zeros(ids.shape[0], np.uint16 if simd is None else np.uint32)
         if ids.shape[0]:
             if simd is not None:
                 simd.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, out_color,
