@@ -348,15 +348,6 @@ void bwd_tile(const BwdArgs& A, int t) {
         }
     }
     const uint32_t row_bits = spread_rows((1u << (y1 - y0)) - 1u);
-    // Deepest pair any pixel of each half-row composited: a pair behind it is skipped there.
-    alignas(32) int32_t hmax[2 * TILE];
-    for (int v = 0; v < 2 * TILE; ++v) {
-        const int j = (v >> 1) * TILE + 8 * (v & 1);
-        hmax[v] = *std::max_element(nlast + j, nlast + j + 8);
-    }
-    __m256i hmax_v[4];
-    for (int i = 0; i < 4; ++i)
-        hmax_v[i] = _mm256_load_si256(reinterpret_cast<const __m256i*>(hmax + 8 * i));
     const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
                  amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN));
     __m256 pcx_h[2];
@@ -373,13 +364,10 @@ void bwd_tile(const BwdArgs& A, int t) {
         }
         const int g = A.ids[k];
         const Prep& p = A.prep[g];
-        uint32_t alive = 0;  // half-rows with a pixel that composited pair kk or one behind it
-        for (int i = 0; i < 4; ++i)
-            alive |= static_cast<uint32_t>(_mm256_movemask_ps(_mm256_castsi256_ps(
-                         _mm256_cmpgt_epi32(hmax_v[i], _mm256_set1_epi32(kk))))) << (8 * i);
         // A pixel the backward gives pair kk a gradient at is one the forward composited it
-        // at, so the forward's half-rows are the ones to run: no ellipse test here.
-        const uint32_t m = A.half_used[k] & row_bits & alive;
+        // at (so its last index lies behind kk), so the forward's half-rows are the ones to
+        // run: no ellipse test here.
+        const uint32_t m = A.half_used[k] & row_bits;
         if (!m) {
             std::fill(out, out + gw, 0.0f);
             continue;
