@@ -13,7 +13,9 @@ from setuptools import Extension, find_packages, setup
 # No -mavx2 for whole files: only the kernels are compiled for AVX2 (a pragma in _composite.cpp,
 # an AVX2 clone beside the baseline one in _project.cpp), so the modules still import on a CPU
 # without it (and fall back, pick the baseline clone, or say so).
-FLAGS = ["-O3", "-std=c++17", "-fno-math-errno", "-pthread"]
+# No contraction into FMA behind the code's back: the forward and the backward compositing
+# must take the same decisions, and _project.cpp's SIMD lanes compute what its scalar tail does.
+FLAGS = ["-O3", "-std=c++17", "-fno-math-errno", "-ffp-contract=off", "-pthread"]
 SHARED = {"include_dirs": ["worker"], "language": "c++", "optional": True,
           "depends": ["worker/_pybuffer.h", "worker/splat/_parallel.h"]}
 composite = Extension("worker.splat._composite", sources=["worker/splat/_composite.cpp"],

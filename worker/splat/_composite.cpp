@@ -42,7 +42,8 @@ constexpr int MAX_CHANNELS = 64;  // more colour channels: the numba kernels
 struct Prep {
     float mx, my, ca, cb, cc, op;
     float smax_r, ia, k;  // row interval: sigma <= smax_r, 1 / A, (C - B^2 / A) / 2
-    int ok;             // op >= ALPHA_MIN
+    float lop;            // log2(op)
+    int ok;               // op >= ALPHA_MIN
 };
 
 void prepare(const float* m2, const float* cn, const float* opa, int64_t lo, int64_t hi,
@@ -61,6 +62,7 @@ void prepare(const float* m2, const float* cn, const float* opa, int64_t lo, int
         p.smax_r = static_cast<float>(smax) + 0.05f;
         p.ia = 1.0f / p.ca;
         p.k = 0.5f * (p.cc - p.cb * p.cb * p.ia);
+        p.lop = static_cast<float>(std::log2(static_cast<double>(p.op)));
     }
 }
 
@@ -115,20 +117,62 @@ namespace {
 
 inline __m256 vset(float v) { return _mm256_set1_ps(v); }
 
-// _kernels._exp_neg, 8 lanes: exp(-s) = 2^n (1 + p(x)), n = round(-s log2 e), |x| <= 1/2.
-inline __m256 exp_neg(__m256 s) {
-    __m256 y = _mm256_mul_ps(_mm256_min_ps(s, vset(12.0f)), vset(-1.4426950408889634f));
-    __m256 n = _mm256_floor_ps(_mm256_add_ps(y, vset(0.5f)));
-    __m256 x = _mm256_sub_ps(y, n);
-    __m256 x2 = _mm256_mul_ps(x, x);
-    __m256 a = _mm256_fmadd_ps(vset(6.931472028550421e-1f), x,
-                               _mm256_mul_ps(vset(2.402264791363012e-1f), x2));
-    __m256 b = _mm256_fmadd_ps(vset(9.618437357674640e-3f), x, vset(5.550332471162809e-2f));
-    __m256 c = _mm256_fmadd_ps(vset(1.535336188319500e-4f), x, vset(1.339887440266574e-3f));
-    __m256 p = _mm256_fmadd_ps(_mm256_mul_ps(x2, x), _mm256_fmadd_ps(x2, c, b), a);
-    __m256i e = _mm256_slli_epi32(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)),
-                                  23);
-    return _mm256_mul_ps(_mm256_add_ps(vset(1.0f), p), _mm256_castsi256_ps(e));
+// 2^y for y <= 0 as _kernels._exp_neg reduces and approximates it (n = round(y), |x| <= 1/2,
+// Cephes' polynomial for 2^x - 1), the 1 + p folded into the scaling.
+inline __m256 exp2_neg(__m256 y) {
+    const __m256 n = _mm256_round_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m256 x = _mm256_sub_ps(y, n);
+    const __m256 x2 = _mm256_mul_ps(x, x);
+    const __m256 a = _mm256_fmadd_ps(vset(6.931472028550421e-1f), x,
+                                     _mm256_mul_ps(vset(2.402264791363012e-1f), x2));
+    const __m256 b = _mm256_fmadd_ps(vset(9.618437357674640e-3f), x,
+                                     vset(5.550332471162809e-2f));
+    const __m256 c = _mm256_fmadd_ps(vset(1.535336188319500e-4f), x,
+                                     vset(1.339887440266574e-3f));
+    const __m256 p = _mm256_fmadd_ps(_mm256_mul_ps(x2, x), _mm256_fmadd_ps(x2, c, b), a);
+    const __m256 scale = _mm256_castsi256_ps(_mm256_slli_epi32(
+        _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23));
+    return _mm256_fmadd_ps(p, scale, scale);
+}
+
+// A pair's weight op * exp(-sigma) over its half-rows, worked in log2: the half's dx and its
+// -log2(e) A dx^2 / 2 once per pair, so a half-row costs two operations before the
+// exponential (was six with the scaling); the forward and the backward both use these, so
+// they take the same decisions.
+constexpr float LOG2E = 1.4426950408889634f;
+struct PairRows {
+    __m256 dx[2], qx[2];  // per half h: mean - pixel centre, -log2(e) A dx^2 / 2
+    __m256 lop, lo;       // log2(op): sigma = 0; log2(op) - 12 log2(e): the numba clamp
+    float my, nlb, nhlc, lops;  // -log2(e) B, -log2(e) C / 2, log2(op)
+};
+
+inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2]) {
+    PairRows r;
+    const __m256 nhla = vset(-0.5f * LOG2E * p.ca);
+    for (int h = 0; h < 2; ++h) {
+        r.dx[h] = _mm256_sub_ps(vset(p.mx), pcx_h[h]);
+        r.qx[h] = _mm256_mul_ps(_mm256_mul_ps(nhla, r.dx[h]), r.dx[h]);
+    }
+    r.lop = vset(p.lop);
+    r.lo = vset(p.lop - 12.0f * LOG2E);
+    r.my = p.my, r.nlb = -LOG2E * p.cb, r.nhlc = -0.5f * LOG2E * p.cc, r.lops = p.lop;
+    return r;
+}
+
+// The half-row's dy (mean - pixel centre).
+inline float half_row_dy(const PairRows& r, int y0, int v) {
+    return r.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
+}
+
+// log2(op) - log2(e) sigma at half-row v; sigma >= 0 where it is <= log2(op).
+inline __m256 log2_weight(const PairRows& r, int v, float dyf) {
+    return _mm256_fmadd_ps(r.dx[v & 1], vset(r.nlb * dyf),
+                           _mm256_add_ps(r.qx[v & 1], vset(std::fma(r.nhlc * dyf, dyf, r.lops))));
+}
+
+// op * exp(-sigma) with sigma clamped to [0, 12], as numba's op * _exp_neg(max(sigma, 0)).
+inline __m256 weight(const PairRows& r, __m256 y) {
+    return exp2_neg(_mm256_max_ps(_mm256_min_ps(y, r.lop), r.lo));
 }
 
 // 1 / x for x in [1 - ALPHA_MAX, 1]: the estimate and one Newton step (relative error ~2e-7),
@@ -217,7 +261,7 @@ void fwd_tile(const FwdArgs& A, int t) {
     for (int v = 0; v < 2 * TILE; ++v)
         if (x0 + 8 * (v & 1) >= x1) open &= ~(1u << v);
     const int64_t start = A.offsets[t], end = A.offsets[t + 1];
-    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
+    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f),
                  amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN)),
                  teps = vset(T_EPS);
     __m256 pcx_h[2];
@@ -236,24 +280,20 @@ void fwd_tile(const FwdArgs& A, int t) {
         if (!m) continue;
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
         const __m256i kk = _mm256_set1_epi32(static_cast<int32_t>(k - start + 1));
-        const __m256 mx = vset(p.mx), ca = vset(p.ca), cb = vset(p.cb), op = vset(p.op);
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         uint32_t used = 0, done = 0;
-        auto alpha_of = [&](int v, __m256& sigma, __m256& a) {
-            const float dyf = p.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
-            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]);
-            sigma = _mm256_fmadd_ps(
-                half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
-                _mm256_mul_ps(_mm256_mul_ps(cb, vset(dyf)), dx));
-            a = _mm256_min_ps(amax, _mm256_mul_ps(op, exp_neg(_mm256_max_ps(sigma, zero))));
+        const PairRows pr = pair_rows(p, pcx_h);
+        auto alpha_of = [&](int v, __m256& lw, __m256& a) {
+            lw = log2_weight(pr, v, half_row_dy(pr, y0, v));
+            a = _mm256_min_ps(amax, weight(pr, lw));
         };
-        auto apply = [&](int v, __m256 sigma, __m256 a) {
+        auto apply = [&](int v, __m256 lw, __m256 a) {
             const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
             const __m256 t_old = _mm256_load_ps(tr + j);
             const __m256 t_new = _mm256_mul_ps(t_old, _mm256_sub_ps(one, a));
             const __m256 live = _mm256_and_ps(
-                _mm256_and_ps(_mm256_cmp_ps(sigma, zero, _CMP_GE_OQ),
+                _mm256_and_ps(_mm256_cmp_ps(lw, pr.lop, _CMP_LE_OQ),
                               _mm256_cmp_ps(a, amin, _CMP_GE_OQ)),
                 _mm256_cmp_ps(t_old, zero, _CMP_GT_OQ));
             const __m256 below = _mm256_cmp_ps(t_new, teps, _CMP_LT_OQ);
@@ -373,30 +413,27 @@ void bwd_tile(const BwdArgs& A, int t) {
             continue;
         }
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
-        const __m256 mx = vset(p.mx), ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc),
-                     op = vset(p.op);
+        const __m256 ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc);
         const __m256i kkv = _mm256_set1_epi32(kk);
         __m256 acc[6 + MAXC];
         for (int i = 0; i < gw; ++i) acc[i] = zero;
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
-        auto gauss_of = [&](int v, __m256& sigma, __m256& gauss) {
-            const float dyf = p.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
-            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]), dy = vset(dyf);
-            sigma = _mm256_fmadd_ps(
-                half, _mm256_fmadd_ps(_mm256_mul_ps(ca, dx), dx, vset(p.cc * dyf * dyf)),
-                _mm256_mul_ps(_mm256_mul_ps(cb, dy), dx));
-            gauss = exp_neg(_mm256_max_ps(sigma, zero));
+        const PairRows pr = pair_rows(p, pcx_h);
+        // e = op * exp(-sigma): its sum over the pair's pixels, weighted, is op times the
+        // opacity gradient, scaled once at the end.
+        auto gauss_of = [&](int v, __m256& lw, __m256& e) {
+            lw = log2_weight(pr, v, half_row_dy(pr, y0, v));
+            e = weight(pr, lw);
         };
-        auto apply = [&](int v, __m256 sigma, __m256 gauss) {
+        auto apply = [&](int v, __m256 lw, __m256 e) {
             const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const __m256 dx = _mm256_sub_ps(mx, pcx_h[v & 1]),
-                         dy = vset(p.my - (static_cast<float>(y0 + ly) + 0.5f));
-            const __m256 a_raw = _mm256_min_ps(amax, _mm256_mul_ps(op, gauss));
+            const __m256 dx = pr.dx[v & 1], dy = vset(half_row_dy(pr, y0, v));
+            const __m256 a_raw = _mm256_min_ps(amax, e);
             const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
             const __m256 live = _mm256_and_ps(
                 _mm256_castsi256_ps(_mm256_cmpgt_epi32(nl, kkv)),
-                _mm256_and_ps(_mm256_cmp_ps(sigma, zero, _CMP_GE_OQ),
+                _mm256_and_ps(_mm256_cmp_ps(lw, pr.lop, _CMP_LE_OQ),
                               _mm256_cmp_ps(a_raw, amin, _CMP_GE_OQ)));
             const __m256 a = _mm256_and_ps(a_raw, live);
             const __m256 one_a = _mm256_sub_ps(one, a);
@@ -423,7 +460,7 @@ void bwd_tile(const BwdArgs& A, int t) {
             acc[2] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dx), dx, acc[2]);
             acc[3] = _mm256_fmadd_ps(_mm256_mul_ps(dl_ds, dx), dy, acc[3]);
             acc[4] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dy), dy, acc[4]);
-            acc[5] = _mm256_fmadd_ps(dl_da, gauss, acc[5]);
+            acc[5] = _mm256_fmadd_ps(dl_da, e, acc[5]);
         };
         // As in the forward: two half-rows' exponentials first, then their updates in the
         // order of one at a time (the sums are the same to the bit).
@@ -450,6 +487,7 @@ void bwd_tile(const BwdArgs& A, int t) {
         } else {
             for (int i = 0; i < gw; ++i) out[i] = hsum(acc[i]);
         }
+        out[5] /= p.op;  // the sum was of op * exp(-sigma)
     }
     // Pairs past the deepest contributor of the tile got no contribution.
     std::fill(A.g_isect + (start + kmax) * gw, A.g_isect + end * gw, 0.0f);
