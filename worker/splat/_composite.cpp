@@ -143,7 +143,7 @@ constexpr float LOG2E = 1.4426950408889634f;
 struct PairRows {
     __m256 dx[2], qx[2];  // per half h: mean - pixel centre, -log2(e) A dx^2 / 2
     __m256 lop, lo;       // log2(op): sigma = 0; log2(op) - 12 log2(e): the numba clamp
-    float my, nlb, nhlc, lops;  // -log2(e) B, -log2(e) C / 2, log2(op)
+    float my, nlb, nhlc, lops;  // mean y, -log2(e) B, -log2(e) C / 2, log2(op)
 };
 
 inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2]) {

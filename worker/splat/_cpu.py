@@ -1,12 +1,12 @@
 """CPU backend: autograd Functions around the compiled kernels, with numba's as the fallback
 (imported lazily, compiled on use).
 
-Compositing, forward and backward (75-85 % of a call), runs in the AVX2 kernels of
+Compositing, forward and backward (70-80 % of a call), runs in the AVX2 kernels of
 ``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA, else in numba's
 ``raster_fwd`` / ``raster_bwd``; projection, its backward and the tile binning in
 ``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
 ``project_fwd`` / ``project_bwd`` / ``bin_tiles``. Either gives the same image and gradients to
-float rounding (tests/splat/test_composite.py, test_projection.py). ``COMPOSITING`` picks for
+float rounding (tests/splat/test_composite.py, test_project_kernels.py). ``COMPOSITING`` picks for
 both: "auto" (compiled where possible), "numba" or "compiled" (an error where unavailable);
 bench/raster.py times both.
 """
