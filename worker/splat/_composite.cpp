@@ -175,6 +175,31 @@ inline __m256 weight(const PairRows& r, __m256 y) {
     return exp2_neg(_mm256_max_ps(_mm256_min_ps(y, r.lop), r.lo));
 }
 
+// Walks the half-rows of mask m two at a time, both evaluations (the exponentials: long
+// dependent chains) before either update, so the out-of-order core has independent work
+// (bench/README.md). Updates run in bit order, as one at a time would run them: the forward's
+// pixels and the backward's sums come out the same to the bit.
+template <typename Eval, typename Apply>
+inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
+    for (uint32_t r = m; r;) {
+        const int v0 = __builtin_ctz(r);
+        r &= r - 1;
+        __m256 w0, e0;
+        if (r) {
+            const int v1 = __builtin_ctz(r);
+            r &= r - 1;
+            __m256 w1, e1;
+            eval(v0, w0, e0);
+            eval(v1, w1, e1);
+            apply(v0, w0, e0);
+            apply(v1, w1, e1);
+        } else {
+            eval(v0, w0, e0);
+            apply(v0, w0, e0);
+        }
+    }
+}
+
 // 1 / x for x in [1 - ALPHA_MAX, 1]: the estimate and one Newton step (relative error ~2e-7),
 // a third of a division's cost here.
 inline __m256 recip(__m256 x) {
@@ -313,26 +338,7 @@ void fwd_tile(const FwdArgs& A, int t) {
                 done |= static_cast<uint32_t>(
                             _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
         };
-        // Two half-rows at a time, their exponentials first: each is a long dependent chain,
-        // and interleaving two gave the out-of-order core independent work (bench/README.md).
-        // Half-rows are distinct pixels, so the order of their updates does not matter.
-        for (uint32_t r = m; r;) {
-            const int v0 = __builtin_ctz(r);
-            r &= r - 1;
-            __m256 s0, a0;
-            if (r) {
-                const int v1 = __builtin_ctz(r);
-                r &= r - 1;
-                __m256 s1, a1;
-                alpha_of(v0, s0, a0);
-                alpha_of(v1, s1, a1);
-                apply(v0, s0, a0);
-                apply(v1, s1, a1);
-            } else {
-                alpha_of(v0, s0, a0);
-                apply(v0, s0, a0);
-            }
-        }
+        two_at_a_time(m, alpha_of, apply);
         A.half_used[k] |= used;
         open &= ~done;
     }
@@ -462,25 +468,7 @@ void bwd_tile(const BwdArgs& A, int t) {
             acc[4] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dy), dy, acc[4]);
             acc[5] = _mm256_fmadd_ps(dl_da, e, acc[5]);
         };
-        // As in the forward: two half-rows' exponentials first, then their updates in the
-        // order of one at a time (the sums are the same to the bit).
-        for (uint32_t r = m; r;) {
-            const int v0 = __builtin_ctz(r);
-            r &= r - 1;
-            __m256 s0, e0;
-            if (r) {
-                const int v1 = __builtin_ctz(r);
-                r &= r - 1;
-                __m256 s1, e1;
-                gauss_of(v0, s0, e0);
-                gauss_of(v1, s1, e1);
-                apply(v0, s0, e0);
-                apply(v1, s1, e1);
-            } else {
-                gauss_of(v0, s0, e0);
-                apply(v0, s0, e0);
-            }
-        }
+        two_at_a_time(m, gauss_of, apply);
         if (gw >= 8) {
             _mm256_storeu_ps(out, sum8(acc));
             for (int i = 8; i < gw; ++i) out[i] = hsum(acc[i]);
