@@ -48,6 +48,13 @@ VARIANTS = {
     "upsampled-f2048": SfMConfig(sift="colmap", max_num_features=2048),
     "native-peak0015": SfMConfig(sift="colmap-native", sift_peak_threshold=0.0015),
     "opencv": SfMConfig(sift="opencv"),
+    # Which pairs are matched: all, the sequence's neighbours, or those a coarse match of each
+    # image's largest features predicts to overlap (worker/sfm_pairs.py), with k partners each.
+    "exhaustive": SfMConfig(matcher="exhaustive"),
+    "sequential": SfMConfig(matcher="sequential"),
+    "overlap": SfMConfig(matcher="overlap"),
+    "overlap-k6": SfMConfig(matcher="overlap", overlap_neighbors=6),
+    "overlap-k14": SfMConfig(matcher="overlap", overlap_neighbors=14),
 }
 
 
@@ -65,7 +72,8 @@ def main() -> None:
             t = time.perf_counter()
             try:
                 r = run_sfm(scene, work, VARIANTS[name])
-                cell = f"{r.registered}/{r.total}, {r.num_points} pts, {r.mean_reproj_error:.2f} px"
+                cell = (f"{r.registered}/{r.total}, {r.num_points} pts, "
+                        f"{r.mean_reproj_error:.2f} px, {r.matcher}")
             except SfMFailure as exc:
                 cell = f"failed: {exc}"
             finally:

@@ -187,7 +187,7 @@ def _cli_args_for(o: options.Option, value: Any) -> list[str] | None:
 
 
 def _as_stored(o: options.Option, value: Any) -> Any:
-    if value == "auto":
+    if value == "auto" and "auto" in o.special:  # a number's "auto" is stored as None
         return None
     return tuple(value) if o.kind == "floats" else value
 

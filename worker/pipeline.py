@@ -80,7 +80,8 @@ def localize_scene(
     run = Run(cfg, MODE_PLANS[cfg.mode], Path(work_dir), progress or (lambda *_: None), device)
     log.info("localize %s with %s", images_dir, cfg)
     tiles, extractor = _open_gallery(gallery, extractor, cfg)
-    sfm_cfg = SfMConfig(sift=cfg.sfm_sift)  # type: ignore[arg-type]  # a choice the table checked
+    # Choices the option table checked.
+    sfm_cfg = SfMConfig(sift=cfg.sfm_sift, matcher=cfg.sfm_pairs)  # type: ignore[arg-type]
     if threads is not None:
         sfm_cfg = replace(sfm_cfg, num_threads=threads)
     stamp = stamp_of(images_dir, cfg, sfm_cfg, device)

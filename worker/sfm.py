@@ -1,10 +1,10 @@
 """Structure from motion (paper §III-A.2): COLMAP via pycolmap 4.2.1.
 
-SIFT extraction into a database with one shared camera (a folder from one drone), exhaustive
-matching for small sets and sequential matching for long ones, incremental mapping, and the
-largest model kept. PINHOLE is the default camera model so the exported K is undistorted and
-the splat trainer can use it as is. Any failure is a :class:`SfMFailure` with a reason, so the
-pipeline can fall back to the paper's single-image path.
+SIFT extraction into a database with one shared camera (a folder from one drone), matching of
+all pairs, of sequence neighbours, or of the pairs predicted to overlap (worker.sfm_pairs),
+incremental mapping, and the largest model kept. PINHOLE is the default camera model so the
+exported K is undistorted and the splat trainer can use it as is. Any failure is a
+:class:`SfMFailure` with a reason, so the pipeline can fall back to the paper's single-image path.
 """
 
 from __future__ import annotations
@@ -18,7 +18,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from worker import sfm_opencv
+from worker import sfm_opencv, sfm_pairs
 from worker.errors import ReconstructionError
 from worker.images import image_files
 from worker.options import DEFAULTS
@@ -43,11 +43,14 @@ class SfMConfig:
     single_camera: bool = True  # one drone, one camera: share intrinsics
     max_image_size: int = 1600  # SIFT working size
     max_num_features: int = 8192
-    matcher: Literal["auto", "exhaustive", "sequential"] = "auto"
-    # "auto": exhaustive up to here, sequential (as good, faster) above: bench/reconstruct.py,
-    # bench/README.md "SfM".
+    # "overlap": only the pairs a coarse match of each image's largest features predicts to
+    # overlap (worker.sfm_pairs). "auto": exhaustive up to exhaustive_max_images, sequential
+    # (as good, faster) above: bench/reconstruct.py, bench/README.md "SfM".
+    matcher: Literal["auto", "exhaustive", "sequential", "overlap"] = DEFAULTS["sfm_pairs"]
     exhaustive_max_images: int = 40
     sequential_overlap: int = 12
+    overlap_features: int = 512  # per image, for the coarse match
+    overlap_neighbors: int = 10  # partners each image keeps
     min_images: int = 3  # below this SfM is not attempted
     min_registered: int = 3
     min_registered_ratio: float = 0.3  # of the input images
@@ -130,10 +133,14 @@ class SfMResult:
         }
 
 
-def choose_matcher(n_images: int, cfg: SfMConfig) -> str:
-    if cfg.matcher != "auto":
-        return cfg.matcher
-    return "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+def choose_matcher(n_images: int, cfg: SfMConfig, pruned: bool = True) -> str:
+    """The matcher for ``n_images``; with ``pruned`` False never "overlap" (its fallback)."""
+    matcher = cfg.matcher
+    if matcher == "auto":
+        matcher = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+    if matcher == "overlap" and not pruned:
+        matcher = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+    return matcher
 
 
 def run_sfm(
@@ -169,14 +176,14 @@ def _run_sfm(
     db, sparse = _fresh_workspace(work_dir)
     octave = 0 if cfg.sift == "colmap-native" else -1
     _extract(pycolmap, db, image_dir, names, cfg, octave)
-    def match_and_map(guided: bool) -> tuple[str, int, Any]:
-        matcher = _match(pycolmap, db, len(names), cfg, guided)
+    def match_and_map(guided: bool, matcher: str) -> tuple[str, int, Any]:
+        matcher = _match(pycolmap, db, len(names), cfg, guided, matcher)
         models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
         return (matcher, *max(models.items(), key=lambda kv: kv[1].num_reg_images()))
 
     guided = cfg.guided_matching == "always"
     try:
-        matcher, best_id, rec = match_and_map(guided)
+        matcher, best_id, rec = match_and_map(guided, choose_matcher(len(names), cfg))
         complete = rec.num_reg_images() == len(names)
     except SfMFailure:
         if cfg.guided_matching != "retry":
@@ -188,7 +195,9 @@ def _run_sfm(
         shutil.rmtree(sparse)
         sparse.mkdir()
         guided = True
-        matcher, best_id, rec = match_and_map(guided)
+        # Pruned pairs may be what left the view out: the retry matches every pair it would
+        # have matched without the coarse prediction.
+        matcher, best_id, rec = match_and_map(guided, choose_matcher(len(names), cfg, pruned=False))
     _check_model(rec, len(names), cfg)
     model_dir = _keep_model(rec, work_dir, sparse)
     res = SfMResult(
@@ -248,14 +257,25 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
         sfm_opencv.write_features(pycolmap, db, found)
 
 
-def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool) -> str:
-    """Feature matches (exhaustive, or sequential in the given image order); the matcher."""
+def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool,
+           matcher: str) -> str:
+    """Feature matches (exhaustive, sequential in the given image order, or the pairs predicted
+    to overlap); the matcher."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.guided_matching = guided
-    matcher = choose_matcher(n_images, cfg)
     if matcher == "exhaustive":
         pycolmap.match_exhaustive(db, matching_options=matching, device=pycolmap.Device.cpu)
+    elif matcher == "overlap":
+        chosen = sfm_pairs.database_pairs(pycolmap, db, cfg.overlap_features,
+                                          cfg.overlap_neighbors)
+        pairs = db.parent / "pairs.txt"
+        pairs.write_text("".join(f"{a} {b}\n" for a, b in chosen))
+        pairing = pycolmap.ImportedPairingOptions()
+        pairing.match_list_path = str(pairs)
+        pycolmap.match_image_pairs(
+            db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
+        )
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.sequential_overlap
@@ -307,11 +327,8 @@ def _check_model(rec: Any, n_images: int, cfg: SfMConfig) -> None:
     registered = rec.num_reg_images()
     n_pts = rec.num_points3D()
     if registered < max(cfg.min_registered, cfg.min_registered_ratio * n_images):
-        raise SfMFailure(
-            "too few images registered in the largest model",
-            registered=registered,
-            total=n_images,
-        )
+        raise SfMFailure("too few images registered in the largest model",
+                         registered=registered, total=n_images)
     if n_pts < cfg.min_points:
         raise SfMFailure("degenerate model: too few 3D points", points=n_pts, total=n_images)
     for cam in rec.cameras.values():
@@ -363,16 +380,8 @@ def export_views(rec: object, image_dir: Path) -> list[CameraView]:
         T = np.eye(4)
         T[:3, :4] = img.cam_from_world().matrix()
         cam = img.camera
-        out.append(
-            CameraView(
-                name=img.name,
-                path=Path(image_dir) / img.name,
-                viewmat=T,
-                K=_K(cam),
-                width=int(cam.width),
-                height=int(cam.height),
-            )
-        )
+        out.append(CameraView(name=img.name, path=Path(image_dir) / img.name, viewmat=T,
+                              K=_K(cam), width=int(cam.width), height=int(cam.height)))
     return sorted(out, key=lambda v: v.name)
 
 

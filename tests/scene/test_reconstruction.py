@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 import shutil
 from pathlib import Path
 
@@ -195,3 +196,20 @@ def test_opencv_features_reconstruct_the_orbit(synth_scene, tmp_path: Path) -> N
     assert res.mean_reproj_error < 1.0
     cam = next(iter(res.reconstruction.cameras.values()))
     assert (cam.width, cam.height) == (256, 256)  # the thumbnail extraction kept the full size
+
+
+@pytest.mark.slow
+def test_overlap_pairs_reconstruct_the_orbit_from_fewer_matches(synth_scene,
+                                                                tmp_path: Path) -> None:
+    folder, _ = synth_scene
+    n = len(list(folder.iterdir()))
+    res = run_sfm(folder, tmp_path / "ov", SfMConfig(matcher="overlap", overlap_neighbors=4))
+    assert res.matcher == "overlap" and res.registered == n and res.num_points > 300
+    assert res.mean_reproj_error < 1.5
+    pairs = [line.split() for line in (tmp_path / "ov/pairs.txt").read_text().splitlines()]
+    assert n - 1 <= len(pairs) < n * (n - 1) // 2 // 2  # under half of the exhaustive pairs
+    # Along the orbit, a view's predicted partners are its neighbours: most pairs lie a few
+    # views apart (the names carry the orbit index).
+    index = [(int(re.search(r"\d+", a)[0]), int(re.search(r"\d+", b)[0])) for a, b in pairs]
+    gaps = [min(abs(i - j), n - abs(i - j)) for i, j in index]
+    assert np.median(gaps) <= 3

@@ -38,6 +38,7 @@ class PipelineConfig:
     splat_max_gaussians: int | None = DEFAULTS["splat_max_gaussians"]
     work_size: int = DEFAULTS["work_size"]
     sfm_sift: str = DEFAULTS["sfm_sift"]
+    sfm_pairs: str = DEFAULTS["sfm_pairs"]
     splat_train_size: int = DEFAULTS["splat_train_size"]  # 0: the working images' size
     splat_stop_change: float = DEFAULTS["splat_stop_change"]  # 0: train every step
     seed: int = DEFAULTS["seed"]

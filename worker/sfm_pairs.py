@@ -1,0 +1,136 @@
+"""Which image pairs SfM matches in full: those a coarse match predicts to overlap.
+
+COLMAP's exhaustive matching compares every pair's thousands of SIFT features (at 512 px and
+24 views it was SfM's largest part, bench/README.md "SfM"), though in a drone flight most views
+see little of most others. Here each image's few hundred largest-scale features are matched
+against every other image's (mutual nearest neighbours passing Lowe's ratio test), and each
+image keeps its ``neighbors`` best-matching partners, plus the pairs of a maximum spanning tree of
+those counts so that the pair graph stays connected however the views are ordered — the same
+idea as hloc's pairs from retrieval, with the SIFT features COLMAP already extracted instead of a
+learnt global descriptor.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+RATIO = 0.8  # Lowe's ratio, as COLMAP's matcher uses
+
+
+def coarse_descriptors(descriptors: np.ndarray, scales: np.ndarray, count: int) -> np.ndarray:
+    """The ``count`` largest-scale features' descriptors, L2-normalised float32 (large blobs
+    repeat across the viewpoint and scale changes between drone views better than fine ones)."""
+    if len(descriptors) != len(scales):
+        raise ValueError(f"{len(descriptors)} descriptors but {len(scales)} scales")
+    keep = np.argsort(-np.asarray(scales), kind="stable")[:count]
+    d = np.asarray(descriptors, dtype=np.float32)[keep]
+    norms = np.linalg.norm(d, axis=1, keepdims=True)
+    return d / np.maximum(norms, 1e-12)
+
+
+def coarse_match_counts(descriptors: Sequence[np.ndarray]) -> np.ndarray:
+    """n × n symmetric counts of mutual, ratio-tested nearest-neighbour matches between the
+    images' (normalised) coarse descriptors; the diagonal is 0."""
+    n = len(descriptors)
+    counts = np.zeros((n, n), dtype=np.int64)
+    if n < 2:
+        return counts
+    per = max(len(d) for d in descriptors)
+    dim = descriptors[0].shape[1] if per else 0
+    # One padded block per image so a single product serves all partners; padding rows are
+    # zero vectors whose similarity is set to -inf so they never match.
+    stack = np.zeros((n, per, dim), dtype=np.float32)
+    valid = np.zeros((n, per), dtype=bool)
+    for i, d in enumerate(descriptors):
+        stack[i, : len(d)] = d
+        valid[i, : len(d)] = True
+    flat = stack.reshape(n * per, dim)
+    for i in range(n):
+        if not valid[i].any():
+            continue
+        sim = (stack[i] @ flat.T).reshape(per, n, per)  # [feature of i, image j, feature of j]
+        sim[~valid[i]] = -np.inf
+        sim[:, ~valid] = -np.inf
+        two = np.partition(sim, per - 2, axis=2)[:, :, -2:] if per >= 2 else None
+        best = sim.argmax(axis=2)  # per (feature of i, image j): nearest feature of j
+        back = sim.argmax(axis=0)  # per (image j, feature of j): nearest feature of i
+        rows = np.arange(per)[:, None]
+        mutual = back[np.arange(n)[None, :], best] == rows
+        if two is not None:
+            # Distances of unit vectors: d^2 = 2 - 2 s; the ratio test on d1 / d2.
+            d1 = np.sqrt(np.maximum(2.0 - 2.0 * two[:, :, 1], 0.0))
+            d2 = np.sqrt(np.maximum(2.0 - 2.0 * two[:, :, 0], 0.0))
+            mutual &= d1 < RATIO * d2
+        mutual &= valid[i][:, None] & np.isfinite(sim.max(axis=2))
+        counts[i] = mutual.sum(axis=0)
+    counts[np.arange(n), np.arange(n)] = 0
+    return np.maximum(counts, counts.T)
+
+
+def select_pairs(counts: np.ndarray, neighbors: int) -> list[tuple[int, int]]:
+    """Pairs (i < j) to match in full: each image's ``neighbors`` partners with the most coarse
+    matches (ties to the nearer index), and a maximum spanning tree of the counts so every image
+    is linked to the rest even where its best partners all lie in one cluster."""
+    n = len(counts)
+    if counts.shape != (n, n):
+        raise ValueError(f"counts must be square, got {counts.shape}")
+    if neighbors < 1:
+        raise ValueError(f"neighbors must be >= 1, got {neighbors}")
+    chosen: set[tuple[int, int]] = set()
+    for i in range(n):
+        others = [j for j in range(n) if j != i]
+        others.sort(key=lambda j: (-counts[i, j], abs(i - j), j))
+        for j in others[:neighbors]:
+            chosen.add((min(i, j), max(i, j)))
+    chosen.update(_maximum_spanning_tree(counts))
+    return sorted(chosen)
+
+
+def _maximum_spanning_tree(counts: np.ndarray) -> list[tuple[int, int]]:
+    """Prim's algorithm on the dense count matrix (n is at most a few hundred views)."""
+    n = len(counts)
+    if n < 2:
+        return []
+    in_tree = np.zeros(n, dtype=bool)
+    in_tree[0] = True
+    best = counts[0].astype(np.float64)
+    link = np.zeros(n, dtype=np.int64)
+    edges = []
+    for _ in range(n - 1):
+        score = np.where(in_tree, -np.inf, best)
+        j = int(score.argmax())
+        i = int(link[j])
+        edges.append((min(i, j), max(i, j)))
+        in_tree[j] = True
+        closer = ~in_tree & (counts[j] > best)
+        best[closer] = counts[j][closer]
+        link[closer] = j
+    return edges
+
+
+def database_pairs(pycolmap: Any, db: Path, features: int, neighbors: int,
+                   ) -> list[tuple[str, str]]:
+    """Image-name pairs worth matching in full, from the SIFT features in COLMAP's database."""
+    database = pycolmap.Database.open(str(db))
+    try:
+        images = sorted(database.read_all_images(), key=lambda im: im.image_id)
+        coarse = []
+        for im in images:
+            kp = np.asarray(database.read_keypoints(im.image_id), dtype=np.float64)
+            desc = np.asarray(database.read_descriptors(im.image_id).data)
+            # COLMAP's keypoints are affine frames (x, y, a11, a12, a21, a22): scale² = |det A|.
+            scales = np.sqrt(np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4])) if len(kp) else kp
+            coarse.append(coarse_descriptors(desc, scales, features))
+    finally:
+        database.close()
+    chosen = select_pairs(coarse_match_counts(coarse), neighbors)
+    log.info("sfm: %d of %d pairs predicted to overlap", len(chosen),
+             len(images) * (len(images) - 1) // 2)
+    return [(images[a].name, images[b].name) for a, b in chosen]
