@@ -19,6 +19,8 @@ from typing import Any
 
 import numpy as np
 
+from worker.localize.nearest import nearest_neighbours
+
 log = logging.getLogger(__name__)
 
 RATIO = 0.8  # Lowe's ratio, as COLMAP's matcher uses
@@ -37,41 +39,20 @@ def coarse_descriptors(descriptors: np.ndarray, scales: np.ndarray, count: int) 
 
 def coarse_match_counts(descriptors: Sequence[np.ndarray]) -> np.ndarray:
     """n × n symmetric counts of mutual, ratio-tested nearest-neighbour matches between the
-    images' (normalised) coarse descriptors; the diagonal is 0."""
+    images' (normalised) coarse descriptors; the diagonal is 0. Each pair is one product and
+    the verification's one-pass neighbour kernel (a mutual match is one either way)."""
     n = len(descriptors)
     counts = np.zeros((n, n), dtype=np.int64)
-    if n < 2:
-        return counts
-    per = max(len(d) for d in descriptors)
-    dim = descriptors[0].shape[1] if per else 0
-    # One padded block per image so a single product serves all partners; padding rows are
-    # zero vectors whose similarity is set to -inf so they never match.
-    stack = np.zeros((n, per, dim), dtype=np.float32)
-    valid = np.zeros((n, per), dtype=bool)
-    for i, d in enumerate(descriptors):
-        stack[i, : len(d)] = d
-        valid[i, : len(d)] = True
-    flat = stack.reshape(n * per, dim)
     for i in range(n):
-        if not valid[i].any():
-            continue
-        sim = (stack[i] @ flat.T).reshape(per, n, per)  # [feature of i, image j, feature of j]
-        sim[~valid[i]] = -np.inf
-        sim[:, ~valid] = -np.inf
-        two = np.partition(sim, per - 2, axis=2)[:, :, -2:] if per >= 2 else None
-        best = sim.argmax(axis=2)  # per (feature of i, image j): nearest feature of j
-        back = sim.argmax(axis=0)  # per (image j, feature of j): nearest feature of i
-        rows = np.arange(per)[:, None]
-        mutual = back[np.arange(n)[None, :], best] == rows
-        if two is not None:
-            # Distances of unit vectors: d^2 = 2 - 2 s; the ratio test on d1 / d2.
-            d1 = np.sqrt(np.maximum(2.0 - 2.0 * two[:, :, 1], 0.0))
-            d2 = np.sqrt(np.maximum(2.0 - 2.0 * two[:, :, 0], 0.0))
-            mutual &= d1 < RATIO * d2
-        mutual &= valid[i][:, None] & np.isfinite(sim.max(axis=2))
-        counts[i] = mutual.sum(axis=0)
-    counts[np.arange(n), np.arange(n)] = 0
-    return np.maximum(counts, counts.T)
+        for j in range(i + 1, n):
+            nb = nearest_neighbours(descriptors[i], descriptors[j], 2)
+            if nb.index.shape[1] < 2:
+                continue  # fewer than 3 features on a side: no matches
+            first = nb.index[:, 0]
+            good = (nb.back[first] == np.arange(len(first))) & (
+                nb.distance[:, 0] < RATIO * nb.distance[:, 1])
+            counts[i, j] = counts[j, i] = int(good.sum())
+    return counts
 
 
 def select_pairs(counts: np.ndarray, neighbors: int) -> list[tuple[int, int]]:

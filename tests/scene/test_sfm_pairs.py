@@ -5,6 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from worker.localize import nearest
 from worker.sfm_pairs import coarse_descriptors, coarse_match_counts, select_pairs
 
 
@@ -34,7 +35,7 @@ def _views(rng: np.random.Generator, n: int, per: int, shared: int) -> list[np.n
             for i in range(n)]
 
 
-def test_counts_follow_the_shared_landmarks() -> None:
+def test_counts_follow_the_shared_landmarks(monkeypatch: pytest.MonkeyPatch) -> None:
     rng = np.random.default_rng(0)
     views = _views(rng, 6, 40, 20)
     counts = coarse_match_counts(views)
@@ -49,6 +50,9 @@ def test_counts_follow_the_shared_landmarks() -> None:
     counts = coarse_match_counts(views)
     assert counts[1, 2] >= 10 and counts[2, 3] >= 0 and (counts[6] == 0).all()
     assert coarse_match_counts(views[:1]).shape == (1, 1)
+    # The numpy fallback of the neighbour kernel counts the same.
+    monkeypatch.setattr(nearest, "_nearest", None)
+    np.testing.assert_array_equal(coarse_match_counts(views), counts)
 
 
 def test_select_pairs_keeps_neighbours_and_a_connected_graph() -> None:
