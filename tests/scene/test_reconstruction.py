@@ -137,6 +137,9 @@ def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
     assert retried.matcher == "exhaustive guided" and retried.registered == 8
     never = run_sfm(d, tmp_path / "c", SfMConfig(guided_matching="never"))
     assert never.matcher == "exhaustive" and never.registered == 8
+    # After predicted pairs the retry matches all of them, guided.
+    pruned = run_sfm(d, tmp_path / "d", SfMConfig(matcher="overlap"))
+    assert pruned.matcher == "exhaustive guided" and pruned.registered == 8
 
 
 def test_missing_record_is_explained(tmp_path: Path) -> None:

@@ -92,3 +92,14 @@ def test_select_pairs_keeps_neighbours_and_a_connected_graph() -> None:
         select_pairs(counts, 0)
     with pytest.raises(ValueError, match="square"):
         select_pairs(counts[:3], 2)
+
+
+def test_the_retry_after_predicted_pairs_matches_every_pair_it_would_otherwise() -> None:
+    from worker.sfm import SfMConfig, choose_matcher
+
+    ov = SfMConfig(matcher="overlap")
+    assert choose_matcher(24, ov) == "overlap" and choose_matcher(200, ov) == "overlap"
+    assert choose_matcher(24, ov, pruned=False) == "exhaustive"
+    assert choose_matcher(200, ov, pruned=False) == "sequential"
+    for m in ("exhaustive", "sequential"):
+        assert choose_matcher(24, SfMConfig(matcher=m), pruned=False) == m
