@@ -45,7 +45,7 @@ def main() -> None:
     ap.add_argument("--views", type=int, nargs="+", default=[10, 20, 30, 54])
     ap.add_argument("--sizes", type=int, nargs="+", default=[256, 512])
     ap.add_argument("--matchers", nargs="+", default=["auto"],
-                    choices=["auto", "exhaustive", "sequential"])
+                    choices=["auto", "exhaustive", "sequential", "overlap"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--work", type=Path, default=None, help="keep artefacts here")
     args = ap.parse_args()

@@ -297,12 +297,12 @@ OPTIONS: tuple[Option, ...] = (
            help="SIFT of SfM: COLMAP's on the images upsampled 2x (its default), COLMAP's at "
                 "the images' size (4x faster, fewer small features to seed the splats), or "
                 "OpenCV's, also upsampled (~3x faster extraction); COLMAP matches and maps."),
-    # auto: measured on the suite and the real University-1652 buildings (bench/README.md "SfM").
+    # auto: chosen on the real University-1652 buildings and the suite (bench/README.md "SfM").
     Option("sfm_pairs", "choice", "auto", choices=("auto", "exhaustive", "sequential", "overlap"),
            help="Image pairs SfM matches: all (exhaustive), each with its successors in name "
                 "order (sequential), those a coarse match of each image's largest SIFT "
-                "features predicts to overlap, or auto (exhaustive up to 40 views, sequential "
-                "above)."),
+                "features predicts to overlap (any order), or auto (the predicted pairs up to 40 "
+                "views, sequential above)."),
     # 256: on the real University-1652 buildings (512 px views) the same inliers as full-size
     # training at ~60 % of its time (bench/real_scenes.py; README "Real scenes").
     Option("splat_train_size", "int", 256, min=64, max=8192,

@@ -43,9 +43,9 @@ class SfMConfig:
     single_camera: bool = True  # one drone, one camera: share intrinsics
     max_image_size: int = 1600  # SIFT working size
     max_num_features: int = 8192
-    # "overlap": only the pairs a coarse match of each image's largest features predicts to
-    # overlap (worker.sfm_pairs). "auto": exhaustive up to exhaustive_max_images, sequential
-    # (as good, faster) above: bench/reconstruct.py, bench/README.md "SfM".
+    # "overlap": the pairs a coarse match predicts to overlap (worker.sfm_pairs), any order.
+    # "auto": those up to exhaustive_max_images (24 real University-1652 views: SfM 24 % faster,
+    # true-tile inliers as exhaustive's), sequential above (fewer pairs for an ordered flight).
     matcher: Literal["auto", "exhaustive", "sequential", "overlap"] = DEFAULTS["sfm_pairs"]
     exhaustive_max_images: int = 40
     sequential_overlap: int = 12
@@ -137,7 +137,7 @@ def choose_matcher(n_images: int, cfg: SfMConfig, pruned: bool = True) -> str:
     """The matcher for ``n_images``; with ``pruned`` False never "overlap" (its fallback)."""
     matcher = cfg.matcher
     if matcher == "auto":
-        matcher = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
+        matcher = "overlap" if n_images <= cfg.exhaustive_max_images else "sequential"
     if matcher == "overlap" and not pruned:
         matcher = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
     return matcher

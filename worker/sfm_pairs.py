@@ -96,6 +96,19 @@ def _maximum_spanning_tree(counts: np.ndarray) -> list[tuple[int, int]]:
     return edges
 
 
+def keypoint_scales(kp: np.ndarray) -> np.ndarray:
+    """Scale of each COLMAP keypoint row: affine frames (x, y, a11, a12, a21, a22) have
+    scale² = |det A|, (x, y, scale, orientation) rows carry it (features written from OpenCV);
+    bare (x, y) rows count alike."""
+    if kp.ndim != 2 or kp.shape[1] < 2:
+        raise ValueError(f"keypoints must be rows of 2, 4 or 6 numbers, got {kp.shape}")
+    if kp.shape[1] >= 6:
+        return np.sqrt(np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4]))
+    if kp.shape[1] >= 3:
+        return np.abs(kp[:, 2])
+    return np.ones(len(kp))
+
+
 def database_pairs(pycolmap: Any, db: Path, features: int, neighbors: int,
                    ) -> list[tuple[str, str]]:
     """Image-name pairs worth matching in full, from the SIFT features in COLMAP's database."""
@@ -106,9 +119,7 @@ def database_pairs(pycolmap: Any, db: Path, features: int, neighbors: int,
         for im in images:
             kp = np.asarray(database.read_keypoints(im.image_id), dtype=np.float64)
             desc = np.asarray(database.read_descriptors(im.image_id).data)
-            # COLMAP's keypoints are affine frames (x, y, a11, a12, a21, a22): scale² = |det A|.
-            scales = np.sqrt(np.abs(kp[:, 2] * kp[:, 5] - kp[:, 3] * kp[:, 4])) if len(kp) else kp
-            coarse.append(coarse_descriptors(desc, scales, features))
+            coarse.append(coarse_descriptors(desc, keypoint_scales(kp), features))
     finally:
         database.close()
     chosen = select_pairs(coarse_match_counts(coarse), neighbors)

@@ -128,18 +128,18 @@ def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
 
     d = _first_views(synth_scene[0], tmp_path / "views")
     complete = run_sfm(d, tmp_path / "a", SfMConfig())
-    assert complete.registered == 8 and complete.matcher == "exhaustive"
+    assert complete.registered == 8 and complete.matcher == "overlap"  # auto, <= 40 views
     # An image of nothing in the scene stays unregistered: matched again with guidance.
     rng = np.random.default_rng(0)
     cv2.imwrite(str(d / "zz_noise.png"),
                 cv2.resize(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), (256, 256)))
     retried = run_sfm(d, tmp_path / "b", SfMConfig())
+    # After predicted pairs the retry matches all of them, guided.
     assert retried.matcher == "exhaustive guided" and retried.registered == 8
     never = run_sfm(d, tmp_path / "c", SfMConfig(guided_matching="never"))
-    assert never.matcher == "exhaustive" and never.registered == 8
-    # After predicted pairs the retry matches all of them, guided.
-    pruned = run_sfm(d, tmp_path / "d", SfMConfig(matcher="overlap"))
-    assert pruned.matcher == "exhaustive guided" and pruned.registered == 8
+    assert never.matcher == "overlap" and never.registered == 8
+    exhaustive = run_sfm(d, tmp_path / "d", SfMConfig(matcher="exhaustive"))
+    assert exhaustive.matcher == "exhaustive guided" and exhaustive.registered == 8
 
 
 def test_missing_record_is_explained(tmp_path: Path) -> None:

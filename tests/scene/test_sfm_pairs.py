@@ -97,9 +97,22 @@ def test_select_pairs_keeps_neighbours_and_a_connected_graph() -> None:
 def test_the_retry_after_predicted_pairs_matches_every_pair_it_would_otherwise() -> None:
     from worker.sfm import SfMConfig, choose_matcher
 
+    assert choose_matcher(24, SfMConfig()) == "overlap"
+    assert choose_matcher(41, SfMConfig()) == "sequential"
     ov = SfMConfig(matcher="overlap")
     assert choose_matcher(24, ov) == "overlap" and choose_matcher(200, ov) == "overlap"
     assert choose_matcher(24, ov, pruned=False) == "exhaustive"
     assert choose_matcher(200, ov, pruned=False) == "sequential"
     for m in ("exhaustive", "sequential"):
         assert choose_matcher(24, SfMConfig(matcher=m), pruned=False) == m
+
+
+def test_keypoint_scales_of_every_colmap_layout() -> None:
+    from worker.sfm_pairs import keypoint_scales
+
+    affine = np.array([[5.0, 6.0, 2.0, 0.0, 0.0, 2.0], [1.0, 1.0, 0.0, -3.0, 3.0, 0.0]])
+    np.testing.assert_allclose(keypoint_scales(affine), [2.0, 3.0])
+    np.testing.assert_allclose(keypoint_scales(np.array([[1.0, 2.0, 4.5, 0.3]])), [4.5])
+    np.testing.assert_allclose(keypoint_scales(np.zeros((3, 2))), [1.0, 1.0, 1.0])
+    with pytest.raises(ValueError, match="rows"):
+        keypoint_scales(np.zeros(4))
