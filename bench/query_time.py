@@ -15,7 +15,8 @@ numba compositing kernels; ``no-extensions`` is today's defaults without the C++
 compiler runs;
 ``last-release`` is today's code as the release before this one ran it: every survivor of an
 iteration rendered and fused (``fusion_k`` 0) and the drone images' features extracted after
-SfM, not beside it.
+SfM, not beside it; ``all-pairs`` is today's defaults with SfM matching every image pair, as
+the release before this one did at up to 40 views (``sfm_pairs`` exhaustive).
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -97,6 +98,7 @@ CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
     "no-extensions": ({}, no_extensions),
     "last-release": ({"fusion_k": 0}, last_release),
+    "all-pairs": ({"sfm_pairs": "exhaustive"}, None),
     "today": ({}, None),
 }
 
@@ -191,7 +193,7 @@ def main() -> None:
     print("\n| config | median wall s |\n| --- | --- |")
     for n, v in med.items():
         print(f"| {n} | {v:.1f} |")
-    for base in ("previous", "no-extensions", "last-release"):
+    for base in ("previous", "no-extensions", "last-release", "all-pairs"):
         if base in med and "today" in med:
             print(f"| ratio ({base} / today) | {med[base] / med['today']:.2f}x |")
 
