@@ -177,13 +177,15 @@ def _run_sfm(
     octave = 0 if cfg.sift == "colmap-native" else -1
     _extract(pycolmap, db, image_dir, names, cfg, octave)
     def match_and_map(guided: bool, matcher: str) -> tuple[str, int, Any]:
-        matcher = _match(pycolmap, db, len(names), cfg, guided, matcher)
+        matcher = _match(pycolmap, db, cfg, guided, matcher)
         models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
         return (matcher, *max(models.items(), key=lambda kv: kv[1].num_reg_images()))
 
     guided = cfg.guided_matching == "always"
     try:
-        matcher, best_id, rec = match_and_map(guided, choose_matcher(len(names), cfg))
+        # COLMAP splits a pair list's lines at spaces: names with one match every pair.
+        pruned = not any(" " in n for n in names)
+        matcher, best_id, rec = match_and_map(guided, choose_matcher(len(names), cfg, pruned))
         complete = rec.num_reg_images() == len(names)
     except SfMFailure:
         if cfg.guided_matching != "retry":
@@ -257,10 +259,8 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
         sfm_opencv.write_features(pycolmap, db, found)
 
 
-def _match(pycolmap: Any, db: Path, n_images: int, cfg: SfMConfig, guided: bool,
-           matcher: str) -> str:
-    """Feature matches (exhaustive, sequential in the given image order, or the pairs predicted
-    to overlap); the matcher."""
+def _match(pycolmap: Any, db: Path, cfg: SfMConfig, guided: bool, matcher: str) -> str:
+    """Feature matches: all pairs, sequence neighbours or the predicted pairs; the matcher."""
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = cfg.num_threads
     matching.guided_matching = guided

@@ -142,6 +142,16 @@ def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
     assert exhaustive.matcher == "exhaustive guided" and exhaustive.registered == 8
 
 
+@pytest.mark.slow
+def test_names_with_spaces_match_every_pair(synth_scene, tmp_path: Path) -> None:
+    # COLMAP reads a pair list split at spaces: such names cannot be listed.
+    d = _first_views(synth_scene[0], tmp_path / "views")
+    for p in sorted(d.iterdir()):
+        p.rename(d / f"view {p.name}")
+    res = run_sfm(d, tmp_path / "a", SfMConfig(matcher="overlap"))
+    assert res.matcher == "exhaustive" and res.registered == 8
+
+
 def test_missing_record_is_explained(tmp_path: Path) -> None:
     with pytest.raises(FileNotFoundError, match="scene.json"):
         SceneRecord.load(tmp_path)
