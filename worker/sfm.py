@@ -48,7 +48,7 @@ class SfMConfig:
     # true-tile inliers as exhaustive's), sequential above (fewer pairs for an ordered flight).
     matcher: Literal["auto", "exhaustive", "sequential", "overlap"] = DEFAULTS["sfm_pairs"]
     exhaustive_max_images: int = 40
-    sequential_overlap: int = 12
+    sequential_overlap: int = 12  # quadratic: partners i+1, i+2, i+4, ... (237 pairs at 50 views)
     overlap_features: int = 512  # per image, for the coarse match
     overlap_neighbors: int = 10  # partners each image keeps
     min_images: int = 3  # below this SfM is not attempted
