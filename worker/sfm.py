@@ -135,12 +135,11 @@ class SfMResult:
 
 def choose_matcher(n_images: int, cfg: SfMConfig, pruned: bool = True) -> str:
     """The matcher for ``n_images``; with ``pruned`` False never "overlap" (its fallback)."""
+    every_pair = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
     matcher = cfg.matcher
     if matcher == "auto":
-        matcher = "overlap" if n_images <= cfg.exhaustive_max_images else "sequential"
-    if matcher == "overlap" and not pruned:
-        matcher = "exhaustive" if n_images <= cfg.exhaustive_max_images else "sequential"
-    return matcher
+        matcher = "overlap" if every_pair == "exhaustive" else "sequential"
+    return every_pair if matcher == "overlap" and not pruned else matcher
 
 
 def run_sfm(
@@ -223,6 +222,7 @@ def _fresh_workspace(work_dir: Path) -> tuple[Path, Path]:
     work_dir.mkdir(parents=True, exist_ok=True)
     db = work_dir / "database.db"
     db.unlink(missing_ok=True)
+    (work_dir / "pairs.txt").unlink(missing_ok=True)  # an earlier run's predicted pairs
     sparse = work_dir / "sparse"
     if sparse.exists():
         shutil.rmtree(sparse)
@@ -273,9 +273,8 @@ def _match(pycolmap: Any, db: Path, cfg: SfMConfig, guided: bool, matcher: str) 
         pairs.write_text("".join(f"{a} {b}\n" for a, b in chosen))
         pairing = pycolmap.ImportedPairingOptions()
         pairing.match_list_path = str(pairs)
-        pycolmap.match_image_pairs(
-            db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu
-        )
+        pycolmap.match_image_pairs(db, matching_options=matching, pairing_options=pairing,
+                                   device=pycolmap.Device.cpu)
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = cfg.sequential_overlap

@@ -148,8 +148,11 @@ def test_names_with_spaces_match_every_pair(synth_scene, tmp_path: Path) -> None
     d = _first_views(synth_scene[0], tmp_path / "views")
     for p in sorted(d.iterdir()):
         p.rename(d / f"view {p.name}")
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a/pairs.txt").write_text("old.png other.png\n")  # an earlier run's
     res = run_sfm(d, tmp_path / "a", SfMConfig(matcher="overlap"))
     assert res.matcher == "exhaustive" and res.registered == 8
+    assert not (tmp_path / "a/pairs.txt").exists()  # no stale list beside this run's model
 
 
 def test_missing_record_is_explained(tmp_path: Path) -> None:

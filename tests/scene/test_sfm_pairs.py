@@ -44,11 +44,12 @@ def test_counts_follow_the_shared_landmarks(monkeypatch: pytest.MonkeyPatch) -> 
         assert counts[i, i + 1] >= 15  # 20 shared landmarks, nearly all found
     far = [counts[i, j] for i in range(6) for j in range(i + 2, 6)]
     assert max(far) <= 2  # unrelated random vectors rarely pass mutual + ratio
-    # Images with fewer features than the others (padding) and none at all.
+    # An image with fewer features than the others, and one with none: view 2 cut to its
+    # first 25 landmarks still shares 20 with view 1 but only 5 with view 3.
     views[2] = views[2][:25]
     views.append(np.zeros((0, 64), np.float32))
     counts = coarse_match_counts(views)
-    assert counts[1, 2] >= 10 and counts[2, 3] >= 0 and (counts[6] == 0).all()
+    assert counts[1, 2] >= 15 and 2 <= counts[2, 3] <= 5 and (counts[6] == 0).all()
     assert coarse_match_counts(views[:1]).shape == (1, 1)
     # The numpy fallback of the neighbour kernel counts the same.
     monkeypatch.setattr(nearest, "_nearest", None)
