@@ -283,6 +283,10 @@ def _extract(zip_path: Path, images_dir: Path, limits: ArchiveLimits,
             )
         for m in members:  # vet every name before writing anything
             _safe_member_name(m.filename)
+            # A forged central directory can put a member's header before the file's start
+            # (zipfile then seeks to a negative offset: EINVAL, not a storage fault) or past it.
+            if not 0 <= m.header_offset < archive_bytes:
+                raise ArchiveError(f"zip member {m.filename!r} starts outside the archive")
             if stat.S_ISLNK(m.external_attr >> 16):
                 raise ArchiveError(f"zip member {m.filename!r} is a symbolic link")
         wanted = [m for m in members if not m.is_dir()

@@ -128,6 +128,20 @@ def test_fewer_than_three_usable_images(tmp_path: Path) -> None:
     assert not (tmp_path / "jobs/j1").exists()
 
 
+def test_member_header_outside_the_archive_is_the_clients_error(tmp_path: Path) -> None:
+    # Found by the property test below: the central directory puts a.jpg's local header at
+    # offset -1 once zipfile corrects for the (forged) directory position.
+    data = (b"PK\x03\x04\x14\x00\x00\x00\x00\x00\x8d4\x92]\xa5\x8f\xec\x1c\x07\x00\x00\x00"
+            b"\x07\x00\x00\x00\x05\x00\x00\x00a.jpg\xff\xd8\xffjunkPK\x01\x02\x14\x03\x14\x00"
+            b"\x00\x00\x00\x00\x8d4\x92]\xa5\x8f\xec\x1c\x07\x00\x00\x00\x07\x00\x00\x00\x05"
+            b"\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\x00\x80\x01\x00\x00\x00\x00a.jpgPK"
+            b"\x05\x06\x00\x00\x00\x00\x01\x00\x01\x003\x00\x00\x00+\x00\x00\x00\x00\x00")
+    (tmp_path / "z.zip").write_bytes(data)
+    with pytest.raises(UploadError, match="outside the archive") as err:
+        extract_images(tmp_path / "z.zip", tmp_path / "job" / "images", LIMITS)
+    assert err.value.status == 422 and not (tmp_path / "job").exists()
+
+
 def test_not_a_zip(tmp_path: Path) -> None:
     with pytest.raises(UploadError, match="not a zip") as err:
         _receive(tmp_path, image_bytes())
