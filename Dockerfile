@@ -34,7 +34,11 @@ RUN apt-get update && apt-get install -y --no-install-recommends g++ \
     && pip install . && rm -rf build *.egg-info \
     && python -c "from worker.splat import _cpu; print('compiled compositing:', _cpu.compiled_unavailable() or 'built')" \
     && apt-get purge -y g++ && apt-get autoremove -y && rm -rf /var/lib/apt/lists/*
-RUN mkdir -p /data /datasets /weights && chown geoloc:geoloc /data
+# numba's compiled kernels on the data volume: the installed package is root-owned and the
+# user has no writable home (worker/numba_cache.py), and a recreated container keeps them
+# (a first training compiles them for ~15 s).
+ENV NUMBA_CACHE_DIR=/data/numba-cache
+RUN mkdir -p /data/numba-cache /datasets /weights && chown -R geoloc:geoloc /data
 USER geoloc
 VOLUME /data
 EXPOSE 8000

@@ -23,7 +23,10 @@ from llvmlite import ir
 from numba import njit, prange, types
 from numba.extending import intrinsic
 
+from worker.numba_cache import ensure_cache_dir
 from worker.splat.constants import ALPHA_MAX, ALPHA_MIN, EPS2D, T_EPS, TILE, fov_limits
+
+ensure_cache_dir(__file__)  # before the cache=True kernels below
 
 # float32 literals: a bare Python float would promote every expression it touches to float64.
 _F0 = np.float32(0.0)

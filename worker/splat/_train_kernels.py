@@ -14,7 +14,10 @@ import math
 import numpy as np
 from numba import njit, prange
 
+from worker.numba_cache import ensure_cache_dir
 from worker.splat.sh import C0, C1, C2, C3
+
+ensure_cache_dir(__file__)  # before the cache=True kernels below
 
 _F0 = np.float32(0.0)
 _F05 = np.float32(0.5)

@@ -18,7 +18,10 @@ import cv2
 import numba
 import numpy as np
 
+from worker.numba_cache import ensure_cache_dir
 from worker.synth.town import Town
+
+ensure_cache_dir(__file__)  # before the cache=True kernels below
 
 _SKY = np.array([0.70, 0.78, 0.90], np.float32)
 _GLASS = np.array([0.12, 0.16, 0.22], np.float32)
