@@ -8,10 +8,8 @@ that the console stayed clean, and saves a screenshot of the page.
 
 from __future__ import annotations
 
-import contextlib
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -23,6 +21,8 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+from service.commands._process import stop_group
 
 pytestmark = pytest.mark.slow
 
@@ -74,11 +74,7 @@ class Proc:
         raise AssertionError(f"{what} did not start:\n{self.log.read_text()[-3000:]}")
 
     def stop(self) -> None:
-        for sig in (signal.SIGTERM, signal.SIGKILL):
-            with contextlib.suppress(ProcessLookupError):
-                os.killpg(self.proc.pid, sig)
-            with contextlib.suppress(subprocess.TimeoutExpired):
-                self.proc.wait(timeout=15)
+        stop_group(self.proc)
         self._fh.close()
 
 
