@@ -125,19 +125,56 @@ def _client_id_for_key(url: str, key: str) -> int | None:
         return None if client is None else client.id
 
 
-async def get_caller(settings: SettingsDep, credentials: BearerDep) -> Caller:
+# The web pages' sign-in (/ui/login) keeps the key in this cookie: HttpOnly (no script reads
+# it) and SameSite=Strict (no other site's page makes the browser send it).
+UI_COOKIE = "geoloc_key"
+_SAFE_METHODS = frozenset({"GET", "HEAD", "OPTIONS"})
+
+
+def lookup_caller(settings: Settings, token: str) -> Caller | None:
+    """The caller a token names (the admin token or an active API key); None when it names
+    nobody."""
+    if _is_admin_token(settings, token):
+        return Caller(admin=True)
+    client_id = _client_id_for_key(settings.resolved_database_url, token)
+    return None if client_id is None else Caller(client_id=client_id)
+
+
+async def caller_for_token(settings: Settings, token: str) -> Caller | None:
+    """``lookup_caller`` off the event loop; no thread-pool hop for the admin token."""
+    if _is_admin_token(settings, token):
+        return Caller(admin=True)
+    return await run_in_threadpool(lookup_caller, settings, token)
+
+
+def same_site_write(request: Request) -> bool:
+    """False when the browser says a write comes from another site (no header: not a
+    browser, or an old one; SameSite=Strict keeps the cookie off cross-site requests)."""
+    return request.headers.get("sec-fetch-site", "same-origin") in ("same-origin", "none")
+
+
+def request_token(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:
+    """The bearer token, else the web pages' cookie. A cookie rides on a write only from a
+    page of this site: a browser that says the request comes from elsewhere is refused
+    (Sec-Fetch-Site; SameSite=Strict already keeps the cookie off such requests)."""
+    if credentials is not None and credentials.credentials:
+        return credentials.credentials
+    token = request.cookies.get(UI_COOKIE, "")
+    if token and request.method not in _SAFE_METHODS and not same_site_write(request):
+        raise HTTPException(403, "a signed-in write must come from this site's own pages")
+    return token
+
+
+async def get_caller(request: Request, settings: SettingsDep, credentials: BearerDep) -> Caller:
     # No session of its own unless a key must be looked up: the open mode and the admin token
     # cost no database round trip (and no thread-pool hop) per request.
-    token = credentials.credentials if credentials is not None else ""
+    token = request_token(request, credentials)
     if token:
-        if _is_admin_token(settings, token):
-            return Caller(admin=True)
-        client_id = await run_in_threadpool(_client_id_for_key,
-                                            settings.resolved_database_url, token)
-        if client_id is None:
+        caller = await caller_for_token(settings, token)
+        if caller is None:
             raise HTTPException(401, "unknown or revoked API key",
                                 headers={"WWW-Authenticate": "Bearer"})
-        return Caller(client_id=client_id)
+        return caller
     if settings.api_keys_required:
         raise HTTPException(401, "send 'Authorization: Bearer <API key>' (see `geoloc api-key "
                                  "create`)", headers={"WWW-Authenticate": "Bearer"})

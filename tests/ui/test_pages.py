@@ -11,6 +11,7 @@ import io
 import re
 import uuid
 import zipfile
+from collections.abc import Iterator
 from datetime import timedelta
 from pathlib import Path
 
@@ -299,3 +300,103 @@ def test_result_says_what_produced_it(stored_job: str, ui_settings: Settings) ->
     from worker.result import package_version
 
     assert stored.package_version == package_version() == "0.1.0"
+
+
+# --- With API keys required (production): the pages sign in and show what the API would. ---
+
+
+@pytest.fixture
+def keyed_ui(ui_settings: Settings, stored_job: str) -> Iterator[tuple[TestClient, str, str]]:
+    """The stored job owned by client "a"; an API that requires keys over the same data; the
+    keys of "a" and of another client "b"."""
+    from service.api.deps import TaskQueue
+    from service.api.main import create_app
+    from service.crud.clients import create_client
+    from service.jobs.celery_app import make_celery
+    from service.models.jobs import Job
+
+    keyed = Settings(data_dir=ui_settings.data_dir, admin_token="s3cret", require_api_keys=True)
+    with session_scope(keyed.resolved_database_url) as s:
+        a, key_a = create_client(session=s, name="a")
+        _, key_b = create_client(session=s, name="b")
+        s.flush()
+        s.get(Job, stored_job).client_id = a.id
+    app = create_app(keyed, TaskQueue(make_celery(keyed, queue="geoloc-ui-keyed")))
+    with TestClient(app, follow_redirects=False) as c:
+        yield c, key_a, key_b
+
+
+def _sign_in(c: TestClient, key: str, next_page: str = "/ui/", **headers: str):  # type: ignore[no-untyped-def]
+    return c.post("/ui/login", content=f"key={key}&next={next_page}",
+                  headers={"Content-Type": "application/x-www-form-urlencoded", **headers})
+
+
+def test_keyed_pages_and_files_need_a_signed_in_owner(
+        keyed_ui: tuple[TestClient, str, str], stored_job: str) -> None:
+    c, key_a, key_b = keyed_ui
+    page = f"/ui/jobs/{stored_job}"
+    r = c.get(page)
+    assert r.status_code == 303 and r.headers["location"] == f"/ui/login?next={page}"
+    assert c.get("/ui/").headers["location"] == "/ui/login?next=/ui/"
+    files = [f"/jobs/{stored_job}/result.geojson", f"/jobs/{stored_job}/artefacts",
+             f"/jobs/{stored_job}/artefacts/render-T1.png", f"/jobs/{stored_job}/views/0",
+             "/gallery/tiles/t0/image"]
+    assert [c.get(u).status_code for u in files] == [401] * 5
+    assert c.get("/ui/login").status_code == 200
+
+    r = _sign_in(c, "gk_not-a-key", page)
+    assert r.status_code == 401 and "unknown or revoked key" in r.text
+    assert "geoloc_key" not in c.cookies
+
+    r = _sign_in(c, key_b, page)  # another client: its pages do not show a's job
+    assert r.status_code == 303 and r.headers["location"] == page
+    assert "httponly" in r.headers["set-cookie"].lower()
+    assert "samesite=strict" in r.headers["set-cookie"].lower()
+    assert stored_job not in c.get("/ui/").text
+    assert c.get(page).status_code == 404
+    assert [c.get(u).status_code for u in files[:4]] == [404] * 4
+    assert c.get(files[4]).status_code == 200  # gallery tiles: any signed-in caller
+
+    c.cookies.clear()
+    assert _sign_in(c, key_a).status_code == 303
+    assert stored_job in c.get("/ui/").text and 'id="sign-out"' in c.get("/ui/").text
+    r = c.get(page)
+    assert r.status_code == 200 and "t0" in r.text
+    assert [c.get(u).status_code for u in files] == [200] * 5
+    assert c.get(files[3]).headers["cache-control"].startswith("private")
+    with_bearer = TestClient(c.app, follow_redirects=False)  # the API's own way in, no cookie
+    assert with_bearer.get(files[0], headers={"Authorization": f"Bearer {key_a}"}
+                           ).status_code == 200
+
+    r = c.post("/ui/logout")
+    assert r.status_code == 303 and "geoloc_key" not in c.cookies
+    assert c.get(page).status_code == 303
+
+
+def test_keyed_sign_in_refuses_other_sites_and_foreign_redirects(
+        keyed_ui: tuple[TestClient, str, str]) -> None:
+    c, key_a, _ = keyed_ui
+    assert _sign_in(c, key_a, **{"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    assert "geoloc_key" not in c.cookies
+    for target in ("//evil.example/ui/", "https://evil.example/", "/ui//evil", "/jobs"):
+        assert _sign_in(c, key_a, target).headers["location"] == "/ui/"
+    # Signed in, a write another site's page makes the browser send is refused (CSRF).
+    r = c.post("/jobs", files={"file": ("s.zip", b"PK", "application/zip")},
+               headers={"Sec-Fetch-Site": "cross-site"})
+    assert r.status_code == 403 and "this site's own pages" in r.json()["detail"]
+
+
+def test_keyed_evaluation_pages_are_the_admins(keyed_ui: tuple[TestClient, str, str],
+                                               ui_settings: Settings) -> None:
+    from service.crud import evaluations as ev_crud
+
+    c, key_a, _ = keyed_ui
+    with session_scope(ui_settings.resolved_database_url) as s:
+        ev, _ = ev_crud.get_or_create_evaluation(session=s, dataset_path="/d", layout="sues200",
+                                                 options={})
+        page = f"/ui/evaluations/{ev.id}"
+    _sign_in(c, key_a)
+    assert c.get(page).status_code == 404
+    c.cookies.clear()
+    _sign_in(c, "s3cret")
+    assert c.get(page).status_code == 200

@@ -18,7 +18,7 @@ from fastapi import APIRouter, HTTPException, Query, Request, Response
 from fastapi import Path as PathParam
 from fastapi.responses import FileResponse, JSONResponse
 
-from service.api.deps import SessionDep, SettingsDep, base_url
+from service.api.deps import Caller, CallerDep, SessionDep, SettingsDep, base_url
 from service.config import Settings
 from service.crud import jobs as crud
 from service.models.gallery import GalleryTile
@@ -31,13 +31,15 @@ JOB_ID = r"^[0-9a-f]{32}$"  # crud.new_id(): uuid4().hex
 ARTEFACT_NAME = r"^[A-Za-z0-9][A-Za-z0-9_-]{0,100}\.(ply|zip|png)$"
 TILE_ID = r"^[^/\\\x00-\x1f]{1,200}$"  # only ever a database key, never a path
 JobId = Annotated[str, PathParam(pattern=JOB_ID, description="Job id (32 hex digits).")]
-_IMMUTABLE = {"Cache-Control": "public, max-age=3600"}
+# private: a job's files are its owner's (a shared cache must not hand them to another caller)
+_IMMUTABLE = {"Cache-Control": "private, max-age=3600"}
 _MEDIA = {".ply": "application/octet-stream", ".zip": "application/zip", ".png": "image/png"}
 
 
-def _job(session: SessionDep, job_id: str) -> Job:
+def _job(session: SessionDep, caller: Caller, job_id: str) -> Job:
     job = crud.get_job(session=session, job_id=job_id, with_details=True)
-    if job is None:
+    # Another client's job is "not found", as on /jobs/{id}.
+    if job is None or not caller.owns(job.client_id):
         raise HTTPException(404, f"no job {job_id}")
     return job
 
@@ -85,13 +87,13 @@ def catalogue(job: Job, settings: Settings) -> dict[str, str]:
 
 @router.get("/jobs/{job_id}/result.geojson", responses={404: {}, 409: {}},
             response_class=JSONResponse)
-def read_geojson(job_id: JobId, session: SessionDep) -> JSONResponse:
+def read_geojson(job_id: JobId, session: SessionDep, caller: CallerDep) -> JSONResponse:
     """The fix (Point, ``uncertainty_m``) and the ranked tiles (Polygons with rank, score,
     inliers) as an RFC 7946 FeatureCollection, WGS84 lon/lat."""
     from worker.geojson import MEDIA_TYPE, feature_collection
     from worker.result import LocalizationResult
 
-    job = _finished_localization(_job(session, job_id))
+    job = _finished_localization(_job(session, caller, job_id))
     assert job.result is not None
     try:
         doc = feature_collection(LocalizationResult.from_json(job.result.payload or {}))
@@ -103,9 +105,9 @@ def read_geojson(job_id: JobId, session: SessionDep) -> JSONResponse:
 
 @router.get("/jobs/{job_id}/artefacts", responses={404: {}, 409: {}})
 def list_artefacts(job_id: JobId, request: Request, session: SessionDep,
-                   settings: SettingsDep) -> dict[str, str]:
+                   settings: SettingsDep, caller: CallerDep) -> dict[str, str]:
     """Download name -> URL of every artefact the job kept."""
-    job = _finished_localization(_job(session, job_id))
+    job = _finished_localization(_job(session, caller, job_id))
     root = f"{base_url(request, settings)}/jobs/{job_id}/artefacts"
     return {name: f"{root}/{name}" for name in catalogue(job, settings)}
 
@@ -118,11 +120,12 @@ def read_artefact(
     name: Annotated[str, PathParam(pattern=ARTEFACT_NAME)],
     session: SessionDep,
     settings: SettingsDep,
+    caller: CallerDep,
 ) -> Response:
     """One artefact by the name ``GET /jobs/{id}/artefacts`` lists: ``splat-*.ply`` (3DGS
     point cloud), ``colmap-*.zip`` (the COLMAP model folder), ``render-T<t>.png``,
     ``match-T<t>-<rank>.png``."""
-    job = _finished_localization(_job(session, job_id))
+    job = _finished_localization(_job(session, caller, job_id))
     rel = catalogue(job, settings).get(name)
     if rel is None:
         raise HTTPException(404, f"job {job_id} has no artefact {name!r}")
@@ -168,10 +171,11 @@ def read_view(
     index: Annotated[int, PathParam(ge=0, le=100_000)],
     session: SessionDep,
     settings: SettingsDep,
+    caller: CallerDep,
     size: Annotated[int, Query(ge=16, le=1024)] = 256,
 ) -> Response:
     """Thumbnail (JPEG, longer side ``size``) of the job's ``index``-th uploaded drone view."""
-    job = _job(session, job_id)
+    job = _job(session, caller, job_id)
     names = list(job.images or [])
     if index >= len(names):
         raise HTTPException(404, f"job {job_id} has {len(names)} views, no view {index}")
@@ -184,6 +188,7 @@ def read_view(
 def read_tile_image(
     tile_id: Annotated[str, PathParam(pattern=TILE_ID)],
     session: SessionDep,
+    caller: CallerDep,  # any caller: with API keys required, not the open internet
     size: Annotated[int, Query(ge=16, le=1024)] = 256,
 ) -> Response:
     """A gallery tile's satellite image (JPEG, longer side ``size``), as indexed."""

@@ -11,15 +11,26 @@ import math
 import re
 from pathlib import Path
 from typing import Annotated, Any
+from urllib.parse import parse_qs, quote
 
 from fastapi import APIRouter, HTTPException, Request
 from fastapi import Path as PathParam
-from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse
+from fastapi.responses import FileResponse, HTMLResponse, RedirectResponse, Response
 from fastapi.templating import Jinja2Templates
+from starlette.concurrency import run_in_threadpool
 
-from service.api.deps import SessionDep, SettingsDep
+from service.api.deps import (
+    UI_COOKIE,
+    Caller,
+    SessionDep,
+    SettingsDep,
+    lookup_caller,
+    request_token,
+    same_site_write,
+)
 from service.api.evaluation_summary import duration_text, scene_seconds, summarize
 from service.api.routes.artefacts import catalogue
+from service.config import Settings
 from service.crud import evaluations as eval_crud
 from service.crud import gallery as gallery_crud
 from service.crud import jobs as crud
@@ -40,9 +51,31 @@ router = APIRouter(prefix="/ui", include_in_schema=False)
 
 
 def _page(request: Request, name: str, status: int = 200, **context: Any) -> HTMLResponse:
+    context.setdefault("signed_in", bool(request.cookies.get(UI_COOKIE)))
     resp = templates.TemplateResponse(request, name, context, status_code=status)
     resp.headers["Content-Security-Policy"] = CSP
     return resp
+
+
+def _viewer(request: Request, settings: Settings) -> Caller | RedirectResponse:
+    """Who looks at a page: the signed-in caller (the key in the sign-in cookie), anyone in the
+    open mode; else the sign-in page, which comes back here. The pages show what the API
+    would: a client's own jobs, the admin everything."""
+    token = request_token(request, None)
+    caller = lookup_caller(settings, token) if token else None
+    if caller is not None:
+        return caller
+    if not token and not settings.api_keys_required:
+        return Caller()
+    back = request.url.path + (f"?{request.url.query}" if request.url.query else "")
+    return RedirectResponse(f"/ui/login?next={quote(back)}", status_code=303)
+
+
+def _next_page(target: str | None) -> str:
+    """Where the sign-in returns to: a /ui page of this site, nothing else."""
+    if target and target.startswith("/ui/") and "//" not in target and "\\" not in target:
+        return target
+    return "/ui/"
 
 
 def _not_found(request: Request, what: str) -> HTMLResponse:
@@ -54,10 +87,47 @@ def ui_root() -> RedirectResponse:
     return RedirectResponse("/ui/", status_code=307)
 
 
-@router.get("/", response_class=HTMLResponse)
-def jobs_page(request: Request, session: SessionDep) -> HTMLResponse:
-    """The jobs list and the upload form."""
-    rows, total = crud.list_jobs(session=session, limit=100, offset=0)
+@router.get("/login", response_class=HTMLResponse)
+def login_page(request: Request, settings: SettingsDep, next: str | None = None) -> HTMLResponse:
+    """The sign-in form: an API key (or the admin token), kept in an HttpOnly cookie."""
+    return _page(request, "login.html", next=_next_page(next),
+                 required=settings.api_keys_required)
+
+
+@router.post("/login", response_class=HTMLResponse, response_model=None)
+async def login(request: Request, settings: SettingsDep) -> Response:
+    form = parse_qs((await request.body()).decode("utf-8", "replace"))
+    key = (form.get("key") or [""])[0].strip()
+    target = _next_page((form.get("next") or [None])[0])
+    if not same_site_write(request):
+        return _page(request, "login.html", 403, next=target, required=True,
+                     error="a sign-in must come from this site's own page")
+    if not key or await run_in_threadpool(lookup_caller, settings, key) is None:
+        return _page(request, "login.html", 401, next=target, required=True,
+                     error="unknown or revoked key")
+    resp = RedirectResponse(target, status_code=303)
+    secure = request.url.scheme == "https" or (settings.public_base_url or "").startswith(
+        "https:")
+    resp.set_cookie(UI_COOKIE, key, httponly=True, samesite="strict", secure=secure, path="/")
+    return resp
+
+
+@router.post("/logout", response_class=RedirectResponse)
+def logout() -> RedirectResponse:
+    resp = RedirectResponse("/ui/login", status_code=303)
+    resp.delete_cookie(UI_COOKIE, path="/")
+    return resp
+
+
+@router.get("/", response_class=HTMLResponse, response_model=None)
+def jobs_page(request: Request, session: SessionDep, settings: SettingsDep) -> Response:
+    """The jobs list and the upload form: the viewer's own jobs (all of them for the admin,
+    or for anyone in the open mode)."""
+    viewer = _viewer(request, settings)
+    if isinstance(viewer, RedirectResponse):
+        return viewer
+    rows, total = crud.list_jobs(session=session, limit=100, offset=0,
+                                 client_id=viewer.client_id)
     return _page(request, "jobs.html", jobs=rows, total=total)
 
 
@@ -70,13 +140,16 @@ def static_file(name: str) -> FileResponse:
                         headers={"Cache-Control": "no-cache"})
 
 
-@router.get("/jobs/{job_id}", response_class=HTMLResponse)
+@router.get("/jobs/{job_id}", response_class=HTMLResponse, response_model=None)
 def job_page(request: Request, job_id: Annotated[str, PathParam(max_length=64)],
-             session: SessionDep, settings: SettingsDep) -> HTMLResponse:
+             session: SessionDep, settings: SettingsDep) -> Response:
     """Live progress, then the views, the iterations, the ranking, the map and downloads."""
+    viewer = _viewer(request, settings)
+    if isinstance(viewer, RedirectResponse):
+        return viewer
     job = crud.get_job(session=session, job_id=job_id, with_details=True) \
         if ID.match(job_id) else None
-    if job is None:
+    if job is None or not viewer.owns(job.client_id):  # another client's: not found
         return _not_found(request, f"job {job_id}")
     ctx: dict[str, Any] = {"job": job, "terminal": job.state in TERMINAL_STATES,
                            "views": list(enumerate(job.images or []))}
@@ -210,15 +283,18 @@ def map_model(result: Any, max_tiles: int = 10, width: int = 560,
     }
 
 
-@router.get("/evaluations/{evaluation_id}", response_class=HTMLResponse)
+@router.get("/evaluations/{evaluation_id}", response_class=HTMLResponse, response_model=None)
 def evaluation_page(request: Request,
                     evaluation_id: Annotated[str, PathParam(max_length=64)],
-                    session: SessionDep) -> HTMLResponse:
+                    session: SessionDep, settings: SettingsDep) -> Response:
     """Progress (scene counts, ETA, R@1 so far), R@1 per iteration, the metrics table, the
-    error CDF and the R@K curve of a batch evaluation."""
+    error CDF and the R@K curve of a batch evaluation (the admin's, as on the API)."""
+    viewer = _viewer(request, settings)
+    if isinstance(viewer, RedirectResponse):
+        return viewer
     ev = eval_crud.get_evaluation(session=session, evaluation_id=evaluation_id,
                                   with_scenes=True) if ID.match(evaluation_id) else None
-    if ev is None:
+    if ev is None or not (viewer.admin or viewer.sees_all):
         return _not_found(request, f"evaluation {evaluation_id}")
     summary = summarize(ev)
     done = [s for s in ev.scenes if s.state == "succeeded"]
