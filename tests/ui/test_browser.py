@@ -357,3 +357,67 @@ def test_evaluation_page_shows_progress_eta_and_r1_per_iteration(
     assert "Over 3 succeeded scenes (left out as unknown: 1 stored without" in shown["note"]
     # mean of 60, 120, 90, 30 s is 75 s; f, 10 min in, is overdue; 2 queued x 75 s on 1 worker
     assert api["eta"]["seconds"] == pytest.approx(150.0) and shown["eta"] == "2 min 30 s"
+
+
+def test_with_keys_required_the_pages_sign_in_and_upload_with_the_cookie(
+        tmp_path: Path) -> None:
+    """Production settings in a real browser: /ui/ sends to the sign-in, the key becomes a
+    cookie, the upload form's POST /jobs and the job page's polling ride on it, sign-out ends
+    it. No worker: the job stays queued."""
+    _require_browser()
+    import cv2
+    import numpy as np
+    from playwright.sync_api import sync_playwright
+
+    from service.config import Settings
+    from service.crud.clients import create_client
+    from service.db import session_scope, upgrade_database
+
+    settings = Settings(data_dir=tmp_path / "data")
+    upgrade_database(settings.resolved_database_url)
+    with session_scope(settings.resolved_database_url) as s:
+        _, key = create_client(session=s, name="pilot")
+    scene = tmp_path / "scene.zip"
+    rng = np.random.default_rng(0)
+    with zipfile.ZipFile(scene, "w") as zf:
+        for i in range(3):
+            ok, png = cv2.imencode(".png", rng.integers(0, 255, (256, 256, 3), np.uint8))
+            zf.writestr(f"view{i}.png", png.tobytes())
+    procs: list[Proc] = []
+    problems: list[str] = []
+    denied: list[str] = []
+    try:
+        base = _serve(_env(settings.data_dir, GEOLOC_ADMIN_TOKEN=ADMIN_TOKEN,
+                           GEOLOC_REQUIRE_API_KEYS="true"), tmp_path, procs)
+        with sync_playwright() as pw:
+            browser = pw.chromium.launch(executable_path=str(CHROMIUM), headless=True,
+                                         args=["--no-sandbox", "--disable-gpu"])
+            try:
+                page = _watched_page(browser, problems)
+                page.on("response", lambda r: denied.append(f"{r.status} {r.url}")
+                        if r.status in (401, 403) else None)
+                page.goto(f"{base}/ui/")
+                assert page.url == f"{base}/ui/login?next=/ui/"
+                page.fill("#key", key)
+                page.click("#sign-in")
+                page.wait_for_url(f"{base}/ui/")
+                assert page.locator("#sign-out").is_visible()
+                assert not [c for c in page.context.cookies() if c["name"] == "geoloc_key"
+                            and not (c["httpOnly"] and c["sameSite"] == "Strict")]
+                assert page.evaluate("document.cookie") == ""  # no script sees the key
+
+                page.set_input_files("#file", str(scene))
+                page.click("#submit")
+                page.wait_for_url(f"{base}/ui/jobs/*", timeout=30_000)
+                page.wait_for_timeout(2500)  # the page polls /jobs/{id}/state each second
+                assert page.inner_text("#state") == "queued"
+                page.click("#sign-out")
+                page.wait_for_url(f"{base}/ui/login")
+                page.goto(f"{base}/ui/")
+                assert page.url.startswith(f"{base}/ui/login")
+            finally:
+                browser.close()
+    finally:
+        _stop(procs)
+    assert not denied, denied
+    assert not problems, "\n".join(problems)
