@@ -58,8 +58,9 @@ class Settings(BaseSettings):
     environment: Literal["development", "production"] = "development"
     require_api_keys: bool | None = Field(
         None,
-        description="Whether /jobs needs 'Authorization: Bearer <API key>' (keys from "
-                    "`geoloc api-key create`); default: yes in production, no in development.",
+        description="Whether /jobs, a job's files and the web pages need an API key (keys "
+                    "from `geoloc api-key create`; 'Authorization: Bearer <key>', or the "
+                    "/ui/login cookie); default: yes in production, no in development.",
     )
     datasets_dir: Path | None = Field(
         None,
