@@ -54,6 +54,7 @@ VARIANTS = {
     "sequential": SfMConfig(matcher="sequential"),
     "overlap": SfMConfig(matcher="overlap"),
     "overlap-k6": SfMConfig(matcher="overlap", overlap_neighbors=6),
+    "overlap-k10": SfMConfig(matcher="overlap", overlap_neighbors=10),
     "overlap-k14": SfMConfig(matcher="overlap", overlap_neighbors=14),
 }
 
