@@ -7,6 +7,7 @@ import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from typing import Annotated, Any
+from urllib.parse import urlsplit
 
 from celery import Celery
 from fastapi import Depends, HTTPException, Request, Security
@@ -148,9 +149,18 @@ async def caller_for_token(settings: Settings, token: str) -> Caller | None:
 
 
 def same_site_write(request: Request) -> bool:
-    """False when the browser says a write comes from another site (no header: not a
-    browser, or an old one; SameSite=Strict keeps the cookie off cross-site requests)."""
-    return request.headers.get("sec-fetch-site", "same-origin") in ("same-origin", "none")
+    """False when the browser says a write comes from another origin: its Sec-Fetch-Site, or
+    where an older browser sends none, its Origin against this request's host (neither: not a
+    browser's cross-site request; SameSite=Strict also keeps the cookie off those)."""
+    fetch_site = request.headers.get("sec-fetch-site")
+    if fetch_site is not None:
+        return fetch_site in ("same-origin", "none")
+    origin = request.headers.get("origin")
+    if origin is None:
+        return True
+    host = urlsplit(origin).netloc.lower()
+    return host == request.headers.get("host", "").lower() or host == urlsplit(
+        request.app.state.settings.public_base_url or "").netloc.lower()
 
 
 def request_token(request: Request, credentials: HTTPAuthorizationCredentials | None) -> str:

@@ -364,6 +364,8 @@ def test_keyed_pages_and_files_need_a_signed_in_owner(
     assert r.status_code == 200 and "t0" in r.text
     assert [c.get(u).status_code for u in files] == [200] * 5
     assert c.get(files[3]).headers["cache-control"].startswith("private")
+    assert c.get(f"/jobs/{stored_job}/renders/1").headers["cache-control"].startswith("private")
+    assert c.get(page).headers["cache-control"] == "no-store"  # not shown after sign-out
     with_bearer = TestClient(c.app, follow_redirects=False)  # the API's own way in, no cookie
     assert with_bearer.get(files[0], headers={"Authorization": f"Bearer {key_a}"}
                            ).status_code == 200
@@ -377,7 +379,13 @@ def test_keyed_sign_in_refuses_other_sites_and_foreign_redirects(
         keyed_ui: tuple[TestClient, str, str]) -> None:
     c, key_a, _ = keyed_ui
     assert _sign_in(c, key_a, **{"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    # A browser without Fetch Metadata: its Origin decides.
+    assert _sign_in(c, key_a, Origin="http://evil.example").status_code == 403
     assert "geoloc_key" not in c.cookies
+    assert _sign_in(c, key_a, Origin="http://testserver").status_code == 303
+    assert c.post("/ui/logout", headers={"Sec-Fetch-Site": "cross-site"}).status_code == 403
+    assert "geoloc_key" in c.cookies  # another site cannot sign the viewer out either
+    c.cookies.clear()
     for target in ("//evil.example/ui/", "https://evil.example/", "/ui//evil", "/jobs"):
         assert _sign_in(c, key_a, target).headers["location"] == "/ui/"
     # Signed in, a write another site's page makes the browser send is refused (CSRF).

@@ -203,7 +203,8 @@ def read_render(
     if png is None:
         raise HTTPException(404, f"no render {iteration} for job {job_id}")
     return Response(png, media_type="image/png",
-                    headers={"Cache-Control": "public, max-age=31536000, immutable"})
+                    # private: a shared cache must not hand the owner's render to others
+                    headers={"Cache-Control": "private, max-age=31536000, immutable"})
 
 
 @router.delete("/{job_id}", status_code=204, responses={404: {}})

@@ -54,6 +54,8 @@ def _page(request: Request, name: str, status: int = 200, **context: Any) -> HTM
     context.setdefault("signed_in", bool(request.cookies.get(UI_COOKIE)))
     resp = templates.TemplateResponse(request, name, context, status_code=status)
     resp.headers["Content-Security-Policy"] = CSP
+    # A signed-in page must not be shown again from the browser's cache after the sign-out.
+    resp.headers["Cache-Control"] = "no-store"
     return resp
 
 
@@ -112,8 +114,11 @@ async def login(request: Request, settings: SettingsDep) -> Response:
     return resp
 
 
-@router.post("/logout", response_class=RedirectResponse)
-def logout() -> RedirectResponse:
+@router.post("/logout", response_class=HTMLResponse, response_model=None)
+def logout(request: Request) -> Response:
+    if not same_site_write(request):
+        return _page(request, "login.html", 403, next="/ui/", required=True,
+                     error="a sign-out must come from this site's own page")
     resp = RedirectResponse("/ui/login", status_code=303)
     resp.delete_cookie(UI_COOKIE, path="/")
     return resp
