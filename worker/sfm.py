@@ -50,7 +50,7 @@ class SfMConfig:
     exhaustive_max_images: int = 40
     sequential_overlap: int = 12  # quadratic: partners i+1, i+2, i+4, ... (237 pairs at 50 views)
     overlap_features: int = 512  # per image, for the coarse match
-    overlap_neighbors: int = 6  # partners kept per image; 10: SfM ~30 % slower, same inliers
+    overlap_neighbors: int = 6  # per image; 10: SfM 31 % slower on the real buildings, same inliers
     min_images: int = 3  # below this SfM is not attempted
     min_registered: int = 3
     min_registered_ratio: float = 0.3  # of the input images
