@@ -1,9 +1,10 @@
 """Benchmark: rasterize forward+backward, the CPU backend vs the naive pure-PyTorch reference.
 
 The CPU backend runs numba's kernels or the compiled ones (compositing in ``_composite.cpp``,
-AVX2; projection, its backward and the tile binning in ``_project.cpp``); the main table times
-both, interleaved, with the reference in the same run: ``compiled`` is what a query uses where
-the extensions were built, ``numba`` the fallback.
+AVX2 or AVX-512; projection, its backward and the tile binning in ``_project.cpp``); the main
+table times them rep by rep in turn, with the reference in the same run: ``compiled`` is what a
+query uses where the extensions were built (AVX-512 where the CPU has it), ``avx2`` and
+``avx512`` force one instruction set, ``numba`` is the fallback.
 
 Scene ("box", the main table): N random anisotropic Gaussians in a 2.4 x 2.4 x 2 box 3..5 units
 in front of the camera (scales 0.01..0.05, opacities 0.1..1, random rotations and colours).
@@ -22,6 +23,7 @@ torch glue around them). Where the time goes is written down in bench/README.md.
     python bench/raster.py [--reps 15] [--ref-reps 2] [--sizes 128 256] [--threads 1 2]
     python bench/raster.py --layouts --stages --sizes 256 --counts 20000 --threads 2
     python bench/raster.py --skip-table --lanes --sizes 256
+    python bench/raster.py --sizes 256 --counts 20000 --threads 2 --compositing numba avx2 avx512
 """
 
 from __future__ import annotations
@@ -125,8 +127,9 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
     from worker.splat import _cpu
 
     kn = _cpu._kernels()
-    simd = _cpu.compiled_compositing() if compositing == "compiled" else None
-    pj = _cpu.compiled_projection() if compositing == "compiled" else None
+    simd = _cpu.compiled_compositing() if compositing != "numba" else None
+    pj = _cpu.compiled_projection() if compositing != "numba" else None
+    isa = compositing if compositing in ("avx2", "avx512") else "best"
     threads = numba.get_num_threads()
     means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
     n, ortho = means.shape[0], model == "ortho"
@@ -172,10 +175,10 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
                           ones, g_isect)  # fmt: skip
         else:
             simd.raster_fwd(m2, cn, op, col, offsets, ids, size, size, 3, color, final_t, last,
-                            row_used, threads)  # fmt: skip
+                            row_used, threads, isa)  # fmt: skip
             t = tick("forward", t)
             simd.raster_bwd(m2, cn, op, col, offsets, ids, size, size, 3, final_t, last,
-                            row_used, w, ones, g_isect, threads)  # fmt: skip
+                            row_used, w, ones, g_isect, threads, isa)  # fmt: skip
         t = tick("backward", t)
         g_all = np.zeros((n, 9), np.float32)
         kn.reduce_isect(ids, g_isect, g_all)
@@ -287,9 +290,10 @@ def main() -> None:
     ap.add_argument("--counts", type=int, nargs="+", default=[5000, 20000, 50000])
     ap.add_argument("--threads", type=int, nargs="+", default=[1, 2],
                     help="thread counts (numba's, and the compiled kernels') to time with")
-    ap.add_argument("--compositing", nargs="+", choices=("numba", "compiled"),
+    ap.add_argument("--compositing", nargs="+", choices=("numba", "compiled", "avx2", "avx512"),
                     default=["numba", "compiled"],
-                    help="compositing kernels to time, interleaved (the last one for --layouts)")
+                    help="compositing kernels to time, interleaved (the last one for --layouts; "
+                         "ratios to the first)")
     ap.add_argument("--layouts", action="store_true",
                     help="also time the adversarial layouts at the first size and the "
                          "--layout-count, each as a ratio to the reference")
@@ -312,11 +316,18 @@ def main() -> None:
 
     from worker.splat import _cpu
 
-    if "compiled" in args.compositing and _cpu.compiled_compositing() is None:
+    compiled = [c for c in args.compositing if c != "numba"]
+    if compiled and _cpu.compiled_compositing() is None:
         raise SystemExit(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
-    if "compiled" in args.compositing and _cpu.compiled_projection() is None:
+    if compiled and _cpu.compiled_projection() is None:
         raise SystemExit("compiled projection unavailable: "
                          f"{_cpu.compiled_projection_unavailable()}")
+    isas = _cpu.compiled_compositing().isas() if compiled else ()
+    if missing := [c for c in compiled if c != "compiled" and c not in isas]:
+        raise SystemExit(f"this CPU cannot run {', '.join(missing)} (it runs {', '.join(isas)})")
+    if compiled:
+        print(f"compiled compositing instruction sets on this CPU: {', '.join(isas)} "
+              f"('compiled' runs {isas[-1]})")
     for comp in args.compositing:
         for model in ("pinhole", "ortho"):
             time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1, comp)
@@ -324,9 +335,10 @@ def main() -> None:
     cols = [(c, t) for t in args.threads for c in args.compositing]
     head = "".join(f" {c} {t}T (ms) |" for c, t in cols)
     ratio = "".join(f" ref / {c} {t}T |" for c, t in cols)
-    base = "numba" in args.compositing and "compiled" in args.compositing
-    gain = "".join(f" numba / compiled {t}T |" for t in args.threads) if base else ""
-    n_cols = len(cols) * 2 + 1 + (len(args.threads) if base else 0)
+    first, others = args.compositing[0], args.compositing[1:]
+    pairs = [(c, t) for t in args.threads for c in others]
+    gain = "".join(f" {first} / {c} {t}T |" for c, t in pairs)
+    n_cols = len(cols) * 2 + 1 + len(pairs)
     print(f"| camera | size | Gaussians | tile pairs |{head} torch ref (ms) |{ratio}{gain}")
     print("|---|---:|---:|---:|" + "---:|" * n_cols)
     for model in ("pinhole", "ortho") if not args.skip_table else ():
@@ -334,16 +346,18 @@ def main() -> None:
             K = camera(size, model)
             for n in args.counts:
                 params = scene(n)
-                t_cpu = {}
-                for c, t in cols:
-                    numba.set_num_threads(t)
-                    t_cpu[c, t], n_isect = time_fwd_bwd(params, K, size, model, "cpu",
-                                                        args.reps, c)
+                # Rep by rep in turn: a slow spell of this shared machine hits every column.
+                runs: dict[tuple[str, int], list[float]] = {k: [] for k in cols}
+                for _ in range(args.reps):
+                    for c, t in cols:
+                        numba.set_num_threads(t)
+                        one, n_isect = time_fwd_bwd(params, K, size, model, "cpu", 1, c)
+                        runs[c, t].append(one)
+                t_cpu = {k: statistics.median(v) for k, v in runs.items()}
                 t_ref, _ = time_fwd_bwd(params, K, size, model, "torch", args.ref_reps)
                 cells = "".join(f" {1e3 * t_cpu[k]:.1f} |" for k in cols)
                 ratios = "".join(f" {t_ref / t_cpu[k]:.0f}x |" for k in cols)
-                gains = "".join(f" {t_cpu['numba', t] / t_cpu['compiled', t]:.2f}x |"
-                                for t in args.threads) if base else ""
+                gains = "".join(f" {t_cpu[first, t] / t_cpu[c, t]:.2f}x |" for c, t in pairs)
                 print(f"| {model} | {size} | {n} | {n_isect} |{cells} {1e3 * t_ref:.0f} |"
                       f"{ratios}{gains}", flush=True)  # fmt: skip
     size, n = args.sizes[-1], args.layout_count

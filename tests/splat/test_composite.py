@@ -1,7 +1,8 @@
-"""The AVX2 compositing kernels (worker/splat/_composite.cpp) against the numba kernels they
-replace: the same image, transmittance, last index, used rows and per-pair gradients, on scenes
-that end pixels early, cut partial edge tiles and carry 1 to 5 channels; their input checks; and
-the backend's fallback to numba where they cannot run."""
+"""The compiled compositing kernels (worker/splat/_composite.cpp, AVX2 and AVX-512) against the
+numba kernels they replace: the same image, transmittance, last index, used rows and per-pair
+gradients, on scenes that end pixels early, cut partial edge tiles and carry 1 to 5 channels;
+AVX-512's forward against AVX2's to the bit, and either backward replaying the other's forward;
+their input checks; and the backend's fallback to numba where they cannot run."""
 
 from __future__ import annotations
 
@@ -45,7 +46,13 @@ def _binned(params, width, height, model, seed=0):
     return m2, cn, opacities, colors, offsets, ids, g_color, g_alpha
 
 
-def _run(impl, compiled, b, width, height, threads=2):
+def _isa(compiled, isa):
+    if isa not in compiled.isas():
+        pytest.skip(f"this CPU cannot run {isa} (it runs {compiled.isas()})")
+    return isa
+
+
+def _run(impl, compiled, b, width, height, threads=2, isa="best", bwd_isa=None):
     m2, cn, op, col, offsets, ids, g_color, g_alpha = b
     dch = col.shape[1]
     color = np.zeros((height, width, dch), np.float32)
@@ -60,9 +67,12 @@ def _run(impl, compiled, b, width, height, threads=2):
                       g_color, g_alpha, g_isect)  # fmt: skip
     else:
         compiled.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, color, final_t,
-                            last, row_used, threads)  # fmt: skip
+                            last, row_used, threads, isa)  # fmt: skip
         compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, dch, final_t, last,
-                            row_used, g_color, g_alpha, g_isect, threads)  # fmt: skip
+                            row_used, g_color, g_alpha, g_isect, threads,
+                            bwd_isa or isa)  # fmt: skip
+    if impl == "raw":
+        return color, final_t, last, row_used, g_isect
     g_all = np.zeros((m2.shape[0], 6 + dch), np.float32)
     kn.reduce_isect(ids, g_isect, g_all)
     return color, final_t, last, _rows(row_used), g_all
@@ -100,12 +110,13 @@ def _scene(kind, n, channels, seed):
      ("stacked", 300, 3, (48, 48))],
     ids=["rgb-partial-tiles", "opaque-early-stop", "gray-odd-size", "5-channel", "stacked"],
 )  # fmt: skip
-def test_compiled_kernels_match_numba(compiled, model, kind, n, channels, size):
+@pytest.mark.parametrize("isa", ["avx2", "avx512"])
+def test_compiled_kernels_match_numba(compiled, isa, model, kind, n, channels, size):
     width, height = size
     b = _binned(_scene(kind, n, channels, seed=n + channels), width, height, model)
     assert b[5].shape[0] > 0
     want = _run("numba", compiled, b, width, height)
-    got = _run("compiled", compiled, b, width, height)
+    got = _run("compiled", compiled, b, width, height, isa=_isa(compiled, isa))
     np.testing.assert_allclose(got[0], want[0], atol=2e-5, rtol=1e-4)
     np.testing.assert_allclose(got[1], want[1], atol=2e-5, rtol=1e-4)
     # last index and used rows are decisions: a T within rounding of T_EPS may flip one pixel.
@@ -119,11 +130,51 @@ def test_compiled_kernels_match_numba(compiled, model, kind, n, channels, size):
     assert np.abs(want[4]).max() > 0
 
 
-def test_thread_count_does_not_change_the_result(compiled):
+@pytest.mark.parametrize("isa", ["avx2", "avx512"])
+def test_thread_count_does_not_change_the_result(compiled, isa):
     b = _binned(_scene("translucent", 2000, 3, seed=7), 128, 96, "pinhole")
-    one = _run("compiled", compiled, b, 128, 96, threads=1)
-    two = _run("compiled", compiled, b, 128, 96, threads=2)
+    one = _run("compiled", compiled, b, 128, 96, threads=1, isa=_isa(compiled, isa))
+    two = _run("compiled", compiled, b, 128, 96, threads=2, isa=isa)
     for a, c in zip(one, two, strict=True):
+        np.testing.assert_array_equal(a, c)
+
+
+@pytest.mark.parametrize("model", ["pinhole", "ortho"])
+@pytest.mark.parametrize(("kind", "n", "channels", "size"),
+                         [("translucent", 3000, 3, (150, 70)), ("opaque", 1500, 3, (96, 80)),
+                          ("translucent", 800, 5, (40, 72)), ("stacked", 300, 1, (48, 48))],
+                         ids=["rgb", "opaque", "5-channel", "stacked-gray"])  # fmt: skip
+def test_avx512_forward_is_avx2_to_the_bit_and_either_backward_replays_either(
+        compiled, model, kind, n, channels, size):
+    """Same image, T, last index and used half-rows to the bit (the same per-lane arithmetic:
+    the backward of either may run on the forward of the other); per-pair gradients to
+    rounding (sums in another order, a more exact 1 / (1 - alpha) estimate)."""
+    _isa(compiled, "avx512")
+    width, height = size
+    b = _binned(_scene(kind, n, channels, seed=3 * n + channels), width, height, model)
+    two = _run("raw", compiled, b, width, height, isa="avx2")
+    wide = _run("raw", compiled, b, width, height, isa="avx512")
+    for a, c in zip(two[:4], wide[:4], strict=True):
+        np.testing.assert_array_equal(a, c)
+    assert two[3].any() and (two[1] < 1.0).any()
+    crossed = _run("raw", compiled, b, width, height, isa="avx2", bwd_isa="avx512")
+    scale = np.abs(two[4]).max(axis=0) + 1e-12
+    for got in (wide[4], crossed[4]):
+        assert (np.abs(got - two[4]).max(axis=0) / scale).max() < 1e-4
+    np.testing.assert_array_equal(crossed[4], wide[4])  # the backward decides alone
+
+
+def test_instruction_sets_are_named_and_checked(compiled):
+    assert compiled.isas()[0] == "avx2"
+    b = _binned(_scene("translucent", 300, 3, seed=4), 40, 40, "pinhole")
+    with pytest.raises(ValueError, match="isa must be best, avx2 or avx512"):
+        _run("compiled", compiled, b, 40, 40, isa="sse4")
+    if "avx512" not in compiled.isas():
+        with pytest.raises(RuntimeError, match="AVX-512"):
+            _run("compiled", compiled, b, 40, 40, isa="avx512")
+    best = _run("compiled", compiled, b, 40, 40)
+    widest = _run("compiled", compiled, b, 40, 40, isa=compiled.isas()[-1])
+    for a, c in zip(best, widest, strict=True):
         np.testing.assert_array_equal(a, c)
 
 

@@ -28,11 +28,16 @@ def _rel(a: torch.Tensor, b: torch.Tensor) -> float:
     return float((a.double() - b).norm() / b.norm().clamp_min(1e-30))
 
 
-@pytest.fixture(params=["numba", "compiled"])
+@pytest.fixture(params=["numba", "avx2", "avx512"])
 def compositing(request, monkeypatch):
-    """Both compositing kernels of the CPU backend (the compiled ones where built)."""
-    if request.param == "compiled" and _cpu.compiled_compositing() is None:
-        pytest.skip(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+    """Every compositing kernel of the CPU backend (the compiled ones where built and where
+    this CPU runs their instruction set)."""
+    if request.param != "numba":
+        mod = _cpu.compiled_compositing()
+        if mod is None:
+            pytest.skip(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+        if request.param not in mod.isas():
+            pytest.skip(f"this CPU cannot run {request.param}")
     monkeypatch.setattr(_cpu, "COMPOSITING", request.param)
     return request.param
 

@@ -26,6 +26,7 @@
 #include <cstdint>
 #include <cstring>
 #include <exception>
+#include <string>
 #include <vector>
 
 namespace {
@@ -505,13 +506,383 @@ void raster_bwd_avx2(const BwdArgs& A, int n_threads) {
 
 #pragma GCC pop_options
 
+// The same kernels with AVX-512 (where the CPU has it): a 16-lane vector is a whole tile row,
+// so a pair runs the rows its ellipse reaches in one vector each where AVX2 runs one or two
+// halves, and lane masks are mask registers. Per lane the arithmetic is AVX2's, in the same
+// order (same pixel centres, exponential and weights): the forward gives the same image to the
+// bit, and records the same half-rows, so either backward can replay it. The backward differs
+// from AVX2's only in the order of a pair's sums and in 1 / (1 - alpha)'s estimate (14 bits
+// before the Newton step, not 12).
+#pragma GCC push_options
+#pragma GCC target("avx512f,avx2,fma")
+
+namespace {
+namespace zmm {
+
+inline __m512 vset(float v) { return _mm512_set1_ps(v); }
+
+inline __m512 exp2_neg(__m512 y) {
+    const __m512 n = _mm512_roundscale_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m512 x = _mm512_sub_ps(y, n);
+    const __m512 x2 = _mm512_mul_ps(x, x);
+    const __m512 a = _mm512_fmadd_ps(vset(6.931472028550421e-1f), x,
+                                     _mm512_mul_ps(vset(2.402264791363012e-1f), x2));
+    const __m512 b = _mm512_fmadd_ps(vset(9.618437357674640e-3f), x,
+                                     vset(5.550332471162809e-2f));
+    const __m512 c = _mm512_fmadd_ps(vset(1.535336188319500e-4f), x,
+                                     vset(1.339887440266574e-3f));
+    const __m512 p = _mm512_fmadd_ps(_mm512_mul_ps(x2, x), _mm512_fmadd_ps(x2, c, b), a);
+    // (1 + p) 2^n in one scaling: AVX2's fma(p, 2^n, 2^n) rounds (1 + p) 2^n once, as the
+    // add here does (2^n is exact), so the two agree to the bit; two 512-bit uops fewer.
+    return _mm512_scalef_ps(_mm512_add_ps(p, vset(1.0f)), n);
+}
+
+// What the rows of a pair need. The per-row scalars (dy, -log2(e) B dy, the row's constant)
+// are worked out for all 16 rows in three vector operations, the AVX2 code's scalar arithmetic
+// lane by lane, and read back as broadcasts from memory (load ports, not the two vector ports
+// 512-bit operations share).
+struct PairRows {
+    __m512 dx, qx;   // mean - pixel centre, -log2(e) A dx^2 / 2 (the whole row)
+    __m512 lop, lo;  // as the AVX2 PairRows'
+    alignas(64) float dy[TILE], by[TILE], cy[TILE];
+};
+
+inline __m512 lane_centres(int x0);
+
+inline void row_pair(const Prep& p, __m512 pcx, int y0, PairRows& r) {
+    r.dx = _mm512_sub_ps(vset(p.mx), pcx);
+    r.qx = _mm512_mul_ps(_mm512_mul_ps(vset(-0.5f * LOG2E * p.ca), r.dx), r.dx);
+    r.lop = vset(p.lop);
+    r.lo = vset(p.lop - 12.0f * LOG2E);
+    const __m512 dy = _mm512_sub_ps(vset(p.my), lane_centres(y0));
+    _mm512_store_ps(r.dy, dy);
+    _mm512_store_ps(r.by, _mm512_mul_ps(vset(-LOG2E * p.cb), dy));
+    _mm512_store_ps(r.cy, _mm512_fmadd_ps(_mm512_mul_ps(vset(-0.5f * LOG2E * p.cc), dy), dy,
+                                          vset(p.lop)));
+}
+
+inline __m512 log2_weight(const PairRows& r, int row) {
+    return _mm512_fmadd_ps(r.dx, vset(r.by[row]), _mm512_add_ps(r.qx, vset(r.cy[row])));
+}
+
+inline __m512 weight(const PairRows& r, __m512 y) {
+    return exp2_neg(_mm512_max_ps(_mm512_min_ps(y, r.lop), r.lo));
+}
+
+// As the AVX2 two_at_a_time, over the rows of a 16-bit mask.
+template <typename Eval, typename Apply>
+inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
+    for (uint32_t r = m; r;) {
+        const int v0 = __builtin_ctz(r);
+        r &= r - 1;
+        __m512 w0, e0;
+        if (r) {
+            const int v1 = __builtin_ctz(r);
+            r &= r - 1;
+            __m512 w1, e1;
+            eval(v0, w0, e0);
+            eval(v1, w1, e1);
+            apply(v0, w0, e0);
+            apply(v1, w1, e1);
+        } else {
+            eval(v0, w0, e0);
+            apply(v0, w0, e0);
+        }
+    }
+}
+
+inline __m512 recip(__m512 x) {
+    const __m512 r = _mm512_rcp14_ps(x);
+    return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.0f)));
+}
+
+inline __m512 lane_centres(int x0) {
+    const __m512 off = _mm512_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f, 8.5f,
+                                      9.5f, 10.5f, 11.5f, 12.5f, 13.5f, 14.5f, 15.5f);
+    return _mm512_add_ps(off, vset(static_cast<float>(x0)));
+}
+
+// The tile rows (bit r) the ellipse reaches: the AVX2 reach with a row's 16 lanes as one range,
+// its interval [xs - hw, xs + hw] (hw = sqrt(2 rem / A) + 1/2) meeting the row's lane centres
+// tested without the square root (a slow 512-bit operation): |xs - centre| - 8 <= sqrt(...).
+// At the boundary rounding may decide otherwise than AVX2's test, where the margins leave
+// alpha below ALPHA_MIN: the image and the used half-rows come out the same.
+inline uint32_t reach_rows(const Prep& p, int x0, int y0, uint32_t rows_open) {
+    const __m512 pcy = lane_centres(y0);
+    const __m512 dyr = _mm512_sub_ps(vset(p.my), pcy);
+    const __m512 rem = _mm512_fnmadd_ps(_mm512_mul_ps(vset(p.k), dyr), dyr, vset(p.smax_r));
+    const __m512 xs = _mm512_fmadd_ps(_mm512_mul_ps(vset(p.cb), dyr), vset(p.ia), vset(p.mx));
+    const __m512 q = _mm512_max_ps(_mm512_mul_ps(rem, vset(2.0f * p.ia)), _mm512_setzero_ps());
+    const __m512 d = _mm512_sub_ps(
+        _mm512_abs_ps(_mm512_sub_ps(xs, vset(static_cast<float>(x0) + 8.0f))), vset(8.0f));
+    __mmask16 ok = _mm512_cmp_ps_mask(rem, _mm512_setzero_ps(), _CMP_GE_OQ);
+    const __mmask16 near = _mm512_cmp_ps_mask(d, _mm512_setzero_ps(), _CMP_LE_OQ) |
+                           _mm512_cmp_ps_mask(_mm512_mul_ps(d, d), q, _CMP_LE_OQ);
+    ok &= near;
+    return static_cast<uint32_t>(ok) & rows_open;
+}
+
+// Half-row bits (2 r + h) of a row's lanes used.
+inline uint32_t halves_of(int row, __mmask16 use) {
+    const uint32_t u = use;
+    return (static_cast<uint32_t>((u & 0xFFu) != 0) << (2 * row)) |
+           (static_cast<uint32_t>((u >> 8) != 0) << (2 * row + 1));
+}
+
+// Rows (bit r) with a half-row bit set.
+inline uint32_t rows_of(uint32_t halves) {
+    uint32_t x = (halves | (halves >> 1)) & 0x55555555u;
+    x = (x | (x >> 1)) & 0x33333333u;
+    x = (x | (x >> 2)) & 0x0F0F0F0Fu;
+    x = (x | (x >> 4)) & 0x00FF00FFu;
+    return (x | (x >> 8)) & 0x0000FFFFu;
+}
+
+template <int DC>
+void fwd_tile(const FwdArgs& A, int t) {
+    const int tiles_x = (A.width + TILE - 1) / TILE;
+    const int x0 = (t % tiles_x) * TILE, y0 = (t / tiles_x) * TILE;
+    const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
+    const int dch = DC > 0 ? DC : A.dch;
+    constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
+    alignas(64) float tr[NPIX];
+    alignas(64) int32_t last[NPIX];
+    alignas(64) float acc[MAXC][NPIX];
+    for (int j = 0; j < NPIX; ++j) {
+        tr[j] = (x0 + j % TILE >= x1) ? -1.0f : 1.0f;  // lanes past the image never composite
+        last[j] = 0;
+        for (int d = 0; d < dch; ++d) acc[d][j] = 0.0f;
+    }
+    uint32_t open = (1u << (y1 - y0)) - 1u;  // rows with a pixel still open
+    const int64_t start = A.offsets[t], end = A.offsets[t + 1];
+    const __m512 zero = _mm512_setzero_ps(), one = vset(1.0f), amax = vset(ALPHA_MAX),
+                 amin = vset(static_cast<float>(ALPHA_MIN)), teps = vset(T_EPS);
+    const __m512 pcx = lane_centres(x0);
+    constexpr int64_t AHEAD = 8;
+    for (int64_t k = start; k < end && open; ++k) {
+        if (k + AHEAD < end) {
+            const int ga = A.ids[k + AHEAD];
+            _mm_prefetch(reinterpret_cast<const char*>(A.prep + ga), _MM_HINT_T0);
+            _mm_prefetch(reinterpret_cast<const char*>(A.colors + static_cast<int64_t>(ga) * dch),
+                         _MM_HINT_T0);
+        }
+        const int g = A.ids[k];
+        const Prep& p = A.prep[g];
+        const uint32_t m = p.ok ? reach_rows(p, x0, y0, open) : 0;
+        if (!m) continue;
+        const float* col = A.colors + static_cast<int64_t>(g) * dch;
+        const __m512i kk = _mm512_set1_epi32(static_cast<int32_t>(k - start + 1));
+        __m512 cd[MAXC];
+        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
+        uint32_t used = 0, done = 0;
+        PairRows pr;
+        row_pair(p, pcx, y0, pr);
+        auto alpha_of = [&](int row, __m512& lw, __m512& a) {
+            lw = log2_weight(pr, row);
+            a = _mm512_min_ps(amax, weight(pr, lw));
+        };
+        auto apply = [&](int row, __m512 lw, __m512 a) {
+            const int j = row * TILE;
+            const __m512 t_old = _mm512_load_ps(tr + j);
+            const __m512 t_new = _mm512_mul_ps(t_old, _mm512_sub_ps(one, a));
+            __mmask16 live = _mm512_cmp_ps_mask(lw, pr.lop, _CMP_LE_OQ);
+            live = _mm512_mask_cmp_ps_mask(live, a, amin, _CMP_GE_OQ);
+            live = _mm512_mask_cmp_ps_mask(live, t_old, zero, _CMP_GT_OQ);
+            const __mmask16 below = _mm512_cmp_ps_mask(t_new, teps, _CMP_LT_OQ);
+            const __mmask16 term = live & below, use = live & static_cast<__mmask16>(~below);
+            const __m512 t_st = _mm512_mask_blend_ps(
+                use, _mm512_mask_blend_ps(term, t_old, _mm512_sub_ps(zero, t_old)), t_new);
+            _mm512_store_ps(tr + j, t_st);
+            int32_t* lp = last + j;
+            _mm512_store_si512(lp, _mm512_mask_mov_epi32(_mm512_load_si512(lp), use, kk));
+            const __m512 w = _mm512_maskz_mul_ps(use, a, t_old);
+            for (int d = 0; d < dch; ++d)
+                _mm512_store_ps(acc[d] + j, _mm512_fmadd_ps(w, cd[d], _mm512_load_ps(acc[d] + j)));
+            used |= halves_of(row, use);
+            if (term)  // a pixel ended here (rare): is the row done?
+                done |= static_cast<uint32_t>(_mm512_cmp_ps_mask(t_st, zero, _CMP_GT_OQ) == 0)
+                        << row;
+        };
+        two_at_a_time(m, alpha_of, apply);
+        A.half_used[k] |= used;
+        open &= ~done;
+    }
+    for (int py = y0; py < y1; ++py) {
+        for (int px = x0; px < x1; ++px) {
+            const int j = (py - y0) * TILE + px - x0;
+            const int64_t o = static_cast<int64_t>(py) * A.width + px;
+            A.out_t[o] = std::fabs(tr[j]);
+            A.out_last[o] = last[j];
+            for (int d = 0; d < dch; ++d) A.out_color[o * dch + d] = acc[d][j];
+        }
+    }
+}
+
+inline __m256 fold(__m512 v) {  // the 8 pair sums of a row's 16 lanes
+    return _mm256_add_ps(_mm512_castps512_ps256(v),
+                         _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)));
+}
+
+template <int DC>
+void bwd_tile(const BwdArgs& A, int t) {
+    const int64_t start = A.offsets[t], end = A.offsets[t + 1];
+    if (end == start) return;
+    const int tiles_x = (A.width + TILE - 1) / TILE;
+    const int x0 = (t % tiles_x) * TILE, y0 = (t / tiles_x) * TILE;
+    const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
+    const int dch = DC > 0 ? DC : A.dch, gw = 6 + dch;
+    constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
+    alignas(64) float tcur[NPIX];
+    alignas(64) float tg[NPIX];
+    alignas(64) int32_t nlast[NPIX];
+    // sum over channels of dL/dcolour * the colour behind (AVX2's per-channel arrays, in one:
+    // its update is the colour's, a G + (1 - a) R with G the pair's colour . dL/dcolour)
+    alignas(64) float rest_g[NPIX];
+    alignas(64) float gc[MAXC][NPIX];
+    int kmax = 0;
+    for (int j = 0; j < NPIX; ++j) {
+        const int ly = j / TILE, lx = j % TILE;
+        const bool in = x0 + lx < x1 && y0 + ly < y1;
+        const int64_t o = static_cast<int64_t>(y0 + ly) * A.width + x0 + lx;
+        tcur[j] = in ? A.final_t[o] : 1.0f;
+        tg[j] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
+        nlast[j] = in ? A.last[o] : 0;
+        kmax = std::max(kmax, static_cast<int>(nlast[j]));
+        rest_g[j] = 0.0f;
+        for (int d = 0; d < dch; ++d) gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
+    }
+    const uint32_t row_bits = (1u << (y1 - y0)) - 1u;
+    const __m512 zero = _mm512_setzero_ps(), one = vset(1.0f),
+                 amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN));
+    const __m512 pcx = lane_centres(x0);
+    constexpr int AHEAD = 8;
+    for (int kk = kmax - 1; kk >= 0; --kk) {
+        const int64_t k = start + kk;
+        float* out = A.g_isect + k * gw;
+        if (kk >= AHEAD) {
+            const int ga = A.ids[k - AHEAD];
+            _mm_prefetch(reinterpret_cast<const char*>(A.prep + ga), _MM_HINT_T0);
+            _mm_prefetch(reinterpret_cast<const char*>(A.colors + static_cast<int64_t>(ga) * dch),
+                         _MM_HINT_T0);
+        }
+        const int g = A.ids[k];
+        const Prep& p = A.prep[g];
+        // The rows holding a half-row the forward composited in; a lane of such a row that the
+        // pair did not composite at is dead here too (alpha < ALPHA_MIN, or its pixel ended
+        // in front of the pair: last <= kk).
+        const uint32_t m = rows_of(A.half_used[k]) & row_bits;
+        if (!m) {
+            std::fill(out, out + gw, 0.0f);
+            continue;
+        }
+        const float* col = A.colors + static_cast<int64_t>(g) * dch;
+        const __m512 ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc);
+        const __m512i kkv = _mm512_set1_epi32(kk);
+        __m512 acc[6 + MAXC];
+        for (int i = 0; i < gw; ++i) acc[i] = zero;
+        __m512 cd[MAXC];
+        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
+        PairRows pr;
+        row_pair(p, pcx, y0, pr);
+        alignas(64) float dyy[TILE];
+        _mm512_store_ps(dyy, _mm512_mul_ps(_mm512_load_ps(pr.dy), _mm512_load_ps(pr.dy)));
+        __m512 sum_p = zero, sum_py = zero, sum_pyy = zero;
+        auto gauss_of = [&](int row, __m512& lw, __m512& e) {
+            lw = log2_weight(pr, row);
+            e = weight(pr, lw);
+        };
+        auto apply = [&](int row, __m512 lw, __m512 e) {
+            const int j = row * TILE;
+            const __m512 a_raw = _mm512_min_ps(amax, e);
+            __mmask16 live = _mm512_cmpgt_epi32_mask(_mm512_load_si512(nlast + j), kkv);
+            live = _mm512_mask_cmp_ps_mask(live, lw, pr.lop, _CMP_LE_OQ);
+            live = _mm512_mask_cmp_ps_mask(live, a_raw, amin, _CMP_GE_OQ);
+            const __m512 a = _mm512_maskz_mov_ps(live, a_raw);
+            const __m512 one_a = _mm512_sub_ps(one, a);
+            const __m512 inv = recip(one_a);
+            const __m512 t_k = _mm512_mul_ps(_mm512_load_ps(tcur + j), inv);
+            _mm512_store_ps(tcur + j, t_k);
+            const __m512 wgt = _mm512_mul_ps(a, t_k);
+            __m512 g_dot = zero;  // the pair's colour . dL/dcolour
+            for (int d = 0; d < dch; ++d) {
+                const __m512 gcd = _mm512_load_ps(gc[d] + j);
+                acc[6 + d] = _mm512_fmadd_ps(wgt, gcd, acc[6 + d]);
+                g_dot = _mm512_fmadd_ps(cd[d], gcd, g_dot);
+            }
+            const __m512 rg = _mm512_load_ps(rest_g + j);
+            const __m512 da = _mm512_fmadd_ps(_mm512_sub_ps(g_dot, rg), t_k,
+                                              _mm512_maskz_mul_ps(live, _mm512_load_ps(tg + j), inv));
+            _mm512_store_ps(rest_g + j, _mm512_fmadd_ps(a, g_dot, _mm512_mul_ps(one_a, rg)));
+            // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead); where
+            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma.
+            __mmask16 open = _mm512_cmp_ps_mask(a, zero, _CMP_GT_OQ);
+            open = _mm512_mask_cmp_ps_mask(open, a, amax, _CMP_LT_OQ);
+            const __m512 pa = _mm512_maskz_mul_ps(open, da, a);
+            sum_p = _mm512_add_ps(sum_p, pa);
+            sum_py = _mm512_fmadd_ps(pa, vset(pr.dy[row]), sum_py);
+            sum_pyy = _mm512_fmadd_ps(pa, vset(dyy[row]), sum_pyy);
+        };
+        two_at_a_time(m, gauss_of, apply);
+        // sigma = (A dx^2 + C dy^2) / 2 + B dx dy with dx a lane's and dy a row's: over the
+        // rows, dL/dsigma's sums weighted by 1, dy and dy^2 give every shape gradient, so a
+        // row adds three terms, not the eleven operations of the gradients themselves.
+        const __m512 dx = pr.dx, dxu = _mm512_mul_ps(dx, sum_p);
+        acc[0] = _mm512_sub_ps(zero, _mm512_fmadd_ps(ca, dxu, _mm512_mul_ps(cb, sum_py)));
+        acc[1] = _mm512_sub_ps(zero, _mm512_fmadd_ps(cb, dxu, _mm512_mul_ps(cc, sum_py)));
+        acc[2] = _mm512_mul_ps(vset(-0.5f), _mm512_mul_ps(dxu, dx));
+        acc[3] = _mm512_sub_ps(zero, _mm512_mul_ps(dx, sum_py));
+        acc[4] = _mm512_mul_ps(vset(-0.5f), sum_pyy);
+        acc[5] = sum_p;
+        if (gw >= 8) {
+            __m256 f[8];
+            for (int i = 0; i < 8; ++i) f[i] = fold(acc[i]);
+            _mm256_storeu_ps(out, sum8(f));
+            for (int i = 8; i < gw; ++i) out[i] = hsum(fold(acc[i]));
+        } else {
+            for (int i = 0; i < gw; ++i) out[i] = hsum(fold(acc[i]));
+        }
+        out[5] /= p.op;
+    }
+    std::fill(A.g_isect + (start + kmax) * gw, A.g_isect + end * gw, 0.0f);
+}
+
+}  // namespace zmm
+
+void raster_fwd_avx512(const FwdArgs& A, int n_threads) {
+    const bool rgb = A.dch == 3;
+    parallel_for(A.n_tiles, n_threads, [&](int t) {
+        if (rgb)
+            zmm::fwd_tile<3>(A, t);
+        else
+            zmm::fwd_tile<0>(A, t);
+    });
+}
+
+void raster_bwd_avx512(const BwdArgs& A, int n_threads) {
+    const bool rgb = A.dch == 3;
+    parallel_for(A.n_tiles, n_threads, [&](int t) {
+        if (rgb)
+            zmm::bwd_tile<3>(A, t);
+        else
+            zmm::bwd_tile<0>(A, t);
+    });
+}
+
+}  // namespace
+
+#pragma GCC pop_options
+
 static bool cpu_ok() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
+static bool cpu_avx512() { return cpu_ok() && __builtin_cpu_supports("avx512f"); }
 #else
 namespace {
 void raster_fwd_avx2(const FwdArgs&, int) {}
 void raster_bwd_avx2(const BwdArgs&, int) {}
+void raster_fwd_avx512(const FwdArgs&, int) {}
+void raster_bwd_avx512(const BwdArgs&, int) {}
 }  // namespace
 static bool cpu_ok() { return false; }
+static bool cpu_avx512() { return false; }
 #endif
 
 // ---- Python glue: buffers checked for item size, contiguity, writability and length. ----
@@ -600,12 +971,34 @@ PyObject* run(Common& c, Args& A, int n_threads, void (*kernel)(const Args&, int
     Py_RETURN_NONE;
 }
 
+// The kernels an ``isa`` argument names: "best" (AVX-512 where the CPU has it, else AVX2),
+// "avx2" or "avx512"; nullptr with a Python error for a name or an ISA this CPU lacks.
+template <typename Args>
+using Kernel = void (*)(const Args&, int);
+
+template <typename Args>
+Kernel<Args> pick(const char* isa, Kernel<Args> avx2, Kernel<Args> avx512) {
+    const std::string name = isa ? isa : "best";
+    if (name == "best") return cpu_avx512() ? avx512 : avx2;
+    if (name == "avx2") return avx2;
+    if (name == "avx512") {
+        if (cpu_avx512()) return avx512;
+        PyErr_SetString(PyExc_RuntimeError, "this CPU lacks AVX-512");
+        return nullptr;
+    }
+    PyErr_Format(PyExc_ValueError, "isa must be best, avx2 or avx512, not %s", name.c_str());
+    return nullptr;
+}
+
 PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     PyObject *m2, *cn, *op, *col, *off, *ids, *oc, *ot, *ol, *ru;
     int width, height, dch, n_threads;
-    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOi", &m2, &cn, &op, &col, &off, &ids, &width,
-                          &height, &dch, &oc, &ot, &ol, &ru, &n_threads))
+    const char* isa = nullptr;
+    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOi|s", &m2, &cn, &op, &col, &off, &ids, &width,
+                          &height, &dch, &oc, &ot, &ol, &ru, &n_threads, &isa))
         return nullptr;
+    const Kernel<FwdArgs> kernel = pick<FwdArgs>(isa, raster_fwd_avx2, raster_fwd_avx512);
+    if (!kernel) return nullptr;
     Common c;
     if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
     const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
@@ -618,15 +1011,18 @@ PyObject* py_raster_fwd(PyObject*, PyObject* args) {
     FwdArgs A{nullptr, ptr<float>(c.col),
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint32_t>(b_ru)};
-    return run(c, A, n_threads, raster_fwd_avx2);
+    return run(c, A, n_threads, kernel);
 }
 
 PyObject* py_raster_bwd(PyObject*, PyObject* args) {
     PyObject *m2, *cn, *op, *col, *off, *ids, *ft, *lst, *ru, *gcol, *galpha, *gis;
     int width, height, dch, n_threads;
-    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOOOi", &m2, &cn, &op, &col, &off, &ids, &width,
-                          &height, &dch, &ft, &lst, &ru, &gcol, &galpha, &gis, &n_threads))
+    const char* isa = nullptr;
+    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOOOi|s", &m2, &cn, &op, &col, &off, &ids, &width,
+                          &height, &dch, &ft, &lst, &ru, &gcol, &galpha, &gis, &n_threads, &isa))
         return nullptr;
+    const Kernel<BwdArgs> kernel = pick<BwdArgs>(isa, raster_bwd_avx2, raster_bwd_avx512);
+    if (!kernel) return nullptr;
     Common c;
     if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
     const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
@@ -656,10 +1052,15 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
               ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
               ptr<float>(b_ft), ptr<int32_t>(b_l), ptr<uint32_t>(b_ru), ptr<float>(b_gc),
               ptr<float>(b_ga), ptr<float>(b_gi)};
-    return run(c, A, n_threads, raster_bwd_avx2);
+    return run(c, A, n_threads, kernel);
 }
 
 PyObject* py_available(PyObject*, PyObject*) { return PyBool_FromLong(cpu_ok()); }
+
+PyObject* py_isas(PyObject*, PyObject*) {
+    if (!cpu_ok()) return PyTuple_New(0);
+    return cpu_avx512() ? Py_BuildValue("(ss)", "avx2", "avx512") : Py_BuildValue("(s)", "avx2");
+}
 
 PyObject* py_constants(PyObject*, PyObject*) {
     return Py_BuildValue("{s:i,s:i,s:d,s:d,s:d}", "TILE", TILE, "MAX_CHANNELS", MAX_CHANNELS,
@@ -671,19 +1072,22 @@ PyObject* py_constants(PyObject*, PyObject*) {
 PyMethodDef methods[] = {
     {"raster_fwd", py_raster_fwd, METH_VARARGS,
      "raster_fwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "out_color, out_t, out_last, half_used, n_threads): _kernels.raster_fwd with AVX2 "
+     "out_color, out_t, out_last, half_used, n_threads[, isa]): _kernels.raster_fwd with AVX2 "
      "(half_used: uint32 per pair, bit 2 r + h for half h of tile row r; numba's row_used has "
      "bit r)."},
     {"raster_bwd", py_raster_bwd, METH_VARARGS,
      "raster_bwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "final_t, last, half_used, g_color, g_alpha, g_isect, n_threads): _kernels.raster_bwd "
-     "with AVX2."},
+     "final_t, last, half_used, g_color, g_alpha, g_isect, n_threads[, isa]): "
+     "_kernels.raster_bwd with AVX2 or AVX-512."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
+    {"isas", py_isas, METH_NOARGS,
+     "The instruction sets this CPU runs the kernels in, for their optional last argument isa "
+     "(default \"best\": the last of them)."},
     {"constants", py_constants, METH_NOARGS, "The thresholds compiled in (checked by a test)."},
     {nullptr, nullptr, 0, nullptr}};
 
 PyModuleDef module = {PyModuleDef_HEAD_INIT, "_composite",
-                      "AVX2 compositing kernels of the CPU rasterizer.", -1, methods,
+                      "AVX2 / AVX-512 compositing kernels of the CPU rasterizer.", -1, methods,
                       nullptr, nullptr, nullptr, nullptr};
 
 }  // namespace

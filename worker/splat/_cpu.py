@@ -1,14 +1,14 @@
 """CPU backend: autograd Functions around the compiled kernels, with numba's as the fallback
 (imported lazily, compiled on use).
 
-Compositing, forward and backward (70-80 % of a call), runs in the AVX2 kernels of
-``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA, else in numba's
-``raster_fwd`` / ``raster_bwd``; projection, its backward and the tile binning in
+Compositing, forward and backward (70-80 % of a call), runs in the compiled kernels of
+``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA (in their AVX-512
+form where it has that too), else in numba's ``raster_fwd`` / ``raster_bwd``; projection, its backward and the tile binning in
 ``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
 ``project_fwd`` / ``project_bwd`` / ``bin_tiles``. Either gives the same image and gradients to
 float rounding (tests/splat/test_composite.py, test_project_kernels.py). ``COMPOSITING`` picks for
-both: "auto" (compiled where possible), "numba" or "compiled" (an error where unavailable);
-bench/raster.py times both.
+both: "auto" (compiled where possible), "numba", or "compiled" (the CPU's widest), "avx2" or
+"avx512" (an error where unavailable); bench/raster.py times them.
 """
 
 from __future__ import annotations
@@ -30,7 +30,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
     return t.detach().to(torch.float32).contiguous().numpy()
 
 
-COMPOSITING: Literal["auto", "numba", "compiled"] = "auto"
+COMPOSITING: Literal["auto", "numba", "compiled", "avx2", "avx512"] = "auto"
+_COMPILED = ("compiled", "avx2", "avx512")  # the values that must not fall back to numba
 
 _compiled: ModuleType | None = None
 _compiled_error: str | None = None
@@ -39,8 +40,8 @@ _projection_error: str | None = None
 
 
 def compiled_compositing() -> ModuleType | None:
-    """The AVX2 compositing module, or None where it was not built or this CPU cannot run it
-    (``compiled_unavailable()`` says why)."""
+    """The compiled compositing module, or None where it was not built or this CPU cannot run
+    it (``compiled_unavailable()`` says why)."""
     global _compiled, _compiled_error
     if _compiled is None and _compiled_error is None:
         try:
@@ -82,7 +83,7 @@ def _projection() -> ModuleType | None:
     if COMPOSITING == "numba":
         return None
     mod = compiled_projection()
-    if mod is None and COMPOSITING == "compiled":
+    if mod is None and COMPOSITING in _COMPILED:
         raise RuntimeError(f"compiled projection kernels unavailable: {_projection_error}")
     return mod
 
@@ -92,9 +93,16 @@ def _compositing() -> ModuleType | None:
     if COMPOSITING == "numba":
         return None
     mod = compiled_compositing()
-    if mod is None and COMPOSITING == "compiled":
+    if mod is None and COMPOSITING in _COMPILED:
         raise RuntimeError(f"compiled compositing kernels unavailable: {_compiled_error}")
+    if mod is not None and COMPOSITING in ("avx2", "avx512") and COMPOSITING not in mod.isas():
+        raise RuntimeError(f"this CPU cannot run the {COMPOSITING} compositing kernels")
     return mod
+
+
+def _isa() -> str:
+    """The compiled kernels' instruction set for ``COMPOSITING``: "best" unless it names one."""
+    return COMPOSITING if COMPOSITING in ("avx2", "avx512") else "best"
 
 
 def _threads() -> int:
@@ -205,11 +213,11 @@ class _Rasterize(torch.autograd.Function):
         if ids.shape[0]:
             if simd is not None:
                 simd.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, out_color,
-                                final_t, last, row_used, _threads())  # fmt: skip
+                                final_t, last, row_used, _threads(), _isa())  # fmt: skip
             else:
                 kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t,
                               last, row_used)  # fmt: skip
-        ctx.simd = simd
+        ctx.simd, ctx.isa = simd, _isa()
         ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last, row_used)
         ctx.size = (width, height)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, colors.dtype)
@@ -232,7 +240,7 @@ class _Rasterize(torch.autograd.Function):
             if ctx.simd is not None:
                 ctx.simd.raster_bwd(
                     m2, cn, op, col, offsets, ids, width, height, dch, final_t, last, row_used,
-                    _np(g_color), _np(g_alpha[..., 0]), g_isect, _threads(),
+                    _np(g_color), _np(g_alpha[..., 0]), g_isect, _threads(), ctx.isa,
                 )  # fmt: skip
             else:
                 kn.raster_bwd(
