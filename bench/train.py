@@ -130,7 +130,8 @@ def main() -> None:
     ap.add_argument("--save", help="write the trained model to this .ply")
     ap.add_argument("--max-gaussians", type=int, default=None,
                     help="Gaussian budget (default: the trainer's per-pixel default)")  # fmt: skip
-    ap.add_argument("--compositing", nargs="+", choices=("auto", "numba", "compiled", "avx2", "avx512"),
+    ap.add_argument("--compositing", nargs="+",
+                    choices=("auto", "numba", "compiled", "avx2", "avx512"),
                     default=["auto"],
                     help="the CPU backend's compositing kernels; several: one training each, "
                          "from the same start, in this order")  # fmt: skip
