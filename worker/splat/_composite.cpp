@@ -378,7 +378,7 @@ void bwd_tile(const BwdArgs& A, int t) {
     alignas(32) float tcur[NPIX];
     alignas(32) float tg[NPIX];  // dL/dalpha_final * T_final
     alignas(32) int32_t nlast[NPIX];
-    alignas(32) float rest[MAXC][NPIX];
+    alignas(32) float rest_g[NPIX];  // sum over channels of dL/dcolour * the colour behind
     alignas(32) float gc[MAXC][NPIX];
     int kmax = 0;
     for (int j = 0; j < NPIX; ++j) {
@@ -389,13 +389,11 @@ void bwd_tile(const BwdArgs& A, int t) {
         tg[j] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
         nlast[j] = in ? A.last[o] : 0;
         kmax = std::max(kmax, static_cast<int>(nlast[j]));
-        for (int d = 0; d < dch; ++d) {
-            rest[d][j] = 0.0f;
-            gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
-        }
+        rest_g[j] = 0.0f;
+        for (int d = 0; d < dch; ++d) gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
     }
     const uint32_t row_bits = spread_rows((1u << (y1 - y0)) - 1u);
-    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f), half = vset(0.5f),
+    const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f),
                  amax = vset(ALPHA_MAX), amin = vset(static_cast<float>(ALPHA_MIN));
     __m256 pcx_h[2];
     lane_centres(x0, pcx_h);
@@ -427,6 +425,7 @@ void bwd_tile(const BwdArgs& A, int t) {
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         const PairRows pr = pair_rows(p, pcx_h);
+        __m256 sum_p[2] = {zero, zero}, sum_py[2] = {zero, zero}, sum_pyy = zero;
         // e = op * exp(-sigma): its sum over the pair's pixels, weighted, is op times the
         // opacity gradient, scaled once at the end.
         auto gauss_of = [&](int v, __m256& lw, __m256& e) {
@@ -435,7 +434,7 @@ void bwd_tile(const BwdArgs& A, int t) {
         };
         auto apply = [&](int v, __m256 lw, __m256 e) {
             const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const __m256 dx = pr.dx[v & 1], dy = vset(half_row_dy(pr, y0, v));
+            const float dyf = half_row_dy(pr, y0, v);
             const __m256 a_raw = _mm256_min_ps(amax, e);
             const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
             const __m256 live = _mm256_and_ps(
@@ -448,28 +447,43 @@ void bwd_tile(const BwdArgs& A, int t) {
             const __m256 t_k = _mm256_mul_ps(_mm256_load_ps(tcur + j), inv);
             _mm256_store_ps(tcur + j, t_k);
             const __m256 wgt = _mm256_mul_ps(a, t_k);
-            __m256 da = _mm256_and_ps(_mm256_mul_ps(_mm256_load_ps(tg + j), inv), live);
+            // The colours behind enter dL/dalpha only through their sum against dL/dcolour
+            // (one array, updated as the colours would be: a G + (1 - a) R).
+            __m256 g_dot = zero;  // the pair's colour . dL/dcolour
             for (int d = 0; d < dch; ++d) {
                 const __m256 gcd = _mm256_load_ps(gc[d] + j);
-                const __m256 rd = _mm256_load_ps(rest[d] + j);
                 acc[6 + d] = _mm256_fmadd_ps(wgt, gcd, acc[6 + d]);
-                da = _mm256_fmadd_ps(_mm256_mul_ps(_mm256_sub_ps(cd[d], rd), gcd), t_k, da);
-                _mm256_store_ps(rest[d] + j, _mm256_fmadd_ps(a, cd[d], _mm256_mul_ps(one_a, rd)));
+                g_dot = _mm256_fmadd_ps(cd[d], gcd, g_dot);
             }
-            // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead).
+            const __m256 rg = _mm256_load_ps(rest_g + j);
+            const __m256 da = _mm256_fmadd_ps(
+                _mm256_sub_ps(g_dot, rg), t_k,
+                _mm256_and_ps(_mm256_mul_ps(_mm256_load_ps(tg + j), inv), live));
+            _mm256_store_ps(rest_g + j, _mm256_fmadd_ps(a, g_dot, _mm256_mul_ps(one_a, rg)));
+            // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead); where
+            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma.
             const __m256 open = _mm256_and_ps(_mm256_cmp_ps(a, zero, _CMP_GT_OQ),
                                               _mm256_cmp_ps(a, amax, _CMP_LT_OQ));
-            const __m256 dl_da = _mm256_and_ps(da, open);
-            const __m256 dl_ds = _mm256_sub_ps(zero, _mm256_mul_ps(dl_da, a));
-            const __m256 hds = _mm256_mul_ps(half, dl_ds);
-            acc[0] = _mm256_fmadd_ps(dl_ds, _mm256_fmadd_ps(ca, dx, _mm256_mul_ps(cb, dy)), acc[0]);
-            acc[1] = _mm256_fmadd_ps(dl_ds, _mm256_fmadd_ps(cb, dx, _mm256_mul_ps(cc, dy)), acc[1]);
-            acc[2] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dx), dx, acc[2]);
-            acc[3] = _mm256_fmadd_ps(_mm256_mul_ps(dl_ds, dx), dy, acc[3]);
-            acc[4] = _mm256_fmadd_ps(_mm256_mul_ps(hds, dy), dy, acc[4]);
-            acc[5] = _mm256_fmadd_ps(dl_da, e, acc[5]);
+            const __m256 pa = _mm256_and_ps(_mm256_mul_ps(da, a), open);
+            const int h = v & 1;
+            sum_p[h] = _mm256_add_ps(sum_p[h], pa);
+            sum_py[h] = _mm256_fmadd_ps(pa, vset(dyf), sum_py[h]);
+            sum_pyy = _mm256_fmadd_ps(pa, vset(dyf * dyf), sum_pyy);
         };
         two_at_a_time(m, gauss_of, apply);
+        // sigma = (A dx^2 + C dy^2) / 2 + B dx dy with dx a lane's (per half) and dy a
+        // half-row's: dL/dsigma's sums weighted by 1 and dy per half, and by dy^2, give every
+        // shape gradient, so a half-row adds three terms, not the eleven of the gradients.
+        acc[0] = acc[1] = acc[2] = acc[3] = zero;
+        for (int h = 0; h < 2; ++h) {
+            const __m256 dx = pr.dx[h], dxu = _mm256_mul_ps(dx, sum_p[h]);
+            acc[0] = _mm256_sub_ps(acc[0], _mm256_fmadd_ps(ca, dxu, _mm256_mul_ps(cb, sum_py[h])));
+            acc[1] = _mm256_sub_ps(acc[1], _mm256_fmadd_ps(cb, dxu, _mm256_mul_ps(cc, sum_py[h])));
+            acc[2] = _mm256_fnmadd_ps(vset(0.5f), _mm256_mul_ps(dxu, dx), acc[2]);
+            acc[3] = _mm256_fnmadd_ps(dx, sum_py[h], acc[3]);
+        }
+        acc[4] = _mm256_mul_ps(vset(-0.5f), sum_pyy);
+        acc[5] = _mm256_add_ps(sum_p[0], sum_p[1]);
         if (gw >= 8) {
             _mm256_storeu_ps(out, sum8(acc));
             for (int i = 8; i < gw; ++i) out[i] = hsum(acc[i]);
