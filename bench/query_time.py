@@ -16,7 +16,9 @@ compiler runs;
 ``last-release`` is today's code as the release before this one ran it: every survivor of an
 iteration rendered and fused (``fusion_k`` 0) and the drone images' features extracted after
 SfM, not beside it; ``all-pairs`` is today's defaults with SfM matching every image pair, as
-the release before this one did at up to 40 views (``sfm_pairs`` exhaustive).
+the release before this one did at up to 40 views (``sfm_pairs`` exhaustive); ``avx2`` is
+today's defaults with the compositing kernels in AVX2, as on a CPU without AVX-512 (and as the
+release before this one ran everywhere).
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -82,6 +84,19 @@ def no_extensions() -> Iterator[None]:
 
 
 @contextmanager
+def avx2_only() -> Iterator[None]:
+    """The compiled compositing kernels in AVX2, as on a CPU without AVX-512."""
+    from worker.splat import _cpu
+
+    compositing = _cpu.COMPOSITING
+    _cpu.COMPOSITING = "avx2"
+    try:
+        yield
+    finally:
+        _cpu.COMPOSITING = compositing
+
+
+@contextmanager
 def last_release() -> Iterator[None]:
     """The drone images' features extracted after SfM (no early extraction)."""
     from worker.localize import steps
@@ -97,6 +112,7 @@ def last_release() -> Iterator[None]:
 CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "previous": ({"splat_train_size": 0}, previous_release),
     "no-extensions": ({}, no_extensions),
+    "avx2": ({}, avx2_only),
     "last-release": ({"fusion_k": 0}, last_release),
     "all-pairs": ({"sfm_pairs": "exhaustive"}, None),
     "today": ({}, None),

@@ -1,8 +1,9 @@
-// Compositing kernels of the CPU rasterizer with explicit AVX2: the forward and backward of
-// worker/splat/_kernels.py (raster_fwd, raster_bwd), same inputs, outputs and conventions but
-// one: the forward records per pair the half-rows it composited (numba's kernels: the rows), and
-// the backward runs exactly those; the numba kernels stay the fallback (no AVX2/FMA, no
-// compiler at install time).
+// Compositing kernels of the CPU rasterizer with explicit AVX2, and AVX-512 where the CPU has it
+// (picked per call: isa "best"): the forward and backward of worker/splat/_kernels.py
+// (raster_fwd, raster_bwd), same inputs, outputs and conventions but one: the forward records
+// per pair the half-rows it composited (numba's kernels: the rows), and the backward runs
+// exactly those; the numba kernels stay the fallback (no AVX2/FMA, no compiler at install
+// time). The AVX-512 kernels are the AVX2 ones with a tile row per vector (see there).
 //
 // Why code of our own: at 256 px / 20k Gaussians 63 % (pinhole) and 52 % (ortho) of the 16-lane
 // row loops in the numba kernels composite nothing, and numba's vectoriser could not be made to
@@ -529,6 +530,10 @@ void raster_bwd_avx2(const BwdArgs& A, int n_threads) {
 // before the Newton step, not 12).
 #pragma GCC push_options
 #pragma GCC target("avx512f,avx2,fma")
+// GCC 12 warns that the undefined vectors inside its own AVX-512 intrinsics may be used
+// uninitialized (a known false positive of its headers); nothing of ours is.
+#pragma GCC diagnostic push
+#pragma GCC diagnostic ignored "-Wmaybe-uninitialized"
 
 namespace {
 namespace zmm {
@@ -884,6 +889,7 @@ void raster_bwd_avx512(const BwdArgs& A, int n_threads) {
 
 }  // namespace
 
+#pragma GCC diagnostic pop
 #pragma GCC pop_options
 
 static bool cpu_ok() { return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma"); }
