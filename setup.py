@@ -2,8 +2,8 @@
 where ``alembic`` from the repo root finds it) ships inside the wheel as ``service.migrations``,
 so a non-editable install can migrate its database (``service.db.migrations_dir``); and three
 C++ extensions compiled by ``pip install``: the rasterizer's compositing kernels in AVX2 and
-AVX-512, picked at run time (``worker/splat/_composite.cpp``), its projection and tile binning (``worker/splat/_project.cpp``)
-and matching verification's one-pass nearest neighbours
+AVX-512, picked at run time (``worker/splat/_composite.cpp``), its projection and tile binning
+(``worker/splat/_project.cpp``) and matching verification's one-pass nearest neighbours
 (``worker/localize/_nearest.cpp``). All are optional: without a C++ compiler the install goes
 on, the rasterizer uses its numba kernels (``worker.splat._cpu.compiled_unavailable()`` says
 why) and matching numpy's passes, with the same results."""
