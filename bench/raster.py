@@ -126,11 +126,10 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
 
     from worker.splat import _cpu
 
-    kn = _cpu._kernels()
-    simd = _cpu.compiled_compositing() if compositing != "numba" else None
-    pj = _cpu.compiled_projection() if compositing != "numba" else None
+    kn, threads = _cpu._kernels(), numba.get_num_threads()
+    simd, pj = (None, None) if compositing == "numba" else (_cpu.compiled_compositing(),
+                                                            _cpu.compiled_projection())
     isa = compositing if compositing in ("avx2", "avx512") else "best"
-    threads = numba.get_num_threads()
     means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
     n, ortho = means.shape[0], model == "ortho"
     fx, fy, cx, cy = _cpu._intrinsics(K)
@@ -282,6 +281,24 @@ def _extras(args: argparse.Namespace, size: int, n: int) -> None:
                                               f"{k} {v}" for k, v in u.items()))
 
 
+def _check_compositing(kinds: list[str]) -> None:
+    """Exit with a reason where a compiled kind asked for cannot run here."""
+    from worker.splat import _cpu
+
+    compiled = [c for c in kinds if c != "numba"]
+    if compiled and _cpu.compiled_compositing() is None:
+        raise SystemExit(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
+    if compiled and _cpu.compiled_projection() is None:
+        raise SystemExit("compiled projection unavailable: "
+                         f"{_cpu.compiled_projection_unavailable()}")
+    isas = _cpu.compiled_compositing().isas() if compiled else ()
+    if missing := [c for c in compiled if c != "compiled" and c not in isas]:
+        raise SystemExit(f"this CPU cannot run {', '.join(missing)} (it runs {', '.join(isas)})")
+    if compiled:
+        print(f"compiled compositing instruction sets on this CPU: {', '.join(isas)} "
+              f"('compiled' runs {isas[-1]})")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--reps", type=int, default=15)
@@ -313,21 +330,7 @@ def main() -> None:
 
     load0 = os.getloadavg()[0]
     warm = scene(500)  # compile (or load from cache) before timing
-
-    from worker.splat import _cpu
-
-    compiled = [c for c in args.compositing if c != "numba"]
-    if compiled and _cpu.compiled_compositing() is None:
-        raise SystemExit(f"compiled compositing unavailable: {_cpu.compiled_unavailable()}")
-    if compiled and _cpu.compiled_projection() is None:
-        raise SystemExit("compiled projection unavailable: "
-                         f"{_cpu.compiled_projection_unavailable()}")
-    isas = _cpu.compiled_compositing().isas() if compiled else ()
-    if missing := [c for c in compiled if c != "compiled" and c not in isas]:
-        raise SystemExit(f"this CPU cannot run {', '.join(missing)} (it runs {', '.join(isas)})")
-    if compiled:
-        print(f"compiled compositing instruction sets on this CPU: {', '.join(isas)} "
-              f"('compiled' runs {isas[-1]})")
+    _check_compositing(args.compositing)
     for comp in args.compositing:
         for model in ("pinhole", "ortho"):
             time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1, comp)
