@@ -142,13 +142,16 @@ inline __m256 exp2_neg(__m256 y) {
 // exponential (was six with the scaling); the forward and the backward both use these, so
 // they take the same decisions.
 constexpr float LOG2E = 1.4426950408889634f;
+// The per-half-row scalars (dy, -log2(e) B dy, -log2(e) C dy^2 / 2 + log2 op) are worked out for
+// the 16 rows in vector operations, the scalar arithmetic lane by lane, and read back as
+// broadcasts from memory (load ports, not a vector port per broadcast).
 struct PairRows {
     __m256 dx[2], qx[2];  // per half h: mean - pixel centre, -log2(e) A dx^2 / 2
     __m256 lop, lo;       // log2(op): sigma = 0; log2(op) - 12 log2(e): the numba clamp
-    float my, nlb, nhlc, lops;  // mean y, -log2(e) B, -log2(e) C / 2, log2(op)
+    alignas(32) float dy[TILE], by[TILE], cy[TILE];  // per row
 };
 
-inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2]) {
+inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2], int y0) {
     PairRows r;
     const __m256 nhla = vset(-0.5f * LOG2E * p.ca);
     for (int h = 0; h < 2; ++h) {
@@ -157,19 +160,25 @@ inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2]) {
     }
     r.lop = vset(p.lop);
     r.lo = vset(p.lop - 12.0f * LOG2E);
-    r.my = p.my, r.nlb = -LOG2E * p.cb, r.nhlc = -0.5f * LOG2E * p.cc, r.lops = p.lop;
+    const __m256 rows = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
+    const __m256 nlb = vset(-LOG2E * p.cb), nhlc = vset(-0.5f * LOG2E * p.cc);
+    for (int h = 0; h < 2; ++h) {  // rows 8 h .. 8 h + 7
+        const __m256 dy = _mm256_sub_ps(
+            vset(p.my), _mm256_add_ps(rows, vset(static_cast<float>(y0 + 8 * h))));
+        _mm256_store_ps(r.dy + 8 * h, dy);
+        _mm256_store_ps(r.by + 8 * h, _mm256_mul_ps(nlb, dy));
+        _mm256_store_ps(r.cy + 8 * h, _mm256_fmadd_ps(_mm256_mul_ps(nhlc, dy), dy, r.lop));
+    }
     return r;
 }
 
 // The half-row's dy (mean - pixel centre).
-inline float half_row_dy(const PairRows& r, int y0, int v) {
-    return r.my - (static_cast<float>(y0 + (v >> 1)) + 0.5f);
-}
+inline float half_row_dy(const PairRows& r, int v) { return r.dy[v >> 1]; }
 
 // log2(op) - log2(e) sigma at half-row v; sigma >= 0 where it is <= log2(op).
-inline __m256 log2_weight(const PairRows& r, int v, float dyf) {
-    return _mm256_fmadd_ps(r.dx[v & 1], vset(r.nlb * dyf),
-                           _mm256_add_ps(r.qx[v & 1], vset(std::fma(r.nhlc * dyf, dyf, r.lops))));
+inline __m256 log2_weight(const PairRows& r, int v) {
+    return _mm256_fmadd_ps(r.dx[v & 1], vset(r.by[v >> 1]),
+                           _mm256_add_ps(r.qx[v & 1], vset(r.cy[v >> 1])));
 }
 
 // op * exp(-sigma) with sigma clamped to [0, 12], as numba's op * _exp_neg(max(sigma, 0)).
@@ -310,9 +319,9 @@ void fwd_tile(const FwdArgs& A, int t) {
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         uint32_t used = 0, done = 0;
-        const PairRows pr = pair_rows(p, pcx_h);
+        const PairRows pr = pair_rows(p, pcx_h, y0);
         auto alpha_of = [&](int v, __m256& lw, __m256& a) {
-            lw = log2_weight(pr, v, half_row_dy(pr, y0, v));
+            lw = log2_weight(pr, v);
             a = _mm256_min_ps(amax, weight(pr, lw));
         };
         auto apply = [&](int v, __m256 lw, __m256 a) {
@@ -425,17 +434,17 @@ void bwd_tile(const BwdArgs& A, int t) {
         for (int i = 0; i < gw; ++i) acc[i] = zero;
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
-        const PairRows pr = pair_rows(p, pcx_h);
+        const PairRows pr = pair_rows(p, pcx_h, y0);
         __m256 sum_p[2] = {zero, zero}, sum_py[2] = {zero, zero}, sum_pyy = zero;
         // e = op * exp(-sigma): its sum over the pair's pixels, weighted, is op times the
         // opacity gradient, scaled once at the end.
         auto gauss_of = [&](int v, __m256& lw, __m256& e) {
-            lw = log2_weight(pr, v, half_row_dy(pr, y0, v));
+            lw = log2_weight(pr, v);
             e = weight(pr, lw);
         };
         auto apply = [&](int v, __m256 lw, __m256 e) {
             const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const float dyf = half_row_dy(pr, y0, v);
+            const float dyf = half_row_dy(pr, v);
             const __m256 a_raw = _mm256_min_ps(amax, e);
             const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
             const __m256 live = _mm256_and_ps(
