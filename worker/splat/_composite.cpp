@@ -565,17 +565,20 @@ inline __m512 exp2_neg(__m512 y) {
     return _mm512_scalef_ps(_mm512_add_ps(p, vset(1.0f)), n);
 }
 
-// What the rows of a pair need. The per-row scalars (dy, -log2(e) B dy, the row's constant)
-// are worked out for all 16 rows in three vector operations, the AVX2 code's scalar arithmetic
-// lane by lane, and read back as broadcasts from memory (load ports, not the two vector ports
-// 512-bit operations share).
+// Pixel centres of a tile row (a function, not a global: see the AVX2 lane_centres).
+inline __m512 lane_centres(int x0) {
+    const __m512 off = _mm512_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f, 8.5f,
+                                      9.5f, 10.5f, 11.5f, 12.5f, 13.5f, 14.5f, 15.5f);
+    return _mm512_add_ps(off, vset(static_cast<float>(x0)));
+}
+
+// What the rows of a pair need, as the AVX2 PairRows: the per-row scalars read back as
+// broadcasts from memory matter more here, where 512-bit operations share two vector ports.
 struct PairRows {
     __m512 dx, qx;   // mean - pixel centre, -log2(e) A dx^2 / 2 (the whole row)
     __m512 lop, lo;  // as the AVX2 PairRows'
     alignas(64) float dy[TILE], by[TILE], cy[TILE];
 };
-
-inline __m512 lane_centres(int x0);
 
 inline void row_pair(const Prep& p, __m512 pcx, int y0, PairRows& r) {
     r.dx = _mm512_sub_ps(vset(p.mx), pcx);
@@ -597,7 +600,8 @@ inline __m512 weight(const PairRows& r, __m512 y) {
     return exp2_neg(_mm512_max_ps(_mm512_min_ps(y, r.lop), r.lo));
 }
 
-// As the AVX2 two_at_a_time, over the rows of a 16-bit mask.
+// As the AVX2 two_at_a_time, over the rows of a 16-bit mask (a copy, not a shared template:
+// one compiled for AVX2 could not inline these AVX-512 lambdas).
 template <typename Eval, typename Apply>
 inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
     for (uint32_t r = m; r;) {
@@ -622,12 +626,6 @@ inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
 inline __m512 recip(__m512 x) {
     const __m512 r = _mm512_rcp14_ps(x);
     return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.0f)));
-}
-
-inline __m512 lane_centres(int x0) {
-    const __m512 off = _mm512_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f, 8.5f,
-                                      9.5f, 10.5f, 11.5f, 12.5f, 13.5f, 14.5f, 15.5f);
-    return _mm512_add_ps(off, vset(static_cast<float>(x0)));
 }
 
 // The tile rows (bit r) the ellipse reaches: the AVX2 reach with a row's 16 lanes as one range,

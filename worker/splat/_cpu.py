@@ -2,9 +2,9 @@
 (imported lazily, compiled on use).
 
 Compositing, forward and backward (70-80 % of a call), runs in the compiled kernels of
-``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA (in their AVX-512
-form where it has that too), else in numba's ``raster_fwd`` / ``raster_bwd``; projection, its backward and the tile binning in
-``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
+``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA (in their
+AVX-512 form where it has that too), else in numba's ``raster_fwd`` / ``raster_bwd``;
+projection, its backward and the tile binning in ``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
 ``project_fwd`` / ``project_bwd`` / ``bin_tiles``. Either gives the same image and gradients to
 float rounding (tests/splat/test_composite.py, test_project_kernels.py). ``COMPOSITING`` picks for
 both: "auto" (compiled where possible), "numba", or "compiled" (the CPU's widest), "avx2" or
@@ -31,7 +31,8 @@ def _np(t: torch.Tensor) -> np.ndarray:
 
 
 COMPOSITING: Literal["auto", "numba", "compiled", "avx2", "avx512"] = "auto"
-_COMPILED = ("compiled", "avx2", "avx512")  # the values that must not fall back to numba
+_ISAS = ("avx2", "avx512")  # the values that name the compiled kernels' instruction set
+_COMPILED = ("compiled", *_ISAS)  # the values that must not fall back to numba
 
 _compiled: ModuleType | None = None
 _compiled_error: str | None = None
@@ -95,14 +96,14 @@ def _compositing() -> ModuleType | None:
     mod = compiled_compositing()
     if mod is None and COMPOSITING in _COMPILED:
         raise RuntimeError(f"compiled compositing kernels unavailable: {_compiled_error}")
-    if mod is not None and COMPOSITING in ("avx2", "avx512") and COMPOSITING not in mod.isas():
+    if mod is not None and COMPOSITING in _ISAS and COMPOSITING not in mod.isas():
         raise RuntimeError(f"this CPU cannot run the {COMPOSITING} compositing kernels")
     return mod
 
 
 def _isa() -> str:
     """The compiled kernels' instruction set for ``COMPOSITING``: "best" unless it names one."""
-    return COMPOSITING if COMPOSITING in ("avx2", "avx512") else "best"
+    return COMPOSITING if COMPOSITING in _ISAS else "best"
 
 
 def _threads() -> int:
