@@ -178,3 +178,51 @@ def test_nearest_neighbours_from_one_product_equal_brute_force() -> None:
                                atol=2e-3)  # fmt: skip
     back = np.array([m.trainIdx for m in bf.match(b.descriptors, a.descriptors)])
     assert (knn.back == back).mean() > 0.999
+
+
+def _guided_reference(a, b, sim, k: int, config: MatchingConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Guided pairs by their definition: every render keypoint's k-th nearest tile descriptor
+    from a full kNN at k (what the verification did before it kept two neighbours)."""
+    from scipy.spatial import cKDTree
+
+    from worker.localize.nearest import nearest_neighbours
+
+    kth = nearest_neighbours(a.descriptors, b.descriptors, k).distance[:, k - 1]
+    proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
+    near = cKDTree(b.keypoints).query_ball_point(proj, config.ransac_px)
+    q = np.repeat(np.arange(len(near)), [len(n) for n in near])
+    t = np.concatenate([np.asarray(n, np.int64) for n in near])
+    d = np.linalg.norm(a.descriptors[q] - b.descriptors[t], axis=1)
+    ok = d <= kth[q] + 1e-6
+    q, t, d = q[ok], t[ok], d[ok]
+    order = np.argsort(d, kind="stable")
+    q, t = q[order], t[order]
+    _, first_q = np.unique(q, return_index=True)
+    q, t = q[np.sort(first_q)], t[np.sort(first_q)]
+    _, first_t = np.unique(t, return_index=True)
+    return q[np.sort(first_t)], t[np.sort(first_t)]
+
+
+def test_guided_pairs_are_those_of_a_full_k_nearest_search(monkeypatch) -> None:
+    # The kNN keeps two neighbours and the k-th distance is found only where a tile keypoint
+    # lies near a predicted place (first bounded on a few columns): the same pairs as before.
+    from worker.localize import matching_verification as mv
+    from worker.localize import nearest as nn
+
+    world = _texture(0)
+    M = cv2.getRotationMatrix2D((300, 300), 20, 0.9)
+    tile = extract_local_features(cv2.warpAffine(world, M, (600, 600)))
+    soft = cv2.GaussianBlur(world, (0, 0), 3.0)
+    render = extract_local_features(soft)
+    other = extract_local_features(_texture(2))
+    for compiled in (nn._nearest, None):
+        monkeypatch.setattr(nn, "_nearest", compiled)
+        for k, b, sim in ((5, tile, M), (10, tile, M), (10, other, M), (40, tile, M)):
+            config = MatchingConfig(ratio=0.95, guided_k=k)
+            knn = nn.nearest_neighbours(render.descriptors, b.descriptors, 2, keep_similarity=True)
+            np.testing.assert_array_equal(knn.similarity, render.descriptors @ b.descriptors.T)
+            got = mv._guided_pairs(render, b, sim, knn, config)
+            want = _guided_reference(render, b, sim, k, config)
+            assert len(want[0]) > (20 if b is tile else -1)
+            np.testing.assert_array_equal(got[0], want[0])
+            np.testing.assert_array_equal(got[1], want[1])

@@ -65,3 +65,21 @@ def test_bad_arrays_are_refused(nearest):
         nearest.nearest(sim, 3, 4, 2, index, best, np.empty(3, np.int64))
     with pytest.raises(TypeError, match="index"):
         nearest.nearest(sim, 3, 4, 2, index.astype(np.int32), best, back)
+
+
+@pytest.mark.parametrize("k", [2, 7, 10])
+def test_kth_distance_is_the_kth_neighbours(monkeypatch, nearest, k):
+    a, b = _descriptors(400, 3, 3), _descriptors(900, 4, 3)
+    b[:3] = a[:3]  # ties
+    rows = np.arange(0, 400, 3)
+    for compiled in (nearest, None):
+        monkeypatch.setattr(nn, "_nearest", compiled)
+        full = nn.nearest_neighbours(a, b, k)
+        two = nn.nearest_neighbours(a, b, 2, keep_similarity=True)
+        np.testing.assert_array_equal(two.similarity, a @ b.T)  # not overwritten by the passes
+        np.testing.assert_array_equal(two.distance, full.distance[:, :2])
+        got = nn.kth_distance(two.similarity, rows, k)
+        np.testing.assert_array_equal(got, full.distance[rows, k - 1])
+        bound = nn.kth_distance(two.similarity, rows, k, columns=64)
+        assert (bound >= got).all() and (bound > got).any()
+        assert nn.kth_distance(two.similarity, rows[:0], k).shape == (0,)

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from worker.localize.nearest import Neighbours, nearest_neighbours
+from worker.localize.nearest import Neighbours, kth_distance, nearest_neighbours
 from worker.options import DEFAULTS
 
 
@@ -194,7 +194,7 @@ def fit_similarity(
     empty = np.zeros((0, 2), np.float32)
     if len(a.keypoints) < 3 or len(b.keypoints) < 3:
         return InlierPairs(empty, empty, 0, None)
-    knn = nearest_neighbours(a.descriptors, b.descriptors, max(2, config.guided_k))
+    knn = nearest_neighbours(a.descriptors, b.descriptors, 2, keep_similarity=config.guided_k > 0)
     qi, ti = _good_matches(config, knn)
     matches = len(qi)  # the guided pass adds pairs, not ratio-test matches
     if matches < 3:
@@ -244,7 +244,6 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
     ``guided_k``-th nearest tile descriptor; per render kp the nearest such descriptor, and each
     tile keypoint used once."""
     empty = np.zeros(0, np.int64)
-    kth = knn.distance[:, min(config.guided_k, knn.distance.shape[1]) - 1]
     proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
     near = cKDTree(b.keypoints).query_ball_point(proj, config.ransac_px)
     q = np.repeat(np.arange(len(near)), [len(n) for n in near])
@@ -252,7 +251,7 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
         return empty, empty
     t = np.concatenate([np.asarray(n, np.int64) for n in near])
     d = np.linalg.norm(a.descriptors[q] - b.descriptors[t], axis=1)
-    ok = d <= kth[q] + 1e-6
+    ok = d <= _kth_nearest(knn, q, d, min(config.guided_k, len(b.keypoints))) + 1e-6
     q, t, d = q[ok], t[ok], d[ok]
     # nearest descriptor first, then one pair per render kp and per tile kp
     order = np.argsort(d, kind="stable")
@@ -262,6 +261,21 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
     _, first_t = np.unique(t, return_index=True)
     keep = np.sort(first_t)
     return q[keep], t[keep]
+
+
+def _kth_nearest(knn: Neighbours, q: np.ndarray, d: np.ndarray, k: int) -> np.ndarray:
+    """Per pair, its render keypoint's k-th nearest tile descriptor distance where that can
+    decide ``d <= kth + 1e-6``, else a bound that decides it the same way: the k-th among the
+    first columns is no nearer than among all, so a pair farther than that fails either way,
+    and only the rows of the pairs left (the few true ones) need the full row."""
+    assert knn.similarity is not None
+    rows, inverse = np.unique(q, return_inverse=True)
+    kth = kth_distance(knn.similarity, rows, k, columns=max(4 * k, 256))[inverse]
+    maybe = np.flatnonzero(d <= kth + 1e-6)
+    if len(maybe):
+        rows, inverse = np.unique(q[maybe], return_inverse=True)
+        kth[maybe] = kth_distance(knn.similarity, rows, k)[inverse]
+    return kth
 
 
 class TileFeatureCache:
