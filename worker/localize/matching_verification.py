@@ -12,6 +12,7 @@ from __future__ import annotations
 from collections import OrderedDict
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from itertools import chain
 
 import cv2
 import numpy as np
@@ -246,10 +247,11 @@ def _guided_pairs(a: LocalFeatures, b: LocalFeatures, sim: np.ndarray,
     empty = np.zeros(0, np.int64)
     proj = a.keypoints.astype(np.float64) @ sim[:, :2].T + sim[:, 2]
     near = cKDTree(b.keypoints).query_ball_point(proj, config.ransac_px)
-    q = np.repeat(np.arange(len(near)), [len(n) for n in near])
+    counts = np.fromiter(map(len, near), np.int64, len(near))
+    q = np.repeat(np.arange(len(near)), counts)
     if not len(q):
         return empty, empty
-    t = np.concatenate([np.asarray(n, np.int64) for n in near])
+    t = np.fromiter(chain.from_iterable(near), np.int64, len(q))  # one array, not one per kp
     d = np.linalg.norm(a.descriptors[q] - b.descriptors[t], axis=1)
     ok = d <= _kth_nearest(knn, q, d, min(config.guided_k, len(b.keypoints))) + 1e-6
     q, t, d = q[ok], t[ok], d[ok]
