@@ -73,8 +73,8 @@ def kth_distance(sim: np.ndarray, rows: np.ndarray, k: int,
     ``columns`` (>= k), among the first that many tile descriptors only: an upper bound.
 
     Guided matching needs it only for the render keypoints near a predicted tile keypoint,
-    so the full kNN can keep two neighbours (the one-pass kernel costs ~1.6x more at k = 10,
-    bench/matching_speed.py)."""
+    so the full kNN can keep two neighbours (product and kernel 7.4 ms at k = 10 against 4.2 ms
+    at k = 2 for 1398 x 1343 keypoints, bench/matching_speed.py)."""
     sub = np.ascontiguousarray(sim[rows] if columns is None else sim[rows, :columns], np.float32)
     if not len(sub):
         return np.zeros(0, np.float32)
