@@ -109,6 +109,9 @@ def _isa() -> str:
 def _threads() -> int:
     import numba
 
+    from worker.splat._jit import threading_layer
+
+    threading_layer()  # before numba's pool starts, or it starts with numba's default layer
     return int(numba.get_num_threads())
 
 
