@@ -32,6 +32,7 @@ demo: $(STAMP)
 bench: $(STAMP)
 	$(BIN)/python bench/raster.py
 	$(BIN)/python bench/train.py
+	$(BIN)/python bench/train_kernels.py --layers workqueue tbb
 	$(BIN)/python bench/reconstruct.py
 	$(BIN)/python bench/descriptors.py
 	$(BIN)/python bench/gallery.py throughput
