@@ -48,6 +48,7 @@ VARIANTS = {
     "upsampled-f2048": SfMConfig(sift="colmap", max_num_features=2048),
     "native-peak0015": SfMConfig(sift="colmap-native", sift_peak_threshold=0.0015),
     "opencv": SfMConfig(sift="opencv"),
+    "orient1": SfMConfig(sift_max_orientations=1),
     # Which pairs are matched: all, the sequence's neighbours, or those a coarse match of each
     # image's largest features predicts to overlap (worker/sfm_pairs.py), with k partners each.
     "exhaustive": SfMConfig(matcher="exhaustive"),

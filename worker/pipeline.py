@@ -87,7 +87,7 @@ def localize_scene(
     stamp = stamp_of(images_dir, cfg, sfm_cfg, device)
     with EarlyDroneFeatures(run, extractor) as early:
         record, model, images = reconstruct(run, Path(images_dir), stamp, sfm_cfg,
-                                            on_ingested=early.start)
+                                            beside_mapping=early.start)
         query, drone_mean = drone_features(run, extractor, images, early)
     if record is None:  # no scene: the drone images are all the evidence (paper §III-A.1)
         return retrieve_from_drone_images(run, tiles, query, drone_mean)

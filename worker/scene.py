@@ -144,23 +144,25 @@ def reconstruct_scene(
     sfm_cfg: SfMConfig | None = None,
     plane_cfg: PlaneConfig | None = None,
     camera_cfg: VirtualCameraConfig | None = None,
-    on_ingested: Callable[[list[Path]], object] | None = None,
+    beside_mapping: Callable[[list[Path]], object] | None = None,
 ) -> SceneRecord:
     """Stage chain ingest -> SfM -> ground plane -> T_0, saved under ``job_dir``.
 
-    ``on_ingested(images)`` is told the working images before SfM starts (work that needs only
-    the images can run beside it). Raises :class:`worker.ingest.IngestError` or
-    :class:`worker.sfm.SfMFailure` (the caller's cue for the single-image fallback)."""
+    ``beside_mapping(images)`` is told the working images when SfM's mapping starts (work
+    that needs only the images can run beside it: extraction and matching keep both cores
+    busy, mapping mostly one; not called where SfM fails before it). Raises
+    :class:`worker.ingest.IngestError` or :class:`worker.sfm.SfMFailure` (the caller's cue for
+    the single-image fallback)."""
     job_dir = Path(job_dir)
     log.info("reconstruct %s into %s", source, job_dir)
     ing: IngestResult = ingest_images(source, job_dir, ingest_cfg)
-    if on_ingested is not None:
-        on_ingested(list(ing.images))
     sfm_cfg = sfm_cfg or SfMConfig()
     if not ing.uniform_size and sfm_cfg.single_camera:
         log.warning("images differ in size: one camera per image instead of a shared one")
         sfm_cfg = replace(sfm_cfg, single_camera=False)
-    res = run_sfm(ing.image_dir, job_dir / "sfm", sfm_cfg, [p.name for p in ing.images])
+    images = list(ing.images)
+    res = run_sfm(ing.image_dir, job_dir / "sfm", sfm_cfg, [p.name for p in images],
+                  on_mapping=None if beside_mapping is None else lambda: beside_mapping(images))
     xyz, rgb = export_points(res.reconstruction)
     views = export_views(res.reconstruction, ing.image_dir)
     centers = np.array([v.center for v in views])

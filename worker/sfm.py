@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import shutil
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -70,6 +71,8 @@ class SfMConfig:
     # "opencv" (OpenCV's, also upsampled: extraction ~3x faster, SfM ~25 % at 512 px, and 4-20 %
     # fewer true-tile inliers on those buildings; bench/README.md "SfM").
     sift: Literal["colmap", "colmap-native", "opencv"] = DEFAULTS["sfm_sift"]
+    # Descriptors per keypoint, one per dominant gradient orientation (COLMAP's SIFT option).
+    sift_max_orientations: int = 2
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map
     # anew). On CPU guided matching is a brute-force pass per pair: at 512 px (8192 features)
@@ -147,9 +150,12 @@ def run_sfm(
     work_dir: Path,
     cfg: SfMConfig | None = None,
     image_names: list[str] | None = None,
+    on_mapping: Callable[[], object] | None = None,
 ) -> SfMResult:
     """Stage function: reconstruct the images in ``image_dir`` (all, or ``image_names`` in
-    sequence order) into ``work_dir/{database.db, sparse/}``; returns the largest model."""
+    sequence order) into ``work_dir/{database.db, sparse/}``; returns the largest model.
+    ``on_mapping()`` is called once, as COLMAP's incremental mapping first starts: extraction
+    and matching keep both cores busy, mapping mostly one (work can run beside it)."""
     import pycolmap
 
     cfg = cfg or SfMConfig()
@@ -157,13 +163,14 @@ def run_sfm(
     previous = pycolmap.logging.minloglevel
     pycolmap.logging.minloglevel = cfg.colmap_log_level
     try:
-        return _run_sfm(pycolmap, Path(image_dir), Path(work_dir), cfg, image_names)
+        return _run_sfm(pycolmap, Path(image_dir), Path(work_dir), cfg, image_names, on_mapping)
     finally:
         pycolmap.logging.minloglevel = previous
 
 
 def _run_sfm(
-    pycolmap: object, image_dir: Path, work_dir: Path, cfg: SfMConfig, image_names: list[str] | None
+    pycolmap: object, image_dir: Path, work_dir: Path, cfg: SfMConfig,
+    image_names: list[str] | None, on_mapping: Callable[[], object] | None = None,
 ) -> SfMResult:
     t0 = time.perf_counter()
     names = image_names or [p.name for p in image_files(image_dir)]
@@ -175,8 +182,12 @@ def _run_sfm(
     db, sparse = _fresh_workspace(work_dir)
     octave = 0 if cfg.sift == "colmap-native" else -1
     _extract(pycolmap, db, image_dir, names, cfg, octave)
+    hook = [on_mapping]
+
     def match_and_map(guided: bool, matcher: str) -> tuple[str, int, Any]:
         matcher = _match(pycolmap, db, cfg, guided, matcher)
+        if (call := hook.pop() if hook else None) is not None:  # once, not again on a retry
+            call()
         models = _map(pycolmap, db, image_dir, sparse, len(names), cfg)
         return (matcher, *max(models.items(), key=lambda kv: kv[1].num_reg_images()))
 
@@ -241,6 +252,7 @@ def _extract(pycolmap: Any, db: Path, image_dir: Path, names: list[str], cfg: Sf
     extraction.sift.max_num_features = cfg.max_num_features
     extraction.sift.peak_threshold = cfg.sift_peak_threshold
     extraction.sift.first_octave = octave
+    extraction.sift.max_num_orientations = cfg.sift_max_orientations
     if cfg.sift == "opencv":  # COLMAP registers the images from thumbnails, at their full size
         extraction.max_image_size = 32
     pycolmap.extract_features(

@@ -121,6 +121,19 @@ def test_unrelated_images_fail_with_a_reason(tmp_path: Path) -> None:
     assert e.value.reason
 
 
+def test_no_mapping_hook_where_sfm_fails_before_mapping(tmp_path: Path) -> None:
+    import cv2
+
+    d = tmp_path / "two"
+    d.mkdir()
+    for k in range(2):
+        cv2.imwrite(str(d / f"{k}.png"), np.full((64, 64, 3), 40 * k, np.uint8))
+    calls: list[int] = []
+    with pytest.raises(SfMFailure, match="needs >= 3"):
+        run_sfm(d, tmp_path / "sfm", SfMConfig(), on_mapping=lambda: calls.append(1))
+    assert calls == []
+
+
 @pytest.mark.slow
 def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
                                                                   tmp_path: Path) -> None:
@@ -133,9 +146,19 @@ def test_guided_matching_is_retried_only_when_a_view_is_left_out(synth_scene,
     rng = np.random.default_rng(0)
     cv2.imwrite(str(d / "zz_noise.png"),
                 cv2.resize(rng.integers(0, 255, (32, 32, 3), dtype=np.uint8), (256, 256)))
-    retried = run_sfm(d, tmp_path / "b", SfMConfig())
+    seen: list[tuple[int, list[Path]]] = []
+
+    def at_mapping() -> None:  # what the hook sees: matches in the database, no model yet
+        import pycolmap
+
+        db = pycolmap.Database.open(tmp_path / "b" / "database.db")
+        seen.append((db.num_matches(), sorted((tmp_path / "b" / "sparse").iterdir())))
+        db.close()
+
+    retried = run_sfm(d, tmp_path / "b", SfMConfig(), on_mapping=at_mapping)
     # After predicted pairs the retry matches all of them, guided.
     assert retried.matcher == "exhaustive guided" and retried.registered == 8
+    assert len(seen) == 1 and seen[0][0] > 0 and seen[0][1] == []  # once, before the first map
     never = run_sfm(d, tmp_path / "c", SfMConfig(guided_matching="never"))
     assert never.matcher == "overlap" and never.registered == 8
     exhaustive = run_sfm(d, tmp_path / "d", SfMConfig(matcher="exhaustive"))

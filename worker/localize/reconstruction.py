@@ -33,12 +33,13 @@ UNBOUNDED_GAUSSIANS = 2**62  # the trainer's cap when splat_max_gaussians is 0 (
 
 def reconstruct(
     run: Run, images_dir: Path, stamp: dict[str, Any], sfm_cfg: SfMConfig,
-    on_ingested: Callable[[list[Path]], object] | None = None,
+    beside_mapping: Callable[[list[Path]], object] | None = None,
 ) -> tuple[SceneRecord | None, GaussianModel | None, list[Path]]:
     """Stage 1 (ingest → SfM → ground plane → T_0, Eq. 7): the scene record, the splats of an
     earlier identical run, and the working images. Without a scene (modes ``single`` /
     ``mean``, or a reconstruction that failed) the record is None and only the images remain.
-    ``on_ingested``: told the working images before SfM runs on them.
+    ``beside_mapping``: told the working images as SfM's mapping starts (not where SfM
+    fails before it, nor when the reconstruction is reused).
     """
     cfg, recon_dir = run.cfg, run.work_dir / "recon"
     ingest_cfg = IngestConfig(n_views=cfg.views, max_size=cfg.work_size)
@@ -59,7 +60,7 @@ def reconstruct(
     if run.plan.reconstructs and record is None:
         (recon_dir / STAMP_NAME).unlink(missing_ok=True)  # what follows replaces that run
         record = _reconstruct_or_fall_back(images_dir, recon_dir, ingest_cfg, sfm_cfg, run.notes,
-                                           on_ingested)
+                                           beside_mapping)
     try:
         images = ([v.path for v in record.views] if record is not None
                   else ingest_images(images_dir, recon_dir, ingest_cfg).images)
@@ -72,13 +73,13 @@ def reconstruct(
 
 def _reconstruct_or_fall_back(
     images_dir: Path, recon_dir: Path, ingest_cfg: IngestConfig, sfm_cfg: SfMConfig,
-    notes: list[str], on_ingested: Callable[[list[Path]], object] | None = None,
+    notes: list[str], beside_mapping: Callable[[list[Path]], object] | None = None,
 ) -> SceneRecord | None:
     """The scene record, or None with a note when the scene cannot be reconstructed (SfM, the
     ground plane or the virtual camera failed): the paper's single-image path takes over."""
     try:
         return reconstruct_scene(images_dir, recon_dir, ingest_cfg, sfm_cfg,
-                                 on_ingested=on_ingested)
+                                 beside_mapping=beside_mapping)
     except ReconstructionError as exc:
         what = "SfM" if isinstance(exc, SfMFailure) else type(exc).__name__
         notes.append(f"{what} failed ({exc}); retrieval from the drone images alone")

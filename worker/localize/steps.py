@@ -73,10 +73,11 @@ def drone_features(run: Run, extractor: Extractor, images: list[Path],
 
 
 class EarlyDroneFeatures:
-    """The drone images' global features extracted in a thread while SfM runs on them: COLMAP
-    and the extractors' OpenCV / torch kernels release the GIL, and SfM's mapping leaves a core
-    idle. ``start`` is the ``on_ingested`` hook of the reconstruction; ``rows`` picks the
-    images SfM registered. A context manager: leaving it waits for the thread."""
+    """The drone images' global features extracted in a thread while SfM maps: COLMAP and the
+    extractors' OpenCV / torch kernels release the GIL, and mapping leaves a core idle, where
+    SfM's extraction and matching did not (bench/README.md "Drone features beside mapping").
+    ``start`` is the reconstruction's ``beside_mapping`` hook; ``rows`` picks the images SfM
+    registered. A context manager: leaving it waits for the thread."""
 
     def __init__(self, run: Run, extractor: Extractor) -> None:
         self.run, self.extractor = run, extractor
