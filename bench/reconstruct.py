@@ -22,7 +22,8 @@ import numpy as np
 
 from worker.ground_plane import fit_ground_plane
 from worker.ingest import IngestConfig, ingest_images
-from worker.sfm import SfMConfig, SfMFailure, align_similarity, run_sfm
+from worker.sfm import SfMConfig, SfMFailure, run_sfm
+from worker.sfm_model import align_similarity
 from worker.synth import SynthConfig, make_dataset
 from worker.virtual_camera import fit_virtual_camera
 

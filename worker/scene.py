@@ -27,7 +27,8 @@ import numpy as np
 
 from worker.ground_plane import GroundPlane, PlaneConfig, fit_ground_plane
 from worker.ingest import IngestConfig, IngestResult, ingest_images
-from worker.sfm import CameraView, SfMConfig, export_points, export_views, run_sfm
+from worker.sfm import SfMConfig, run_sfm
+from worker.sfm_model import CameraView, export_points, export_views
 from worker.virtual_camera import VirtualCamera, VirtualCameraConfig, fit_virtual_camera
 
 log = logging.getLogger(__name__)

@@ -12,7 +12,8 @@ import pytest
 
 from worker.ingest import IngestConfig
 from worker.scene import SceneRecord, reconstruct_scene
-from worker.sfm import SfMConfig, SfMFailure, align_similarity, run_sfm
+from worker.sfm import SfMConfig, SfMFailure, run_sfm
+from worker.sfm_model import align_similarity
 from worker.synth import SynthConfig, make_dataset
 
 MAX_EMPTY_FRACTION = 0.25  # of the Eq. 7 grid cells inside the chosen footprint
