@@ -73,7 +73,7 @@ class SfMConfig:
     # fewer true-tile inliers on those buildings; bench/README.md "SfM").
     sift: Literal["colmap", "colmap-native", "opencv"] = DEFAULTS["sfm_sift"]
     # Descriptors per keypoint, one per dominant gradient orientation (COLMAP's SIFT option).
-    # 1: SfM 12-14 % faster, 15-16 % fewer 3-D points (bench/README.md "SfM"); kept at 2.
+    # 1: SfM 8-15 % faster, 15-16 % fewer 3-D points (bench/README.md "SfM"); kept at 2.
     sift_max_orientations: int = 2
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map

@@ -77,3 +77,14 @@ def test_the_layer_changes_the_speed_not_the_model(tmp_path: Path) -> None:
         assert out.returncode == 0, out.stderr
         models.append(path.read_bytes())
     assert models[0] == models[1]
+
+
+def test_workqueue_where_numba_cannot_start_tbb() -> None:
+    """TBB asked for but not loaded (as where its library is missing or too old): numba's
+    launch fails and the layer falls back instead of every parallel kernel raising."""
+    import ctypes.util
+
+    got = _layers("import worker.splat._jit as j; j._preload_tbb = lambda: True")
+    assert got[0] == got[1]  # the layer reported is the one numba ran on
+    if ctypes.util.find_library("tbb") is None:  # the loader alone cannot find TBB here
+        assert got == ["workqueue", "workqueue"]
