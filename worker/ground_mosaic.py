@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from worker import _mosaic_kernels as _kernels
 from worker.render_types import Render
 from worker.surface import SplatSurface
 from worker.virtual_camera import VirtualCamera
@@ -65,35 +66,31 @@ class GroundMosaic:
         plane = np.array([[du[0], dv[0], origin[0]], [du[1], dv[1], origin[1]], [0, 0, 0],
                           [0, 0, 1.0]])  # fmt: skip
         world_from_pixel = np.linalg.inv(frame) @ plane  # 4x3
-        ii, jj = np.meshgrid(np.arange(s, dtype=np.float32), np.arange(s, dtype=np.float32))
         ground_px = camera.extent_w / s  # scene units per mosaic pixel
         acc = np.zeros((s, s, 3), np.float32)
         wsum = np.zeros((s, s), np.float32)
+        wgt = np.empty((s, s), np.float32)
+        res = np.empty(s * s, np.float64)  # the image resolution at the pixels each view covers
+        coeffs = np.empty(13, np.float64)
         for view, pyramid in zip(self.views, self._pyramids, strict=True):
             K = np.asarray(view.K, float)
             cam = np.asarray(view.viewmat, float)[:3] @ world_from_pixel  # camera xyz of (i,j,1)
             H = K @ cam  # a homography: mosaic pixel -> image pixel
-            z = cam[2, 0] * ii + cam[2, 1] * jj + cam[2, 2]  # depth along the optical axis
-            front = z > 1e-9
-            if not front.any():
-                continue
             # Image pixels per ground unit: focal / depth, times how squarely the ray meets the
             # plane (camera height over the plane / ray length).
             centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
             c_scene = frame[:3, :3] @ centre + frame[:3, 3]
-            x = plane[0, 0] * ii + plane[0, 1] * jj + plane[0, 2] - c_scene[0]
-            y = plane[1, 0] * ii + plane[1, 1] * jj + plane[1, 2] - c_scene[1]
-            ray = np.sqrt(x * x + y * y + c_scene[2] ** 2)
-            res = np.where(front, K[0, 0] * c_scene[2] / (np.where(front, z, 1) * ray), 0)
             h, w = view.image.shape[:2]
-            inside = cv2.warpPerspective(
+            footprint = cv2.warpPerspective(
                 np.ones((h, w), np.uint8), H, (s, s),
                 flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
-            ).astype(bool) & front & (res > 0)  # fmt: skip
-            if not inside.any():
+            )  # fmt: skip
+            coeffs[:] = (*cam[2], *plane[0], *plane[1], *c_scene, K[0, 0] * c_scene[2])
+            n = _kernels.view_resolution(coeffs, footprint, ground_px, res, wgt)
+            if not n:
                 continue
             # The pyramid level whose pixel is about one mosaic pixel here (no aliasing).
-            level_px = float(np.median(res[inside])) * ground_px
+            level_px = float(np.median(res[:n])) * ground_px
             level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(pyramid) - 1))
             scale = 0.5**level
             to_level = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5],
@@ -103,10 +100,8 @@ class GroundMosaic:
                 flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
             )  # fmt: skip
             # In image px per mosaic px (order 1), so the power neither overflows nor vanishes.
-            wgt = np.where(inside, np.clip(res * ground_px, 1e-3, 1e3), 0.0).astype(np.float32)
-            wgt **= self.sharpness
-            acc += colour.astype(np.float32) * wgt[..., None]
-            wsum += wgt
+            wgt **= self.sharpness  # numpy's power, as before the kernels
+            _kernels.accumulate(colour, wgt, acc, wsum)
         mask = wsum > 0
         out = np.zeros((s, s, 3), np.float32)
         out[mask] = acc[mask] / wsum[mask, None]
