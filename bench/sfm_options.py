@@ -49,6 +49,8 @@ VARIANTS = {
     "native-peak0015": SfMConfig(sift="colmap-native", sift_peak_threshold=0.0015),
     "opencv": SfMConfig(sift="opencv"),
     "orient1": SfMConfig(sift_max_orientations=1),
+    # the defaults before stop 39: two orientations per keypoint, COLMAP's global BA ratio
+    "orient2-ba1.1": SfMConfig(sift_max_orientations=2, ba_global_ratio=1.1),
     # Which pairs are matched: all, the sequence's neighbours, or those a coarse match of each
     # image's largest features predicts to overlap (worker/sfm_pairs.py), with k partners each.
     "exhaustive": SfMConfig(matcher="exhaustive"),

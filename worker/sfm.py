@@ -73,8 +73,13 @@ class SfMConfig:
     # fewer true-tile inliers on those buildings; bench/README.md "SfM").
     sift: Literal["colmap", "colmap-native", "opencv"] = DEFAULTS["sfm_sift"]
     # Descriptors per keypoint, one per dominant gradient orientation (COLMAP's SIFT option).
-    # 1: SfM 8-15 % faster, 15-16 % fewer 3-D points (bench/README.md "SfM"); kept at 2.
-    sift_max_orientations: int = 2
+    # 1 (with ba_global_ratio 1.4): SfM 5-20 % faster on the real University-1652 buildings,
+    # 15 % fewer 3-D points and the same true-tile inliers over two rounds (bench/README.md
+    # "SfM"); COLMAP's default is 2.
+    sift_max_orientations: int = 1
+    # COLMAP's incremental mapper runs a global bundle adjustment each time the model grew by
+    # this factor in images or in points (its default 1.1); the last one runs regardless.
+    ba_global_ratio: float = 1.4
     # Re-match along the verified two-view geometry: "always", "never", or "retry" (match
     # unguided, and only if that model leaves a view unregistered match again guided and map
     # anew). On CPU guided matching is a brute-force pass per pair: at 512 px (8192 features)
@@ -304,6 +309,8 @@ def _map(pycolmap: Any, db: Path, image_dir: Path, sparse: Path, n_images: int,
     opts.mapper.init_min_tri_angle = cfg.init_min_tri_angle_deg
     opts.mapper.abs_pose_min_num_inliers = cfg.abs_pose_min_num_inliers
     opts.multiple_models = True
+    opts.ba_global_frames_ratio = cfg.ba_global_ratio
+    opts.ba_global_points_ratio = cfg.ba_global_ratio
     try:
         models = pycolmap.incremental_mapping(db, image_dir, sparse, options=opts)
     except Exception as exc:  # COLMAP raises plain runtime errors on degenerate input
