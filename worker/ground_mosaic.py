@@ -17,7 +17,7 @@ that SIFT would take for structure. Occlusion by buildings is not modelled (no d
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 
 import cv2
@@ -58,55 +58,22 @@ class GroundMosaic:
         if self.surface is not None:
             return self._render_on_surface(camera, self.surface)
         s = self.size
-        frame = np.asarray(camera.frame, float)
-        # Mosaic pixel (i, j) (centre at +0.5) -> homogeneous world point on the plane z = 0.
-        origin = camera.pixel_to_plane(np.array([[0.5, 0.5]]), s, s)[0]
-        du = camera.pixel_to_plane(np.array([[1.5, 0.5]]), s, s)[0] - origin
-        dv = camera.pixel_to_plane(np.array([[0.5, 1.5]]), s, s)[0] - origin
-        plane = np.array([[du[0], dv[0], origin[0]], [du[1], dv[1], origin[1]], [0, 0, 0],
-                          [0, 0, 1.0]])  # fmt: skip
-        world_from_pixel = np.linalg.inv(frame) @ plane  # 4x3
         ground_px = camera.extent_w / s  # scene units per mosaic pixel
         acc = np.zeros((s, s, 3), np.float32)
         wsum = np.zeros((s, s), np.float32)
         wgt = np.empty((s, s), np.float32)
         res = np.empty(s * s, np.float64)  # the image resolution at the pixels each view covers
         coeffs = np.empty(13, np.float64)
-        for view, pyramid in zip(self.views, self._pyramids, strict=True):
-            K = np.asarray(view.K, float)
-            cam = np.asarray(view.viewmat, float)[:3] @ world_from_pixel  # camera xyz of (i,j,1)
-            H = K @ cam  # a homography: mosaic pixel -> image pixel
-            # Image pixels per ground unit: focal / depth, times how squarely the ray meets the
-            # plane (camera height over the plane / ray length).
-            centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
-            c_scene = frame[:3, :3] @ centre + frame[:3, 3]
-            h, w = view.image.shape[:2]
-            footprint = cv2.warpPerspective(
-                np.ones((h, w), np.uint8), H, (s, s),
-                flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
-            )  # fmt: skip
-            coeffs[:] = (*cam[2], *plane[0], *plane[1], *c_scene, K[0, 0] * c_scene[2])
-            n = _kernels.view_resolution(coeffs, footprint, ground_px, res, wgt)
+        plane = _pixel_plane(camera, s)
+        for v in _plane_views(self, camera, plane):
+            coeffs[:] = (*v.cam[2], *plane[0], *plane[1], *v.c_scene, v.K[0, 0] * v.c_scene[2])
+            n = _kernels.view_resolution(coeffs, v.footprint, ground_px, res, wgt)
             if not n:
                 continue
-            # The pyramid level whose pixel is about one mosaic pixel here (no aliasing).
-            level_px = float(np.median(res[:n])) * ground_px
-            level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(pyramid) - 1))
-            scale = 0.5**level
-            to_level = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5],
-                                 [0, 0, 1]])  # fmt: skip
-            colour = cv2.warpPerspective(
-                pyramid[level], to_level @ H, (s, s),
-                flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
-            )  # fmt: skip
-            # In image px per mosaic px (order 1), so the power neither overflows nor vanishes.
+            colour = _level_colour(v, float(np.median(res[:n])) * ground_px, s)
             wgt **= self.sharpness  # numpy's power, as before the kernels
             _kernels.accumulate(colour, wgt, acc, wsum)
-        mask = wsum > 0
-        out = np.zeros((s, s, 3), np.float32)
-        out[mask] = acc[mask] / wsum[mask, None]
-        return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask, "mosaic")
-
+        return _blend(acc, wsum)
 
     def _render_on_surface(self, camera: VirtualCamera, surface: SplatSurface) -> Render:
         """Each pixel is the splats' surface point under it, coloured by the views that see it
@@ -162,6 +129,97 @@ class GroundMosaic:
         img = np.clip(out + 0.5, 0, 255).astype(np.uint8).reshape(s, s, 3)
         return Render(img, mask.reshape(s, s), "mosaic")
 
+
+def render_reference(mosaic: GroundMosaic, camera: VirtualCamera) -> Render:
+    """``mosaic.render(camera)`` on the ground plane in numpy alone, as it was computed before
+    the kernels (worker/_mosaic_kernels.py): their specification, which they equal to the bit
+    (tests/localize/test_ground_mosaic.py; bench/mosaic.py times both)."""
+    s = mosaic.size
+    ii, jj = np.meshgrid(np.arange(s, dtype=np.float32), np.arange(s, dtype=np.float32))
+    ground_px = camera.extent_w / s
+    acc = np.zeros((s, s, 3), np.float32)
+    wsum = np.zeros((s, s), np.float32)
+    plane = _pixel_plane(camera, s)
+    for v in _plane_views(mosaic, camera, plane):
+        cam, c_scene = v.cam, v.c_scene
+        z = cam[2, 0] * ii + cam[2, 1] * jj + cam[2, 2]  # depth along the optical axis
+        front = z > 1e-9
+        # Image pixels per ground unit: focal / depth, times how squarely the ray meets the
+        # plane (camera height over the plane / ray length).
+        x = plane[0, 0] * ii + plane[0, 1] * jj + plane[0, 2] - c_scene[0]
+        y = plane[1, 0] * ii + plane[1, 1] * jj + plane[1, 2] - c_scene[1]
+        ray = np.sqrt(x * x + y * y + c_scene[2] ** 2)
+        res = np.where(front, v.K[0, 0] * c_scene[2] / (np.where(front, z, 1) * ray), 0)
+        inside = v.footprint.astype(bool) & front & (res > 0)
+        if not inside.any():
+            continue
+        colour = _level_colour(v, float(np.median(res[inside])) * ground_px, s)
+        # In image px per mosaic px (order 1), so the power neither overflows nor vanishes.
+        wgt = np.where(inside, np.clip(res * ground_px, 1e-3, 1e3), 0.0).astype(np.float32)
+        wgt **= mosaic.sharpness
+        acc += colour.astype(np.float32) * wgt[..., None]
+        wsum += wgt
+    return _blend(acc, wsum)
+
+
+@dataclass(frozen=True)
+class _PlaneView:
+    """One registered view as the plane mosaic uses it at one virtual camera."""
+
+    pyramid: list[np.ndarray]
+    K: np.ndarray
+    cam: np.ndarray  # 3x3: camera xyz of mosaic pixel (i, j, 1)
+    H: np.ndarray  # 3x3 homography: mosaic pixel -> image pixel
+    c_scene: np.ndarray  # the camera centre in the scene frame
+    footprint: np.ndarray  # [S, S] uint8: 1 where the image lands
+
+
+def _pixel_plane(camera: VirtualCamera, s: int) -> np.ndarray:
+    """4x3: mosaic pixel (i, j, 1) (centre at +0.5) -> homogeneous scene point on z = 0."""
+    origin = camera.pixel_to_plane(np.array([[0.5, 0.5]]), s, s)[0]
+    du = camera.pixel_to_plane(np.array([[1.5, 0.5]]), s, s)[0] - origin
+    dv = camera.pixel_to_plane(np.array([[0.5, 1.5]]), s, s)[0] - origin
+    return np.array([[du[0], dv[0], origin[0]], [du[1], dv[1], origin[1]], [0, 0, 0],
+                     [0, 0, 1.0]])  # fmt: skip
+
+
+def _plane_views(mosaic: GroundMosaic, camera: VirtualCamera,
+                 plane: np.ndarray) -> Iterator[_PlaneView]:
+    s = mosaic.size
+    frame = np.asarray(camera.frame, float)
+    world_from_pixel = np.linalg.inv(frame) @ plane  # 4x3
+    for view, pyramid in zip(mosaic.views, mosaic._pyramids, strict=True):
+        K = np.asarray(view.K, float)
+        cam = np.asarray(view.viewmat, float)[:3] @ world_from_pixel
+        H = K @ cam
+        centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
+        h, w = view.image.shape[:2]
+        footprint = cv2.warpPerspective(
+            np.ones((h, w), np.uint8), H, (s, s),
+            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
+        )  # fmt: skip
+        yield _PlaneView(pyramid, K, cam, H, frame[:3, :3] @ centre + frame[:3, 3], footprint)
+
+
+def _level_colour(v: _PlaneView, level_px: float, s: int) -> np.ndarray:
+    """The view warped into the mosaic from the pyramid level whose pixel is about one mosaic
+    pixel (``level_px``: image pixels per mosaic pixel, the median over the view): no
+    aliasing."""
+    level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(v.pyramid) - 1))
+    scale = 0.5**level
+    to_level = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5],
+                         [0, 0, 1]])  # fmt: skip
+    return cv2.warpPerspective(
+        v.pyramid[level], to_level @ v.H, (s, s),
+        flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
+    )  # fmt: skip
+
+
+def _blend(acc: np.ndarray, wsum: np.ndarray) -> Render:
+    mask = wsum > 0
+    out = np.zeros(acc.shape, np.float32)
+    out[mask] = acc[mask] / wsum[mask, None]
+    return Render(np.clip(out + 0.5, 0, 255).astype(np.uint8), mask, "mosaic")
 
 def _pyramid(image: np.ndarray, levels: int = 5) -> list[np.ndarray]:
     out = [np.ascontiguousarray(image)]

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from worker.ground_mosaic import GroundMosaic, MosaicView
+from worker.ground_mosaic import GroundMosaic, MosaicView, render_reference
 from worker.virtual_camera import VirtualCamera
 
 TEX = 512  # texture pixels across the ground square [-1, 1]^2 (world z = 0)
@@ -84,61 +84,6 @@ def test_mosaic_needs_a_view() -> None:
         GroundMosaic([], 64)
 
 
-def _numpy_render(mosaic: GroundMosaic, camera: VirtualCamera) -> tuple[np.ndarray, np.ndarray]:
-    """The mosaic as numpy computed it before the kernels (worker/_mosaic_kernels.py): the
-    reference they must equal to the bit."""
-    s = mosaic.size
-    frame = np.asarray(camera.frame, float)
-    origin = camera.pixel_to_plane(np.array([[0.5, 0.5]]), s, s)[0]
-    du = camera.pixel_to_plane(np.array([[1.5, 0.5]]), s, s)[0] - origin
-    dv = camera.pixel_to_plane(np.array([[0.5, 1.5]]), s, s)[0] - origin
-    plane = np.array([[du[0], dv[0], origin[0]], [du[1], dv[1], origin[1]], [0, 0, 0],
-                      [0, 0, 1.0]])
-    world_from_pixel = np.linalg.inv(frame) @ plane
-    ii, jj = np.meshgrid(np.arange(s, dtype=np.float32), np.arange(s, dtype=np.float32))
-    ground_px = camera.extent_w / s
-    acc = np.zeros((s, s, 3), np.float32)
-    wsum = np.zeros((s, s), np.float32)
-    for view, pyramid in zip(mosaic.views, mosaic._pyramids, strict=True):
-        K = np.asarray(view.K, float)
-        cam = np.asarray(view.viewmat, float)[:3] @ world_from_pixel
-        H = K @ cam
-        z = cam[2, 0] * ii + cam[2, 1] * jj + cam[2, 2]
-        front = z > 1e-9
-        if not front.any():
-            continue
-        centre = -view.viewmat[:3, :3].T @ view.viewmat[:3, 3]
-        c_scene = frame[:3, :3] @ centre + frame[:3, 3]
-        x = plane[0, 0] * ii + plane[0, 1] * jj + plane[0, 2] - c_scene[0]
-        y = plane[1, 0] * ii + plane[1, 1] * jj + plane[1, 2] - c_scene[1]
-        ray = np.sqrt(x * x + y * y + c_scene[2] ** 2)
-        res = np.where(front, K[0, 0] * c_scene[2] / (np.where(front, z, 1) * ray), 0)
-        h, w = view.image.shape[:2]
-        inside = cv2.warpPerspective(
-            np.ones((h, w), np.uint8), H, (s, s),
-            flags=cv2.INTER_NEAREST | cv2.WARP_INVERSE_MAP, borderValue=0,
-        ).astype(bool) & front & (res > 0)
-        if not inside.any():
-            continue
-        level_px = float(np.median(res[inside])) * ground_px
-        level = int(np.clip(np.floor(np.log2(max(level_px, 1.0))), 0, len(pyramid) - 1))
-        scale = 0.5**level
-        to_level = np.array([[scale, 0, 0.5 * scale - 0.5], [0, scale, 0.5 * scale - 0.5],
-                             [0, 0, 1]])
-        colour = cv2.warpPerspective(
-            pyramid[level], to_level @ H, (s, s),
-            flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP, borderMode=cv2.BORDER_REPLICATE,
-        )
-        wgt = np.where(inside, np.clip(res * ground_px, 1e-3, 1e3), 0.0).astype(np.float32)
-        wgt **= mosaic.sharpness
-        acc += colour.astype(np.float32) * wgt[..., None]
-        wsum += wgt
-    mask = wsum > 0
-    out = np.zeros((s, s, 3), np.float32)
-    out[mask] = acc[mask] / wsum[mask, None]
-    return np.clip(out + 0.5, 0, 255).astype(np.uint8), mask
-
-
 @pytest.mark.parametrize("cam", [
     VirtualCamera(np.eye(4), (0.05, -0.1), 0.3, 1.0, 1.0, 3.0),
     VirtualCamera(np.eye(4), (0.0, 0.0), 0.0, 8.0, 8.0, 3.0),  # wider than the photos
@@ -151,7 +96,8 @@ def test_mosaic_kernels_equal_the_numpy_reference(cam: VirtualCamera) -> None:
     views.append(MosaicView(views[0].image, away, views[0].K))  # the plane is behind it
     mosaic = GroundMosaic(views, 96)
     got = mosaic.render(cam)
-    want_image, want_mask = _numpy_render(mosaic, cam)
+    want = render_reference(mosaic, cam)
+    want_image, want_mask = want.image, want.mask
     assert want_mask.any()
     assert np.array_equal(got.mask, want_mask)
     assert np.array_equal(got.image, want_image)
