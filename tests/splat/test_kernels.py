@@ -49,8 +49,9 @@ def test_reduce_isect_sums_each_gaussians_rows_in_their_order_on_any_thread_coun
     try:
         for threads in sorted({1, 2, before}):
             numba.set_num_threads(threads)
-            got = np.zeros((n, 9), np.float32)
-            reduce_isect(ids, g_isect, got)
-            assert np.array_equal(got, want), threads
+            for parts in (1, 2, 3, 7):
+                got = np.zeros((n, 9), np.float32)
+                reduce_isect(ids, g_isect, got, parts)
+                assert np.array_equal(got, want), (threads, parts)
     finally:
         numba.set_num_threads(before)

@@ -20,7 +20,7 @@ import math
 
 import numpy as np
 from llvmlite import ir
-from numba import get_num_threads, njit, prange, types
+from numba import njit, prange, types
 from numba.extending import intrinsic
 
 from worker.numba_cache import ensure_cache_dir
@@ -617,16 +617,16 @@ def raster_bwd(
 
 
 @njit(parallel=True, cache=True)
-def reduce_isect(ids, g_isect, out):
+def reduce_isect(ids, g_isect, out, parts):
     """out[g] += every row of ``g_isect`` that belongs to Gaussian g (out: [N, 6 + D]).
 
     One interleaved row per Gaussian: each scattered add touches one cache line, not five.
-    Each thread owns a range of Gaussians and scans every row in order, so each Gaussian's rows
-    are summed in the serial order: the same sums to the bit on any number of threads.
+    Each of ``parts`` tasks owns a range of Gaussians and scans every row in order, so each
+    Gaussian's rows are summed in the serial order: the same sums to the bit on any number of
+    threads. (``parts`` is an argument: numba cannot cache a kernel that asks for its threads.)
     """
     m = g_isect.shape[1]
     n = out.shape[0]
-    parts = get_num_threads()
     for p in prange(parts):
         lo = n * p // parts
         hi = n * (p + 1) // parts
