@@ -228,6 +228,7 @@ PAPER: dict[str, Any] = {
     # Not in the paper (ours, bench/modes.py --suite); these values are its behaviour.
     "initial": "single",
     "extent_factors": (1.0,),
+    "extent_stop": 0.0,
     "margin": 0.0,
     "centre_window": 0,
     "drone_candidates": False,
@@ -330,6 +331,10 @@ OPTIONS: tuple[Option, ...] = (
            max_items=8,
            help="At T=0 candidates are also verified on renders of these multiples of Eq. "
                 "7's footprint."),
+    Option("extent_stop", "float", 0.0, min=1.0, max=100.0, special={0.0: "every extent"},
+           help="At T=0, match the extents one at a time (Eq. 7's first) and stop once a "
+                "candidate verified with this many times the inliers of the best alignment "
+                "elsewhere."),
     Option("margin", "float", 1.3, min=0.0, max=10.0,
            help="Verified also needs this many times the best other candidate's inliers."),
     Option("centre_window", "float", 0, min=0.05, max=5.0, special={0: "off"},

@@ -345,3 +345,57 @@ def _centre_latlon(v, state, gallery) -> tuple[float, float]:  # type: ignore[no
     px = v.view.plane_to_pixel(state.centre_xy[None], SIZE, SIZE)[0]
     u, w = v.match.similarity[:, :2] @ px + v.match.similarity[:, 2]
     return tile_pixel_to_latlon(float(u), float(w), SIZE, SIZE, ref.lat, ref.lon, ref.extent_m)
+
+
+def _counting_matches(monkeypatch) -> list[int]:  # type: ignore[no-untyped-def]
+    import worker.localize.refinement as refinement
+
+    calls: list[int] = []
+    real = refinement.match_features
+
+    def counted(a, b, config):  # type: ignore[no-untyped-def]
+        calls.append(1)
+        return real(a, b, config)
+
+    monkeypatch.setattr(refinement, "match_features", counted)
+    return calls
+
+
+def _sweep(world, cam: VirtualCamera, stop: float, monkeypatch):  # type: ignore[no-untyped-def]
+    town, _, gallery, extractor = world
+    state = _start(town, extractor, gallery, cam)
+    cfg = RefinementConfig(render_size=SIZE, extent_factors=(1.0, 2.0, 3.0), extent_stop=stop)
+    state.views = wider_views(cam, IdealRenderer(town), cfg.extent_factors)
+    calls = _counting_matches(monkeypatch)
+    checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
+    monkeypatch.undo()
+    return {v.tile_id: v for v in checks}, len(calls)
+
+
+def test_extent_sweep_stops_once_a_tile_verifies_clearly(world, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    _, true_xy, gallery, _ = world
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 4, true_xy[1] - 3), 0.2, EXTENT, EXTENT, 100.0)
+    every, n_every = _sweep(world, cam, 0.0, monkeypatch)
+    swept, n_swept = _sweep(world, cam, 3.0, monkeypatch)
+    assert n_every == 3 * len(gallery.ids) and n_swept == len(gallery.ids)  # one extent of 3
+    for checks in (every, swept):
+        assert checks["true"].verified and checks["true"].camera is not None
+        assert checks["true"].view is not None
+        assert checks["true"].view.extent_w == pytest.approx(EXTENT)
+    assert swept["true"].match.inliers == every["true"].match.inliers
+
+
+def test_extent_sweep_goes_on_until_a_tile_is_clear_then_agrees(world, monkeypatch) -> None:  # type: ignore[no-untyped-def]
+    _, true_xy, gallery, _ = world
+    # The footprint a third of the tile's: its own extent verifies nothing clearly.
+    cam = VirtualCamera(np.eye(4), (true_xy[0] + 8, true_xy[1] - 5), 0.9, EXTENT / 3,
+                        EXTENT / 3, 100.0)  # fmt: skip
+    every, n_every = _sweep(world, cam, 0.0, monkeypatch)
+    # a ratio no tile reaches: every extent is matched, the verdicts as without the sweep
+    swept, n_swept = _sweep(world, cam, 100.0, monkeypatch)
+    assert n_swept == n_every == 3 * len(gallery.ids)
+    assert every["true"].verified
+    for t in every:
+        a, b = every[t], swept[t]
+        assert (a.match.inliers, a.view_index, a.verified, a.reason) == \
+            (b.match.inliers, b.view_index, b.verified, b.reason)

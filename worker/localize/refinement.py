@@ -88,6 +88,9 @@ class RefinementConfig:
     # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
     # multiples of its extent, each tile keeping the one it matches best.
     extent_factors: tuple[float, ...] = DEFAULTS["extent_factors"]
+    # > 0: those extents are matched one at a time (the camera's own first) until a tile
+    # verifies with this many times the best alignment elsewhere (0: every extent).
+    extent_stop: float = DEFAULTS["extent_stop"]
     # A tile verifies when it has >= N_m inliers and, with the tiles whose alignments put the
     # scene at the same ground position, >= margin x the most inliers of any alignment that
     # puts it elsewhere (0: the paper's fixed count alone).
@@ -160,32 +163,66 @@ def verify_candidates(
     cache: TileFeatureCache,
     config: RefinementConfig,
 ) -> list[Verification]:
-    """Matching verification then pose verification of the candidate tiles of ``state``."""
+    """Matching verification then pose verification of the candidate tiles of ``state``.
+
+    Each tile keeps the view it matches best. With ``config.extent_stop`` the views are
+    matched extent by extent (the state's own first) and the sweep ends once a tile verified
+    with ``extent_stop`` times the inliers of any alignment elsewhere."""
     size = config.render_size
-    views = [
-        (cam, extract_local_features(r.image, r.mask, config.matching))
-        for cam, r in state.all_views()
+    all_views = state.all_views()
+    hits = state.candidates(config.top_k)
+    tile_feats = [
+        cache.get(f"{hit.tile_id}@{size}",
+                  lambda tid=hit.tile_id: gallery.tile_features(tid, size, config.matching))
+        for hit in hits
     ]
-    out: list[Verification] = []
-    for hit in state.candidates(config.top_k):
-        tile_feats = cache.get(
-            f"{hit.tile_id}@{size}",
-            lambda tid=hit.tile_id: gallery.tile_features(tid, size, config.matching),
-        )
-        if config.matching.pool_views:
+    if config.matching.pool_views:
+        views = [(cam, extract_local_features(r.image, r.mask, config.matching))
+                 for cam, r in all_views]
+        out = []
+        for hit, tf in zip(hits, tile_feats, strict=True):
             pooled = match_views_pooled([(f, c.pixel_to_plane_affine(size, size))
-                                         for c, f in views], tile_feats, config.matching)
+                                         for c, f in views], tf, config.matching)
             out.append(Verification(hit.tile_id, pooled.result, view=views[pooled.view][0],
                                     view_index=pooled.view))
-            continue
-        best: tuple[MatchResult, int] | None = None
-        for k, (_, feats) in enumerate(views):
-            m = match_features(feats, tile_feats, config.matching)
-            if best is None or m.inliers > best[0].inliers:
-                best = (m, k)
-        assert best is not None
-        out.append(Verification(hit.tile_id, best[0], view=views[best[1]][0],
-                                view_index=best[1]))
+        return _judge(out, state, gallery, config)
+    best: list[tuple[MatchResult, int] | None] = [None] * len(hits)
+    groups = _extent_groups(state) if config.extent_stop else [list(range(len(all_views)))]
+    for g, group in enumerate(groups):
+        feats = [(k, extract_local_features(all_views[k][1].image, all_views[k][1].mask,
+                                            config.matching)) for k in group]
+        for i, tf in enumerate(tile_feats):
+            for k, f in feats:
+                m = match_features(f, tf, config.matching)
+                b = best[i]
+                # the most inliers; on a tie the earlier view, as one pass in view order
+                if b is None or m.inliers > b[0].inliers or (m.inliers == b[0].inliers
+                                                             and k < b[1]):
+                    best[i] = (m, k)
+        out = [Verification(hit.tile_id, b[0], view=all_views[b[1]][0], view_index=b[1])
+               for hit, b in zip(hits, best, strict=True) if b is not None]
+        if g + 1 < len(groups) and _clear_winner(out, state, gallery, config):
+            log.info("extent sweep stopped after %d of %d extents", g + 1, len(groups))
+            break
+    return _judge(out, state, gallery, config)
+
+
+def _extent_groups(state: IterationState) -> list[list[int]]:
+    """The indices into ``state.all_views()`` by extent (a multiple of the state camera's),
+    the state camera's own extent first, then in the order the views come."""
+    ref = max(state.camera.extent_w, 1e-12)
+    groups: dict[float, list[int]] = {}
+    for k, (cam, _) in enumerate(state.all_views()):
+        groups.setdefault(round(cam.extent_w / ref, 6), []).append(k)
+    own = groups.pop(1.0, [])
+    return [g for g in [own, *groups.values()] if g]
+
+
+def _consensus(out: Sequence[Verification], state: IterationState, gallery: TileGallery,
+               config: RefinementConfig) -> tuple[list[str], list[int], list[int]]:
+    """Per verification: why its alignment is implausible ('' if it is not), and, with
+    placements set on each, its backing and its best rival (ground_consensus.support)."""
+    size = config.render_size
     # The scene-centre window (an option a data-set layout may declare) first; then each tile
     # is weighed against the alignments that put the scene elsewhere on the ground, while those
     # that agree with it (neighbour tiles of a grid sharing the scene) back it.
@@ -198,6 +235,25 @@ def verify_candidates(
     )
     for i, v in enumerate(out):
         v.placement, v.backing = placements[i], backing[i]
+    return plausible, backing, rivals
+
+
+def _clear_winner(out: Sequence[Verification], state: IterationState, gallery: TileGallery,
+                  config: RefinementConfig) -> bool:
+    """Whether a tile passes matching verification with ``extent_stop`` x its best rival."""
+    plausible, backing, rivals = _consensus(out, state, gallery, config)
+    return any(v.match.accepted(config.matching) and not plausible[i]
+               and backing[i] >= config.extent_stop * max(rivals[i], 1)
+               for i, v in enumerate(out))
+
+
+def _judge(out: list[Verification], state: IterationState, gallery: TileGallery,
+           config: RefinementConfig) -> list[Verification]:
+    """The verdicts: matching verification (count, centre window, margin) then the pose
+    check of the candidate camera each alignment implies."""
+    size = config.render_size
+    plausible, backing, rivals = _consensus(out, state, gallery, config)
+    for i, v in enumerate(out):
         if not v.match.accepted(config.matching):
             v.reason = f"{v.match.inliers} inliers < N_m={config.matching.min_inliers}"
             continue
@@ -206,7 +262,7 @@ def verify_candidates(
             continue
         if backing[i] < config.margin * rivals[i]:
             agreeing = (f" (with the tiles that agree: {backing[i]})"
-                        if backing[i] > counts[i] else "")
+                        if backing[i] > v.match.inliers else "")
             v.reason = (f"{v.match.inliers} inliers{agreeing} < {config.margin:g} x {rivals[i]} "
                         "(best alignment elsewhere)")
             continue

@@ -47,6 +47,7 @@ class PipelineConfig:
     prior: dict[str, float] | None = DEFAULTS["prior"]
     initial: str = DEFAULTS["initial"]
     extent_factors: tuple[float, ...] = DEFAULTS["extent_factors"]
+    extent_stop: float = DEFAULTS["extent_stop"]  # 0: every extent
     margin: float = DEFAULTS["margin"]
     centre_window: float = DEFAULTS["centre_window"]
     match_clahe: bool = DEFAULTS["match_clahe"]
@@ -90,6 +91,7 @@ class PipelineConfig:
             render_size=self.render_size,
             ranking_size=self.ranking_size,
             extent_factors=tuple(self.extent_factors),
+            extent_stop=self.extent_stop,
             margin=self.margin,
             centre_window=self.centre_window or None,  # 0: off
         )
