@@ -24,3 +24,33 @@ class Render:
 
 class SceneRenderer(Protocol):
     def render(self, camera: VirtualCamera) -> Render: ...
+
+
+class LazyRender:
+    """A ``Render`` of ``camera`` drawn on first use: the T=0 views at further extents, which
+    a sweep that stops early never matches (``RefinementConfig.extent_stop``)."""
+
+    def __init__(self, renderer: SceneRenderer, camera: VirtualCamera) -> None:
+        self._renderer, self._camera = renderer, camera
+        self._render: Render | None = None
+
+    def get(self) -> Render:
+        if self._render is None:
+            self._render = self._renderer.render(self._camera)
+        return self._render
+
+    @property
+    def image(self) -> np.ndarray:
+        return self.get().image
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.get().mask
+
+    @property
+    def source(self) -> str:
+        return self.get().source
+
+    @property
+    def drawn(self) -> bool:
+        return self._render is not None

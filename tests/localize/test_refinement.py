@@ -369,15 +369,17 @@ def _sweep(world, cam: VirtualCamera, stop: float, monkeypatch):  # type: ignore
     calls = _counting_matches(monkeypatch)
     checks = verify_candidates(state, gallery, TileFeatureCache(), cfg)
     monkeypatch.undo()
-    return {v.tile_id: v for v in checks}, len(calls)
+    drawn = sum(r.drawn for _, r in state.views)  # the wider views are drawn when first matched
+    return {v.tile_id: v for v in checks}, len(calls), drawn
 
 
 def test_extent_sweep_stops_once_a_tile_verifies_clearly(world, monkeypatch) -> None:  # type: ignore[no-untyped-def]
     _, true_xy, gallery, _ = world
     cam = VirtualCamera(np.eye(4), (true_xy[0] + 4, true_xy[1] - 3), 0.2, EXTENT, EXTENT, 100.0)
-    every, n_every = _sweep(world, cam, 0.0, monkeypatch)
-    swept, n_swept = _sweep(world, cam, 3.0, monkeypatch)
+    every, n_every, drawn_every = _sweep(world, cam, 0.0, monkeypatch)
+    swept, n_swept, drawn_swept = _sweep(world, cam, 3.0, monkeypatch)
     assert n_every == 3 * len(gallery.ids) and n_swept == len(gallery.ids)  # one extent of 3
+    assert (drawn_every, drawn_swept) == (2, 0)
     for checks in (every, swept):
         assert checks["true"].verified and checks["true"].camera is not None
         assert checks["true"].view is not None
@@ -390,9 +392,9 @@ def test_extent_sweep_goes_on_until_a_tile_is_clear_then_agrees(world, monkeypat
     # The footprint a third of the tile's: its own extent verifies nothing clearly.
     cam = VirtualCamera(np.eye(4), (true_xy[0] + 8, true_xy[1] - 5), 0.9, EXTENT / 3,
                         EXTENT / 3, 100.0)  # fmt: skip
-    every, n_every = _sweep(world, cam, 0.0, monkeypatch)
+    every, n_every, _ = _sweep(world, cam, 0.0, monkeypatch)
     # a ratio no tile reaches: every extent is matched, the verdicts as without the sweep
-    swept, n_swept = _sweep(world, cam, 100.0, monkeypatch)
+    swept, n_swept, _ = _sweep(world, cam, 100.0, monkeypatch)
     assert n_swept == n_every == 3 * len(gallery.ids)
     assert every["true"].verified
     for t in every:

@@ -37,7 +37,7 @@ from worker.localize.matching_verification import (
 )
 from worker.localize.pose_verification import verify_pose
 from worker.options import DEFAULTS
-from worker.render_types import Render, SceneRenderer
+from worker.render_types import LazyRender, Render, SceneRenderer
 from worker.virtual_camera import VirtualCamera
 
 log = logging.getLogger(__name__)
@@ -111,7 +111,7 @@ class IterationState:
     inliers: dict[str, int] = field(default_factory=dict)
     accepted: list[str] = field(default_factory=list)  # tiles whose candidates survived
     # Extra renders to verify against besides (camera, render), e.g. T=0 at wider extents.
-    views: list[tuple[VirtualCamera, Render]] = field(default_factory=list)
+    views: list[tuple[VirtualCamera, Render | LazyRender]] = field(default_factory=list)
     # Extra candidate tiles verified besides ranking[:K] (e.g. the drone images' own top-K).
     extra: list[Hit] = field(default_factory=list)
     centre_xy: np.ndarray | None = None  # scene centre on the ground plane (scene frame)
@@ -119,7 +119,7 @@ class IterationState:
     # over unchanged, so the next iteration and the final re-rank need not match it again.
     checks: list[Verification] | None = None
 
-    def all_views(self) -> list[tuple[VirtualCamera, Render]]:
+    def all_views(self) -> list[tuple[VirtualCamera, Render | LazyRender]]:
         return [(self.camera, self.render), *self.views]
 
     def candidates(self, k: int) -> list[Hit]:
@@ -146,15 +146,16 @@ class Verification:
 
 def wider_views(
     camera: VirtualCamera, renderer: SceneRenderer, factors: Sequence[float]
-) -> list[tuple[VirtualCamera, Render]]:
+) -> list[tuple[VirtualCamera, Render | LazyRender]]:
     """Renders of ``camera`` at these multiples of its extent (factor 1, the camera's own render,
-    is left out): the ``views`` a T=0 state is verified on besides its own render."""
+    is left out): the ``views`` a T=0 state is verified on besides its own render. Each is
+    drawn when first used."""
     cams = [
         replace(camera, extent_w=camera.extent_w * f, extent_h=camera.extent_h * f)
         for f in factors
         if f != 1.0
     ]
-    return [(c, renderer.render(c)) for c in cams]
+    return [(c, LazyRender(renderer, c)) for c in cams]
 
 
 def verify_candidates(
