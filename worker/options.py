@@ -331,7 +331,11 @@ OPTIONS: tuple[Option, ...] = (
            max_items=8,
            help="At T=0 candidates are also verified on renders of these multiples of Eq. "
                 "7's footprint."),
-    Option("extent_stop", "float", 0.0, min=1.0, max=100.0, special={0.0: "every extent"},
+    # 3: the suite's base, wide-tile, low-orbit, grid and tall-oblique (20 scenes) kept R@1 and
+    # AP 100 (median fix 0.7 -> 0.6 m) and the real University-1652 buildings rank 1 with the
+    # true tile's inliers within 10 %, at a third of the retrieval time (bench/README.md,
+    # "The extent sweep's stop").
+    Option("extent_stop", "float", 3.0, min=1.0, max=100.0, special={0.0: "every extent"},
            help="At T=0, match the extents one at a time (Eq. 7's first) and stop once a "
                 "candidate verified with this many times the inliers of the best alignment "
                 "elsewhere."),

@@ -173,7 +173,8 @@ def test_wider_views_verify_a_tile_the_t0_footprint_only_fills_a_third_of(world)
     cam = VirtualCamera(np.eye(4), (true_xy[0] + 8, true_xy[1] - 5), 0.9, EXTENT / 3,
                         EXTENT / 3, 100.0)  # fmt: skip
     state = _start(town, extractor, gallery, cam)
-    cfg = RefinementConfig(render_size=SIZE, extent_factors=(1.0, 2.0, 3.0))
+    # every extent matched (no sweep stop): the tile keeps the best of them
+    cfg = RefinementConfig(render_size=SIZE, extent_factors=(1.0, 2.0, 3.0), extent_stop=0.0)
     state.views = wider_views(cam, IdealRenderer(town), cfg.extent_factors)
     checks = {v.tile_id: v for v in verify_candidates(state, gallery, TileFeatureCache(), cfg)}
     true = checks["true"]
