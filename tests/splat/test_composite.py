@@ -74,7 +74,7 @@ def _run(impl, compiled, b, width, height, threads=2, isa="best", bwd_isa=None):
     if impl == "raw":
         return color, final_t, last, row_used, g_isect
     g_all = np.zeros((m2.shape[0], 6 + dch), np.float32)
-    kn.reduce_isect(ids, g_isect, g_all, 2)
+    kn.reduce_isect(ids, g_isect, g_all)
     return color, final_t, last, _rows(row_used), g_all
 
 

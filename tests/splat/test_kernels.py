@@ -32,26 +32,15 @@ def test_exp_neg_is_accurate_wherever_alpha_counts():
     np.testing.assert_allclose(out[s >= 12.0], math.exp(-12.0), rtol=1e-6)
 
 
-def test_reduce_isect_sums_each_gaussians_rows_in_their_order_on_any_thread_count():
-    import numba
-
-    reduce_isect = kernels().reduce_isect  # first: it picks numba's threading layer
+def test_reduce_isect_sums_each_gaussians_rows_in_their_order():
     rng = np.random.default_rng(5)
     n, rows = 3001, 40_000
-    ids = np.sort(rng.integers(0, n, rows)).astype(np.int32)
-    ids = ids[rng.permutation(rows)]  # rows come tile by tile, not by Gaussian
+    ids = rng.integers(0, n, rows).astype(np.int32)  # rows come tile by tile, not by Gaussian
     g_isect = (rng.standard_normal((rows, 9)) * 10.0 ** rng.integers(-4, 4, (rows, 1)))
     g_isect = g_isect.astype(np.float32)
     want = np.zeros((n, 9), np.float32)
     for k in range(rows):  # the serial order, in float32 like the kernel
         want[ids[k]] += g_isect[k]
-    before = numba.get_num_threads()
-    try:
-        for threads in sorted({1, 2, before}):
-            numba.set_num_threads(threads)
-            for parts in (1, 2, 3, 7):
-                got = np.zeros((n, 9), np.float32)
-                reduce_isect(ids, g_isect, got, parts)
-                assert np.array_equal(got, want), (threads, parts)
-    finally:
-        numba.set_num_threads(before)
+    got = np.zeros((n, 9), np.float32)
+    kernels().reduce_isect(ids, g_isect, got)
+    assert np.array_equal(got, want)

@@ -251,7 +251,7 @@ class _Rasterize(torch.autograd.Function):
                     m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
                     _np(g_color), _np(g_alpha[..., 0]), g_isect,
                 )  # fmt: skip
-            kn.reduce_isect(ids, g_isect, g_all, _threads())
+            kn.reduce_isect(ids, g_isect, g_all)
         g_t = torch.from_numpy(g_all)
         d_m2, d_cn, d_op, d_col = ctx.dtypes
         return (

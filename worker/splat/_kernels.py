@@ -616,25 +616,17 @@ def raster_bwd(
                 g_isect[k, j] = 0.0
 
 
-@njit(parallel=True, cache=True)
-def reduce_isect(ids, g_isect, out, parts):
+@njit(cache=True)
+def reduce_isect(ids, g_isect, out):
     """out[g] += every row of ``g_isect`` that belongs to Gaussian g (out: [N, 6 + D]).
 
     One interleaved row per Gaussian: each scattered add touches one cache line, not five.
-    Each of ``parts`` tasks owns a range of Gaussians and scans every row in order, so each
-    Gaussian's rows are summed in the serial order: the same sums to the bit on any number of
-    threads. (``parts`` is an argument: numba cannot cache a kernel that asks for its threads.)
     """
     m = g_isect.shape[1]
-    n = out.shape[0]
-    for p in prange(parts):
-        lo = n * p // parts
-        hi = n * (p + 1) // parts
-        for k in range(ids.shape[0]):
-            g = ids[k]
-            if g >= lo and g < hi:
-                for j in range(m):
-                    out[g, j] += g_isect[k, j]
+    for k in range(ids.shape[0]):
+        g = ids[k]
+        for j in range(m):
+            out[g, j] += g_isect[k, j]
 
 
 @njit(parallel=True, fastmath=_FM, cache=True)
