@@ -54,7 +54,7 @@ SUBSTAGES: list[tuple[str, str, str]] = [
      "worker/localize/matching_verification.py", "_good_matches"),
     ("  RANSAC", "worker/localize/matching_verification.py", "_ransac"),
     ("  guided matching", "worker/localize/matching_verification.py", "_guided_pairs"),
-    ("final re-rank", "worker/localize/refinement.py", "rerank_by_inliers"),
+    ("final re-rank", "worker/localize/final_ranking.py", "rerank_by_inliers"),
 ]
 
 

@@ -1,11 +1,10 @@
 """Every option of a localization job, defined once (hloc-style).
 
-``OPTIONS`` is the one table of the pipeline's settings: name, type, default, bounds or choices,
-help, and the surfaces that expose it. Everything else is derived from it: ``PipelineConfig``'s
-fields, defaults and validation (``worker.pipeline``), the ``geoloc localize`` and ``geoloc
-evaluate`` flags (``service.commands._options``) and the API's ``JobOptions`` schema
-(``service.api.schemas``). All of them validate a value with the same ``Option.check``, so a
-value is refused with the same sentence everywhere.
+``OPTIONS`` is the one table of the pipeline's settings; everything else derives from it:
+``PipelineConfig``'s fields, defaults and validation (``worker.pipeline``), the ``geoloc
+localize`` and ``geoloc evaluate`` flags (``service.commands._options``) and the API's
+``JobOptions`` schema (``service.api.schemas``), all validating with the same ``Option.check``,
+so a value is refused with the same sentence everywhere.
 
 The defaults are the configuration measured on this project's own benchmark (``bench/modes.py``,
 24 synthetic scenes, CPU-trained splats): they live in the ``default=`` of each row and nowhere
@@ -227,8 +226,7 @@ PAPER: dict[str, Any] = {
     "splat_stop_change": 0.0,
     # Not in the paper (ours, bench/modes.py --suite); these values are its behaviour.
     "initial": "single",
-    "extent_factors": (1.0,),
-    "extent_stop": 0.0,
+    "extent_factors": (1.0,),  # one extent: nothing to sweep (extent_stop)
     "margin": 0.0,
     "centre_window": 0,
     "drone_candidates": False,
@@ -331,14 +329,10 @@ OPTIONS: tuple[Option, ...] = (
            max_items=8,
            help="At T=0 candidates are also verified on renders of these multiples of Eq. "
                 "7's footprint."),
-    # 3: the suite's base, wide-tile, low-orbit, grid and tall-oblique (20 scenes) kept R@1 and
-    # AP 100 (median fix 0.7 -> 0.6 m) and the real University-1652 buildings rank 1 with the
-    # true tile's inliers within 10 %, at a third of the retrieval time (bench/README.md,
-    # "The extent sweep's stop").
+    # 3: R@1 and inliers kept in a third of the time (bench/README.md "The extent sweep's stop")
     Option("extent_stop", "float", 3.0, min=1.0, max=100.0, special={0.0: "every extent"},
-           help="At T=0, match the extents one at a time (Eq. 7's first) and stop once a "
-                "candidate verified with this many times the inliers of the best alignment "
-                "elsewhere."),
+           help="At T=0, match the extents one at a time (Eq. 7's first) and stop once a tile "
+                "verified with this many times the inliers of the best alignment elsewhere."),
     Option("margin", "float", 1.3, min=0.0, max=10.0,
            help="Verified also needs this many times the best other candidate's inliers."),
     Option("centre_window", "float", 0, min=0.05, max=5.0, special={0: "off"},

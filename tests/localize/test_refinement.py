@@ -13,6 +13,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
+from worker.localize.final_ranking import rerank_by_inliers
 from worker.localize.geofix import TileGeoRef
 from worker.localize.matching_verification import (
     LocalFeatures,
@@ -26,7 +27,6 @@ from worker.localize.refinement import (
     RefinementConfig,
     Render,
     refine,
-    rerank_by_inliers,
     verify_candidates,
     wider_views,
 )

@@ -14,6 +14,7 @@ import numpy as np
 
 from worker.ground_mosaic import GroundMosaic, MosaicView
 from worker.localize.adapters import GalleryTiles, SplatRenderer
+from worker.localize.final_ranking import fuse_rankings, rerank_by_inliers
 from worker.localize.geofix import locate
 from worker.localize.initial_feature import initial_scene_feature
 from worker.localize.match_picture import verification_pictures
@@ -23,9 +24,7 @@ from worker.localize.refinement import (
     Hit,
     IterationState,
     Verification,
-    fuse_rankings,
     refine,
-    rerank_by_inliers,
     wider_views,
 )
 from worker.localize.run import Run, read_rgb, save_png, scores
