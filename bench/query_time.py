@@ -19,6 +19,8 @@ SfM, not beside it; ``all-pairs`` is today's defaults with SfM matching every im
 the release before this one did at up to 40 views (``sfm_pairs`` exhaustive); ``avx2`` is
 today's defaults with the compositing kernels in AVX2, as on a CPU without AVX-512 (and as the
 release before this one ran everywhere).
+``every-extent`` is today's defaults with T=0 verified on every extent (``extent_stop`` 0), as
+before stop 39.
 Prints per scene and configuration the stage times, the true tile's rank and verified inliers
 and the fix error, then the median wall time of each and their ratio.
 """
@@ -115,6 +117,7 @@ CONFIGS: dict[str, tuple[dict[str, Any], Callable[[], Any] | None]] = {
     "avx2": ({}, avx2_only),
     "last-release": ({"fusion_k": 0}, last_release),
     "all-pairs": ({"sfm_pairs": "exhaustive"}, None),
+    "every-extent": ({"extent_stop": 0}, None),
     "today": ({}, None),
 }
 
