@@ -88,8 +88,7 @@ class RefinementConfig:
     # Eq. 7 footprint may cover a fraction of a tile: T=0 is verified from renders at several
     # multiples of its extent, each tile keeping the one it matches best.
     extent_factors: tuple[float, ...] = DEFAULTS["extent_factors"]
-    # > 0: those extents are matched one at a time (the camera's own first) until a tile
-    # verifies with this many times the best alignment elsewhere (0: every extent).
+    # > 0: extents matched one at a time until a tile verifies with this x its best rival
     extent_stop: float = DEFAULTS["extent_stop"]
     # A tile verifies when it has >= N_m inliers and, with the tiles whose alignments put the
     # scene at the same ground position, >= margin x the most inliers of any alignment that
@@ -164,11 +163,9 @@ def verify_candidates(
     cache: TileFeatureCache,
     config: RefinementConfig,
 ) -> list[Verification]:
-    """Matching verification then pose verification of the candidate tiles of ``state``.
-
-    Each tile keeps the view it matches best. With ``config.extent_stop`` the views are
-    matched extent by extent (the state's own first) and the sweep ends once a tile verified
-    with ``extent_stop`` times the inliers of any alignment elsewhere."""
+    """Matching verification then pose verification of the candidate tiles of ``state``, each
+    on the view it matches best; with ``config.extent_stop`` the views are matched extent by
+    extent (the state's own first) until a tile verified with that many times its best rival."""
     size = config.render_size
     all_views = state.all_views()
     hits = state.candidates(config.top_k)
@@ -202,9 +199,10 @@ def verify_candidates(
                     best[i] = (m, k)
         out = [Verification(hit.tile_id, b[0], view=all_views[b[1]][0], view_index=b[1])
                for hit, b in zip(hits, best, strict=True) if b is not None]
-        if g + 1 < len(groups) and _clear_winner(out, state, gallery, config):
+        consensus = _consensus(out, state, gallery, config) if g + 1 < len(groups) else None
+        if consensus is not None and _clear_winner(out, consensus, config):
             log.info("extent sweep stopped after %d of %d extents", g + 1, len(groups))
-            break
+            return _judge(out, state, gallery, config, consensus)
     return _judge(out, state, gallery, config)
 
 
@@ -219,8 +217,11 @@ def _extent_groups(state: IterationState) -> list[list[int]]:
     return [g for g in [own, *groups.values()] if g]
 
 
+Consensus = tuple[list[str], list[int], list[int]]  # plausibility, backing, rivals
+
+
 def _consensus(out: Sequence[Verification], state: IterationState, gallery: TileGallery,
-               config: RefinementConfig) -> tuple[list[str], list[int], list[int]]:
+               config: RefinementConfig) -> Consensus:
     """Per verification: why its alignment is implausible ('' if it is not), and, with
     placements set on each, its backing and its best rival (ground_consensus.support)."""
     size = config.render_size
@@ -239,21 +240,21 @@ def _consensus(out: Sequence[Verification], state: IterationState, gallery: Tile
     return plausible, backing, rivals
 
 
-def _clear_winner(out: Sequence[Verification], state: IterationState, gallery: TileGallery,
+def _clear_winner(out: Sequence[Verification], consensus: Consensus,
                   config: RefinementConfig) -> bool:
     """Whether a tile passes matching verification with ``extent_stop`` x its best rival."""
-    plausible, backing, rivals = _consensus(out, state, gallery, config)
+    plausible, backing, rivals = consensus
     return any(v.match.accepted(config.matching) and not plausible[i]
                and backing[i] >= config.extent_stop * max(rivals[i], 1)
                for i, v in enumerate(out))
 
 
 def _judge(out: list[Verification], state: IterationState, gallery: TileGallery,
-           config: RefinementConfig) -> list[Verification]:
-    """The verdicts: matching verification (count, centre window, margin) then the pose
-    check of the candidate camera each alignment implies."""
+           config: RefinementConfig, consensus: Consensus | None = None) -> list[Verification]:
+    """The verdicts: matching verification (count, centre window, margin) then the pose check
+    of each alignment's candidate camera (``consensus``: ``_consensus(out, ...)`` if known)."""
     size = config.render_size
-    plausible, backing, rivals = _consensus(out, state, gallery, config)
+    plausible, backing, rivals = consensus or _consensus(out, state, gallery, config)
     for i, v in enumerate(out):
         if not v.match.accepted(config.matching):
             v.reason = f"{v.match.inliers} inliers < N_m={config.matching.min_inliers}"
