@@ -7,7 +7,7 @@ STAMP := $(VENV)/.installed
 .PHONY: install test lint demo bench clean
 
 # setup.py and the C++ kernels too: an editable install compiles the extension only when it runs.
-$(STAMP): pyproject.toml setup.py worker/_pybuffer.h worker/splat/_parallel.h \
+$(STAMP): pyproject.toml setup.py worker/_pybuffer.h worker/splat/_parallel.h worker/splat/_binning.h \
 		worker/splat/_composite.cpp worker/splat/_project.cpp worker/localize/_nearest.cpp
 	$(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install --quiet --upgrade pip

@@ -17,7 +17,8 @@ from setuptools import Extension, find_packages, setup
 # must take the same decisions, and _project.cpp's SIMD lanes compute what its scalar tail does.
 FLAGS = ["-O3", "-std=c++17", "-fno-math-errno", "-ffp-contract=off", "-pthread"]
 SHARED = {"include_dirs": ["worker"], "language": "c++", "optional": True,
-          "depends": ["worker/_pybuffer.h", "worker/splat/_parallel.h"]}
+          "depends": ["worker/_pybuffer.h", "worker/splat/_parallel.h",
+                      "worker/splat/_binning.h"]}
 composite = Extension("worker.splat._composite", sources=["worker/splat/_composite.cpp"],
                       extra_compile_args=FLAGS, extra_link_args=["-pthread"], **SHARED)
 project = Extension("worker.splat._project", sources=["worker/splat/_project.cpp"],

@@ -158,7 +158,9 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
                            rad, rects, threads)  # fmt: skip
             t = tick("project", t)
             offsets = np.empty(tiles * tiles + 1, np.int64)
-            ids = np.frombuffer(pj.bin_tiles(rects, dep, rad, tiles, tiles, offsets), np.int32)
+            ids, masks, prep, _ = simd.bin_pairs(m2, cn, op, rects, dep, rad, size, size,
+                                                 offsets, threads)  # fmt: skip
+            ids, masks = np.frombuffer(ids, np.int32), np.frombuffer(masks, np.uint32)
         t = tick("bin+sort", t)
         color = np.zeros((size, size, 3), np.float32)
         final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
@@ -173,11 +175,11 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
             kn.raster_bwd(m2, cn, op, col, offsets, ids, size, size, final_t, last, row_used, w,
                           ones, g_isect)  # fmt: skip
         else:
-            simd.raster_fwd(m2, cn, op, col, offsets, ids, size, size, 3, color, final_t, last,
+            simd.raster_fwd(prep, col, offsets, ids, masks, size, size, 3, color, final_t, last,
                             row_used, threads, isa)  # fmt: skip
             t = tick("forward", t)
-            simd.raster_bwd(m2, cn, op, col, offsets, ids, size, size, 3, final_t, last,
-                            row_used, w, ones, g_isect, threads, isa)  # fmt: skip
+            simd.raster_bwd(prep, col, offsets, ids, size, size, 3, final_t, last, row_used, w,
+                            ones, g_isect, threads, isa)  # fmt: skip
         t = tick("backward", t)
         g_all = np.zeros((n, 9), np.float32)
         kn.reduce_isect(ids, g_isect, g_all)

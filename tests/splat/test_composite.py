@@ -1,12 +1,14 @@
 """The compiled compositing kernels (worker/splat/_composite.cpp, AVX2 and AVX-512) against the
-numba kernels they replace: the same image, transmittance, last index, used rows and per-pair
-gradients, on scenes that end pixels early, cut partial edge tiles and carry 1 to 5 channels;
+numba kernels they replace: the same image, transmittance, last contributor, used rows and
+per-Gaussian gradients, on scenes that end pixels early, cut partial edge tiles and carry 1 to 5
+channels; their binning (bin_pairs) against numba's, dropping only pairs that composite nothing;
 AVX-512's forward against AVX2's to the bit, and either backward replaying the other's forward;
 their input checks; and the backend's fallback to numba where they cannot run."""
 
 from __future__ import annotations
 
 import os
+from dataclasses import dataclass
 
 import numpy as np
 import pytest
@@ -27,6 +29,23 @@ def compiled():
     return mod
 
 
+@dataclass
+class Binned:
+    """A scene projected and binned by the numba kernels, with what bin_pairs needs."""
+
+    m2: np.ndarray
+    cn: np.ndarray
+    op: np.ndarray
+    col: np.ndarray
+    offsets: np.ndarray
+    ids: np.ndarray
+    g_color: np.ndarray
+    g_alpha: np.ndarray
+    rects: np.ndarray
+    depths: np.ndarray
+    radii: np.ndarray
+
+
 def _binned(params, width, height, model, seed=0):
     """Projection and tile binning by the numba kernels, as rasterize_cpu does them."""
     kn = _cpu._kernels()
@@ -43,7 +62,44 @@ def _binned(params, width, height, model, seed=0):
     rng = np.random.default_rng(seed)
     g_color = rng.standard_normal((height, width, colors.shape[1])).astype(np.float32)
     g_alpha = rng.standard_normal((height, width)).astype(np.float32)
-    return m2, cn, opacities, colors, offsets, ids, g_color, g_alpha
+    return Binned(m2, cn, opacities, colors, offsets, ids, g_color, g_alpha, rects, dep, rad)
+
+
+def _bin_pairs(compiled, b, width, height, threads=2):
+    """bin_pairs on b's projection: offsets, ids, masks, prep, rect_pairs."""
+    tiles = ((width + 15) // 16) * ((height + 15) // 16)
+    offsets = np.empty(tiles + 1, np.int64)
+    ids, masks, prep, rect_pairs = compiled.bin_pairs(b.m2, b.cn, b.op, b.rects, b.depths,
+                                                      b.radii, width, height, offsets,
+                                                      threads)  # fmt: skip
+    return offsets, np.frombuffer(ids, np.int32), np.frombuffer(masks, np.uint32), prep, rect_pairs
+
+
+def _tile_of(offsets):
+    return np.repeat(np.arange(offsets.shape[0] - 1), np.diff(offsets))
+
+
+def _on_numba_pairs(b, offsets, ids, values):
+    """Per-pair values of a compiled binning placed on numba's pairs (0 where it has none),
+    checking that its pairs are numba's in numba's order."""
+    n = b.m2.shape[0]
+    key_n = _tile_of(b.offsets) * n + b.ids
+    key_c = _tile_of(offsets) * n + ids
+    order = np.argsort(key_n, kind="stable")
+    pos = order[np.minimum(np.searchsorted(key_n[order], key_c), key_n.shape[0] - 1)]
+    assert np.array_equal(key_n[pos], key_c), "a compiled pair numba does not list"
+    assert (np.diff(pos) > 0).all(), "compiled pairs out of numba's order"
+    out = np.zeros(key_n.shape[0], values.dtype)
+    out[pos] = values
+    return out
+
+
+def _last_ids(last, offsets, ids, width, height):
+    """A pixel's last composited Gaussian (-1: none) from its in-tile last index."""
+    tx = (width + 15) // 16
+    ys, xs = np.mgrid[0:height, 0:width]
+    start = offsets[:-1][(ys // 16) * tx + xs // 16]
+    return np.where(last > 0, ids[np.maximum(start + last - 1, 0)], -1)
 
 
 def _isa(compiled, isa):
@@ -53,8 +109,13 @@ def _isa(compiled, isa):
 
 
 def _run(impl, compiled, b, width, height, threads=2, isa="best", bwd_isa=None):
-    m2, cn, op, col, offsets, ids, g_color, g_alpha = b
-    dch = col.shape[1]
+    """Forward and backward by numba on its binning, or compiled on bin_pairs': image, T, last
+    contributor, used rows on numba's pairs, per-Gaussian gradients ("raw": the compiled
+    kernels' own outputs on their own pairs)."""
+    dch = b.col.shape[1]
+    offsets, ids = b.offsets, b.ids
+    if impl != "numba":
+        offsets, ids, masks, prep, _ = _bin_pairs(compiled, b, width, height, threads)
     color = np.zeros((height, width, dch), np.float32)
     final_t = np.ones((height, width), np.float32)
     last = np.zeros((height, width), np.int32)
@@ -62,20 +123,22 @@ def _run(impl, compiled, b, width, height, threads=2, isa="best", bwd_isa=None):
     g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
     kn = _cpu._kernels()
     if impl == "numba":
-        kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, color, final_t, last, row_used)
-        kn.raster_bwd(m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
-                      g_color, g_alpha, g_isect)  # fmt: skip
+        kn.raster_fwd(b.m2, b.cn, b.op, b.col, offsets, ids, width, height, color, final_t,
+                      last, row_used)  # fmt: skip
+        kn.raster_bwd(b.m2, b.cn, b.op, b.col, offsets, ids, width, height, final_t, last,
+                      row_used, b.g_color, b.g_alpha, g_isect)  # fmt: skip
     else:
-        compiled.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, color, final_t,
-                            last, row_used, threads, isa)  # fmt: skip
-        compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, dch, final_t, last,
-                            row_used, g_color, g_alpha, g_isect, threads,
+        compiled.raster_fwd(prep, b.col, offsets, ids, masks, width, height, dch, color,
+                            final_t, last, row_used, threads, isa)  # fmt: skip
+        compiled.raster_bwd(prep, b.col, offsets, ids, width, height, dch, final_t, last,
+                            row_used, b.g_color, b.g_alpha, g_isect, threads,
                             bwd_isa or isa)  # fmt: skip
     if impl == "raw":
         return color, final_t, last, row_used, g_isect
-    g_all = np.zeros((m2.shape[0], 6 + dch), np.float32)
+    g_all = np.zeros((b.m2.shape[0], 6 + dch), np.float32)
     kn.reduce_isect(ids, g_isect, g_all)
-    return color, final_t, last, _rows(row_used), g_all
+    rows = _rows(row_used) if impl == "numba" else _on_numba_pairs(b, offsets, ids, _rows(row_used))
+    return color, final_t, _last_ids(last, offsets, ids, width, height), rows, g_all
 
 
 def _rows(used):
@@ -114,12 +177,13 @@ def _scene(kind, n, channels, seed):
 def test_compiled_kernels_match_numba(compiled, isa, model, kind, n, channels, size):
     width, height = size
     b = _binned(_scene(kind, n, channels, seed=n + channels), width, height, model)
-    assert b[5].shape[0] > 0
+    assert b.ids.shape[0] > 0
     want = _run("numba", compiled, b, width, height)
     got = _run("compiled", compiled, b, width, height, isa=_isa(compiled, isa))
     np.testing.assert_allclose(got[0], want[0], atol=2e-5, rtol=1e-4)
     np.testing.assert_allclose(got[1], want[1], atol=2e-5, rtol=1e-4)
-    # last index and used rows are decisions: a T within rounding of T_EPS may flip one pixel.
+    # last contributor and used rows are decisions: a T within rounding of T_EPS may flip one
+    # pixel.
     assert (got[2] == want[2]).mean() > 0.999
     assert (got[3] == want[3]).mean() > 0.999
     if kind == "opaque":
@@ -186,34 +250,63 @@ def test_compiled_constants_are_the_rasterizer_constants(compiled):
     assert c["T_EPS"] == pytest.approx(constants.T_EPS, rel=1e-7)
 
 
+def test_bin_pairs_drops_only_pairs_that_composite_nothing(compiled):
+    """bin_pairs lists numba's pairs in numba's order less those whose ellipse reaches no pixel
+    centre, which composite nothing in numba's forward; each kept pair's mask holds every
+    half-row the forward composited it in; rect_pairs counts the tile rectangles' pairs."""
+    dropped = 0
+    for model, kind, size in (("pinhole", "translucent", (70, 50)), ("ortho", "opaque", (96, 80)),
+                              ("pinhole", "stacked", (48, 48))):  # fmt: skip
+        width, height = size
+        b = _binned(_scene(kind, 500, 3, seed=11), width, height, model)
+        offsets, ids, masks, _, rect_pairs = _bin_pairs(compiled, b, width, height)
+        assert rect_pairs == b.ids.shape[0]
+        kept = _on_numba_pairs(b, offsets, ids, np.ones(ids.shape[0], np.uint8)).astype(bool)
+        numba_rows = _run("numba", compiled, b, width, height)[3]
+        assert not numba_rows[~kept].any()
+        dropped += int((~kept).sum())
+        used = _run("raw", compiled, b, width, height)[3]
+        assert not (used & ~masks).any()
+        one = _bin_pairs(compiled, b, width, height, threads=1)
+        for a, c in zip(one[:3], (offsets, ids, masks), strict=True):
+            np.testing.assert_array_equal(a, c)
+        assert bytes(one[3]) == bytes(_bin_pairs(compiled, b, width, height)[3])
+    assert dropped > 0
+
+
 def test_bad_arrays_are_refused_with_a_reason(compiled):
     width = height = 32
-    m2, cn, op, col, offsets, ids, g_color, g_alpha = _binned(
-        _scene("translucent", 200, 3, seed=3), width, height, "pinhole")
+    b = _binned(_scene("translucent", 200, 3, seed=3), width, height, "pinhole")
+    offsets, ids, masks, prep, _ = _bin_pairs(compiled, b, width, height)
+    col = b.col
     color = np.zeros((height, width, 3), np.float32)
     final_t = np.ones((height, width), np.float32)
     last = np.zeros((height, width), np.int32)
     half_used = np.zeros(ids.shape[0], np.uint32)
 
     def fwd(**over):
-        a = dict(m2=m2, cn=cn, op=op, col=col, offsets=offsets, ids=ids, dch=3, color=color,
+        a = dict(prep=prep, col=col, offsets=offsets, ids=ids, masks=masks, dch=3, color=color,
                  used=half_used)  # fmt: skip
         a.update(over)
-        compiled.raster_fwd(a["m2"], a["cn"], a["op"], a["col"], a["offsets"], a["ids"], width,
+        compiled.raster_fwd(a["prep"], a["col"], a["offsets"], a["ids"], a["masks"], width,
                             height, a["dch"], a["color"], final_t, last, a["used"], 1)  # fmt: skip
 
     with pytest.raises(TypeError, match="colors"):
         fwd(col=col.astype(np.float64))
-    with pytest.raises(TypeError, match="means2d"):
-        fwd(m2=np.asfortranarray(np.repeat(m2, 2, axis=1))[:, ::2])
+    with pytest.raises(ValueError, match="colors"):
+        fwd(col=col[:-1])
+    with pytest.raises(ValueError, match="prep"):
+        fwd(prep=prep[:-1])
     with pytest.raises(ValueError, match="offsets"):
         bad = offsets.copy()
         bad[-1] += 1
         fwd(offsets=bad)
     with pytest.raises(ValueError, match="ids"):
         bad = ids.copy()
-        bad[0] = m2.shape[0]
+        bad[0] = b.m2.shape[0]
         fwd(ids=bad)
+    with pytest.raises(ValueError, match="masks"):
+        fwd(masks=masks[:-1])
     with pytest.raises(ValueError, match="channels"):
         fwd(dch=65)
     with pytest.raises(TypeError, match="half_used"):  # numba's 16-bit row masks
@@ -227,8 +320,16 @@ def test_bad_arrays_are_refused_with_a_reason(compiled):
     bad_last[0, 0] = ids.shape[0] + 1
     g_isect = np.empty((ids.shape[0], 9), np.float32)
     with pytest.raises(ValueError, match="last"):
-        compiled.raster_bwd(m2, cn, op, col, offsets, ids, width, height, 3, final_t, bad_last,
-                            half_used, g_color, g_alpha, g_isect, 1)  # fmt: skip
+        compiled.raster_bwd(prep, col, offsets, ids, width, height, 3, final_t, bad_last,
+                            half_used, b.g_color, b.g_alpha, g_isect, 1)  # fmt: skip
+    bad_rects = b.rects.copy()
+    bad_rects[np.argmax(b.radii > 0), 2] = 99
+    with pytest.raises(ValueError, match="rects"):
+        compiled.bin_pairs(b.m2, b.cn, b.op, bad_rects, b.depths, b.radii, width, height,
+                           np.empty(offsets.shape[0], np.int64), 1)  # fmt: skip
+    with pytest.raises(ValueError, match="offsets"):
+        compiled.bin_pairs(b.m2, b.cn, b.op, b.rects, b.depths, b.radii, width, height,
+                           np.empty(3, np.int64), 1)  # fmt: skip
 
 
 def test_backend_falls_back_to_numba_where_the_kernels_cannot_run(monkeypatch, camera):

@@ -1,15 +1,18 @@
 // Compositing kernels of the CPU rasterizer with explicit AVX2, and AVX-512 where the CPU has it
 // (picked per call: isa "best"): the forward and backward of worker/splat/_kernels.py
-// (raster_fwd, raster_bwd), same inputs, outputs and conventions but one: the forward records
-// per pair the half-rows it composited (numba's kernels: the rows), and the backward runs
-// exactly those; the numba kernels stay the fallback (no AVX2/FMA, no compiler at install
-// time). The AVX-512 kernels are the AVX2 ones with a tile row per vector (see there).
+// (raster_fwd, raster_bwd), same outputs and conventions but one: the forward records per pair
+// the half-rows it composited (numba's kernels: the rows), and the backward runs exactly those;
+// the numba kernels stay the fallback (no AVX2/FMA, no compiler at install time). The AVX-512
+// kernels are the AVX2 ones with a tile row per vector (see there). Their input is bin_pairs':
+// the tile binning with, per pair, the half-rows its ellipse reaches, and the Gaussians
+// prepared once for all three (``Prep``).
 //
 // Why code of our own: at 256 px / 20k Gaussians 63 % (pinhole) and 52 % (ortho) of the 16-lane
 // row loops in the numba kernels composite nothing, and numba's vectoriser could not be made to
 // run shorter rows (bench/README.md, "Rasterizer"). Here a (tile, Gaussian) pair runs only the
-// 8-lane halves of the tile rows its ellipse reaches: all 16 rows are tested at once in two
-// vectors into a 32-bit mask, whose bits the pair then walks. Everything a pair's rows need
+// 8-lane halves of the tile rows its ellipse reaches: the binning tests all 16 rows at once in
+// two vectors into a 32-bit mask (the square roots once per tile row of a Gaussian), drops the
+// pairs that reach nothing, and the kernels walk the mask's bits. Everything a pair's rows need
 // (logs, 1 / A) is worked out once per Gaussian, not once per tile; the backward keeps a pair's
 // gradient in registers over its half-rows and sums it once. Measured against the numba
 // kernels by bench/raster.py (bench/README.md).
@@ -20,6 +23,7 @@
 // dynamically over n_threads std::threads.
 
 #include "_pybuffer.h"  // worker/ (setup.py include_dirs)
+#include "splat/_binning.h"
 #include "splat/_parallel.h"
 
 #include <algorithm>
@@ -27,6 +31,7 @@
 #include <cstdint>
 #include <cstring>
 #include <exception>
+#include <memory>
 #include <string>
 #include <vector>
 
@@ -37,6 +42,8 @@ constexpr int NPIX = TILE * TILE;
 // Must equal worker/splat/constants.py (checked from Python: constants()).
 constexpr float ALPHA_MAX = 0.99f;
 constexpr double ALPHA_MIN = 1.0 / 255.0;
+constexpr double LOG2_ALPHA_MIN = -7.994353436858858;  // log2(1 / 255)
+constexpr double LN2 = 0.6931471805599453;
 constexpr float T_EPS = 1e-4f;
 constexpr int MAX_CHANNELS = 64;  // more colour channels: the numba kernels
 
@@ -59,26 +66,47 @@ void prepare(const float* m2, const float* cn, const float* opa, int64_t lo, int
         p.cc = cn[3 * g + 2];
         p.op = opa[g];
         p.ok = p.op >= ALPHA_MIN;
-        if (!p.ok) continue;
-        const double smax = std::log(p.op / ALPHA_MIN);
-        p.smax_r = static_cast<float>(smax) + 0.05f;
+        if (!p.ok) {  // never composited; zeros rather than stale bytes in bin_pairs' output
+            p.smax_r = p.ia = p.k = p.lop = 0.0f;
+            continue;
+        }
+        // One logarithm, not two: log(op / ALPHA_MIN) from log2(op), equal to double rounding
+        // (it only places the reach test's margin).
+        const double lop = std::log2(static_cast<double>(p.op));
+        p.smax_r = static_cast<float>((lop - LOG2_ALPHA_MIN) * LN2) + 0.05f;
         p.ia = 1.0f / p.ca;
         p.k = 0.5f * (p.cc - p.cb * p.cb * p.ia);
-        p.lop = static_cast<float>(std::log2(static_cast<double>(p.op)));
+        p.lop = static_cast<float>(lop);
     }
 }
 
 using splat::parallel_for;
+using splat::parallel_for_workers;
 
-std::vector<Prep> prepare_all(const float* m2, const float* cn, const float* opa, int64_t n,
-                              int n_threads) {
-    std::vector<Prep> prep(n);
+// An array kept between calls, uninitialised: the rasterizer runs at the same sizes step after
+// step, and fresh arrays of these sizes cost page faults (or zeroing) on every call, ~0.4 ms of
+// the binning at 256 px / 20k Gaussians. Each is per calling thread (thread_local) and grows to
+// the largest call's size.
+template <typename T>
+struct Scratch {
+    std::unique_ptr<T[]> data;
+    size_t size = 0;
+    T* get(size_t n) {
+        if (n > size) {
+            data.reset(new T[n]);
+            size = n;
+        }
+        return data.get();
+    }
+};
+
+void prepare_all(const float* m2, const float* cn, const float* opa, int64_t n, int n_threads,
+                 Prep* prep) {
     constexpr int64_t CHUNK = 4096;
     const int chunks = static_cast<int>((n + CHUNK - 1) / CHUNK);
     parallel_for(chunks, n_threads, [&](int c) {
-        prepare(m2, cn, opa, c * CHUNK, std::min(n, (c + 1) * CHUNK), prep.data());
+        prepare(m2, cn, opa, c * CHUNK, std::min(n, (c + 1) * CHUNK), prep);
     });
-    return prep;
 }
 
 struct FwdArgs {
@@ -86,11 +114,21 @@ struct FwdArgs {
     const float* colors;
     const int64_t* offsets;
     const int32_t* ids;
+    const uint32_t* masks;  // per pair: the half-rows its ellipse reaches (bin_pairs)
     int n_tiles, width, height, dch;
     float* out_color;
     float* out_t;
     int32_t* out_last;
     uint32_t* half_used;  // per pair: the half-rows where it composited a pixel
+};
+
+struct BinArgs {
+    const Prep* prep;
+    const int32_t* rects;
+    const float* depths;
+    const int32_t* radii;
+    int64_t n;
+    int tiles_x, tiles_y, width, height;
 };
 
 struct BwdArgs {
@@ -106,6 +144,34 @@ struct BwdArgs {
     const float* g_alpha;
     float* g_isect;
 };
+
+struct Binning {
+    Scratch<int64_t> first;   // a Gaussian's first rectangle pair, [n + 1]
+    Scratch<int32_t> count;   // its reaching pairs, listed from first[g]:
+    Scratch<int32_t> tile_of;  // their tiles
+    Scratch<uint32_t> mask_of;  // and half-row masks
+    std::vector<int64_t> per_worker;  // pairs per tile and worker
+    std::vector<int32_t> order;       // visible Gaussians by depth
+    int64_t rect_pairs = 0;
+};
+
+void bin_fill(const BinArgs& B, const int64_t* offsets, Binning& S, int32_t* ids,
+              uint32_t* masks) {
+    const int64_t n_tiles = int64_t{B.tiles_x} * B.tiles_y;
+    const int64_t* first = S.first.data.get();
+    const int32_t* count = S.count.data.get();
+    const int32_t* tile_of = S.tile_of.data.get();
+    const uint32_t* mask_of = S.mask_of.data.get();
+    std::vector<int64_t> cursor(offsets, offsets + n_tiles);
+    int64_t* cur = cursor.data();
+    for (const int32_t g : S.order) {
+        for (int64_t j = first[g]; j < first[g] + count[g]; ++j) {
+            const int64_t k = cur[tile_of[j]]++;
+            ids[k] = g;
+            masks[k] = mask_of[j];
+        }
+    }
+}
 
 }  // namespace
 
@@ -246,10 +312,15 @@ inline uint32_t spread_rows(uint32_t u) {
 // at once (bit 2 r + h: half h of row r): the numba forward's per-row interval test (its half
 // pixel and 0.05 log-alpha margins), then the halves holding a pixel centre inside. Rows past
 // the footprint box of _kernels._footprint may be listed (the margin is in log alpha, the box's
-// in pixels): their alpha is below ALPHA_MIN, so they composite nothing.
-inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
+// in pixels): their alpha is below ALPHA_MIN, so they composite nothing. In two parts: a tile
+// row's intervals once per Gaussian (the square roots), then per tile along it the comparisons.
+struct RowSpan {
+    __m256 lo[2], hi[2], ok[2];  // per 8 rows: xs - hw, xs + hw, rem >= 0
+};
+
+inline RowSpan row_span(const Prep& p, int y0) {
     const __m256 rows_lo = _mm256_setr_ps(0.5f, 1.5f, 2.5f, 3.5f, 4.5f, 5.5f, 6.5f, 7.5f);
-    uint32_t m0 = 0, m1 = 0;
+    RowSpan s;
     for (int r = 0; r < 2; ++r) {
         const __m256 pcy = _mm256_add_ps(rows_lo, vset(static_cast<float>(y0 + 8 * r)));
         const __m256 dyr = _mm256_sub_ps(vset(p.my), pcy);
@@ -259,21 +330,92 @@ inline uint32_t reach(const Prep& p, int x0, int y0, uint32_t row_bits) {
             _mm256_sqrt_ps(_mm256_max_ps(_mm256_mul_ps(_mm256_mul_ps(vset(2.0f), rem), vset(p.ia)),
                                          _mm256_setzero_ps())),
             vset(0.5f));
-        const __m256 base = vset(static_cast<float>(x0) + 0.5f);
-        const __m256 lo = _mm256_sub_ps(_mm256_sub_ps(xs, hw), base);
-        const __m256 hi = _mm256_sub_ps(_mm256_add_ps(xs, hw), base);
-        const __m256 ok = _mm256_cmp_ps(rem, _mm256_setzero_ps(), _CMP_GE_OQ);
+        s.lo[r] = _mm256_sub_ps(xs, hw);
+        s.hi[r] = _mm256_add_ps(xs, hw);
+        s.ok[r] = _mm256_cmp_ps(rem, _mm256_setzero_ps(), _CMP_GE_OQ);
+    }
+    return s;
+}
+
+inline uint32_t reach(const RowSpan& s, int x0, uint32_t row_bits) {
+    const __m256 base = vset(static_cast<float>(x0) + 0.5f);
+    uint32_t m0 = 0, m1 = 0;
+    for (int r = 0; r < 2; ++r) {
+        const __m256 lo = _mm256_sub_ps(s.lo[r], base), hi = _mm256_sub_ps(s.hi[r], base);
         // Half h holds lanes 8 h .. 8 h + 7: it is reached where [lo, hi] meets that range.
         const __m256 h0 = _mm256_and_ps(
-            ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(7.0f), _CMP_LE_OQ),
-                              _mm256_cmp_ps(hi, vset(0.0f), _CMP_GE_OQ)));
+            s.ok[r], _mm256_and_ps(_mm256_cmp_ps(lo, vset(7.0f), _CMP_LE_OQ),
+                                   _mm256_cmp_ps(hi, vset(0.0f), _CMP_GE_OQ)));
         const __m256 h1 = _mm256_and_ps(
-            ok, _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
-                              _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
+            s.ok[r], _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
+                                   _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
         m0 |= static_cast<uint32_t>(_mm256_movemask_ps(h0)) << (8 * r);
         m1 |= static_cast<uint32_t>(_mm256_movemask_ps(h1)) << (8 * r);
     }
     return ((spread_rows(m0) & 0x55555555u) | (spread_rows(m1) & 0xAAAAAAAAu)) & row_bits;
+}
+
+// The tile binning with the forward's reach test done here, once per pair: every visible
+// Gaussian's tile rectangle, each pair with the half-rows its ellipse reaches (inside the
+// image), pairs that reach none dropped (they composite nothing: ~30 % of the rectangles' pairs
+// at 256 px / 20k Gaussians); each tile's pairs in depth order. Two phases (the caller makes
+// the output arrays between them): bin_count lists per Gaussian, in parallel, its reaching
+// pairs (written without a branch: a third of the tests fail, at random), counts them per tile
+// and sorts by depth beside it; bin_fill writes each tile's pairs in depth order.
+void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& S) {
+    const int64_t n = B.n, n_tiles = int64_t{B.tiles_x} * B.tiles_y;
+    int64_t* first = S.first.get(n + 1);
+    first[0] = 0;
+    for (int64_t g = 0; g < n; ++g) {
+        const int32_t* b = B.rects + 4 * g;
+        first[g + 1] = first[g] + (B.radii[g] > 0 ? int64_t{b[2] - b[0]} * (b[3] - b[1]) : 0);
+    }
+    S.rect_pairs = first[n];
+    int32_t* count = S.count.get(n);
+    int32_t* tile_of = S.tile_of.get(first[n]);
+    uint32_t* mask_of = S.mask_of.get(first[n]);
+    constexpr int64_t CHUNK = 512;
+    const int chunks = static_cast<int>((n + CHUNK - 1) / CHUNK);
+    const int workers = std::max(1, std::min(n_threads, chunks + 1));
+    S.per_worker.assign(workers * n_tiles, 0);
+    // Item 0 is the depth sort (handed out first, so it runs beside the chunks).
+    parallel_for_workers(chunks + 1, workers, [&](int item, int worker) {
+        if (item == 0) {
+            S.order = splat::depth_order(B.depths, B.radii, n);
+            return;
+        }
+        const int c = item - 1;
+        int64_t* hist = S.per_worker.data() + worker * n_tiles;
+        for (int64_t g = c * CHUNK; g < std::min(n, (c + 1) * CHUNK); ++g) {
+            count[g] = 0;
+            const Prep& p = B.prep[g];
+            if (B.radii[g] <= 0 || !p.ok) continue;
+            const int32_t* b = B.rects + 4 * g;
+            int32_t* tiles = tile_of + first[g];
+            uint32_t* ms = mask_of + first[g];
+            int w = 0;  // pair j is written at w <= j: inside g's own range
+            for (int ty = b[1]; ty < b[3]; ++ty) {
+                const int y0 = ty * TILE;
+                const uint32_t rows = spread_rows((1u << std::min(TILE, B.height - y0)) - 1u);
+                const RowSpan span = row_span(p, y0);
+                for (int tx = b[0]; tx < b[2]; ++tx) {
+                    const int x0 = tx * TILE;
+                    const uint32_t m = reach(span, x0, x0 + 8 < B.width ? rows : rows & 0x55555555u);
+                    tiles[w] = ty * B.tiles_x + tx;
+                    ms[w] = m;
+                    w += m != 0;
+                }
+            }
+            count[g] = w;
+            for (int j = 0; j < w; ++j) ++hist[tiles[j]];
+        }
+    });
+    offsets[0] = 0;
+    for (int64_t t = 0; t < n_tiles; ++t) {
+        int64_t c = 0;
+        for (int w = 0; w < workers; ++w) c += S.per_worker[w * n_tiles + t];
+        offsets[t + 1] = offsets[t] + c;
+    }
 }
 
 // Gaussian-major forward: pairs in depth order, each over the half-rows it reaches (its
@@ -312,7 +454,7 @@ void fwd_tile(const FwdArgs& A, int t) {
         }
         const int g = A.ids[k];
         const Prep& p = A.prep[g];
-        const uint32_t m = p.ok ? reach(p, x0, y0, open) : 0;
+        const uint32_t m = p.ok ? A.masks[k] & open : 0;
         if (!m) continue;
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
         const __m256i kk = _mm256_set1_epi32(static_cast<int32_t>(k - start + 1));
@@ -628,26 +770,6 @@ inline __m512 recip(__m512 x) {
     return _mm512_mul_ps(r, _mm512_fnmadd_ps(x, r, _mm512_set1_ps(2.0f)));
 }
 
-// The tile rows (bit r) the ellipse reaches: the AVX2 reach with a row's 16 lanes as one range,
-// its interval [xs - hw, xs + hw] (hw = sqrt(2 rem / A) + 1/2) meeting the row's lane centres
-// tested without the square root (a slow 512-bit operation): |xs - centre| - 8 <= sqrt(...).
-// At the boundary rounding may decide otherwise than AVX2's test, where the margins leave
-// alpha below ALPHA_MIN: the image and the used half-rows come out the same.
-inline uint32_t reach_rows(const Prep& p, int x0, int y0, uint32_t rows_open) {
-    const __m512 pcy = lane_centres(y0);
-    const __m512 dyr = _mm512_sub_ps(vset(p.my), pcy);
-    const __m512 rem = _mm512_fnmadd_ps(_mm512_mul_ps(vset(p.k), dyr), dyr, vset(p.smax_r));
-    const __m512 xs = _mm512_fmadd_ps(_mm512_mul_ps(vset(p.cb), dyr), vset(p.ia), vset(p.mx));
-    const __m512 q = _mm512_max_ps(_mm512_mul_ps(rem, vset(2.0f * p.ia)), _mm512_setzero_ps());
-    const __m512 d = _mm512_sub_ps(
-        _mm512_abs_ps(_mm512_sub_ps(xs, vset(static_cast<float>(x0) + 8.0f))), vset(8.0f));
-    __mmask16 ok = _mm512_cmp_ps_mask(rem, _mm512_setzero_ps(), _CMP_GE_OQ);
-    const __mmask16 near = _mm512_cmp_ps_mask(d, _mm512_setzero_ps(), _CMP_LE_OQ) |
-                           _mm512_cmp_ps_mask(_mm512_mul_ps(d, d), q, _CMP_LE_OQ);
-    ok &= near;
-    return static_cast<uint32_t>(ok) & rows_open;
-}
-
 // Half-row bits (2 r + h) of a row's lanes used.
 inline uint32_t halves_of(int row, __mmask16 use) {
     const uint32_t u = use;
@@ -694,7 +816,7 @@ void fwd_tile(const FwdArgs& A, int t) {
         }
         const int g = A.ids[k];
         const Prep& p = A.prep[g];
-        const uint32_t m = p.ok ? reach_rows(p, x0, y0, open) : 0;
+        const uint32_t m = p.ok ? rows_of(A.masks[k]) & open : 0;
         if (!m) continue;
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
         const __m512i kk = _mm512_set1_epi32(static_cast<int32_t>(k - start + 1));
@@ -903,6 +1025,7 @@ static bool cpu_ok() { return __builtin_cpu_supports("avx2") && __builtin_cpu_su
 static bool cpu_avx512() { return cpu_ok() && __builtin_cpu_supports("avx512f"); }
 #else
 namespace {
+void bin_count_avx2(const BinArgs&, int, int64_t*, Binning&) {}
 void raster_fwd_avx2(const FwdArgs&, int) {}
 void raster_bwd_avx2(const BwdArgs&, int) {}
 void raster_fwd_avx512(const FwdArgs&, int) {}
@@ -930,13 +1053,13 @@ T* ptr(Buf& b) {
 
 // Shared checks of the two kernels' common inputs; fills the geometry of the call.
 struct Common {
-    Buf m2, cn, op, col, offsets, ids;
+    Buf prep, col, offsets, ids;
     Py_ssize_t n = 0, n_isect = 0;
     int n_tiles = 0, dch = 0;
 };
 
-bool common(Common& c, PyObject* m2, PyObject* cn, PyObject* op, PyObject* col, PyObject* off,
-            PyObject* ids, int width, int height, int dch) {
+bool common(Common& c, PyObject* prep, PyObject* col, PyObject* off, PyObject* ids, int width,
+            int height, int dch) {
     if (!cpu_ok()) {
         PyErr_SetString(PyExc_RuntimeError, "this CPU lacks AVX2/FMA: use the numba kernels");
         return false;
@@ -949,11 +1072,15 @@ bool common(Common& c, PyObject* m2, PyObject* cn, PyObject* op, PyObject* col, 
     const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
     c.n_tiles = tiles_x * tiles_y;
     c.dch = dch;
-    if (!get_buf(op, c.op, "opacities", 4, "f", false, 0)) return false;
-    c.n = c.op.view.len / 4;
-    if (!get_buf(m2, c.m2, "means2d", 4, "f", false, 2 * c.n) ||
-        !get_buf(cn, c.cn, "conics", 4, "f", false, 3 * c.n) ||
-        !get_buf(col, c.col, "colors", 4, "f", false, dch * c.n) ||
+    // bin_pairs' prepared Gaussians: whole records of this build's layout (no pointers in
+    // them: any bytes are memory-safe, wrong ones give a wrong image).
+    if (!pybuffer::get(prep, c.prep, "prep", 1, "Bbc", false, 0, false)) return false;
+    if (c.prep.view.len % sizeof(Prep) != 0) {
+        PyErr_SetString(PyExc_ValueError, "prep: not bin_pairs' prepared Gaussians");
+        return false;
+    }
+    c.n = c.prep.view.len / static_cast<Py_ssize_t>(sizeof(Prep));
+    if (!get_buf(col, c.col, "colors", 4, "f", false, dch * c.n) ||
         !get_buf(off, c.offsets, "offsets", 8, "lqLQ", false, c.n_tiles + 1) ||
         !get_buf(ids, c.ids, "ids", 4, "i", false, 0))
         return false;
@@ -979,16 +1106,13 @@ bool common(Common& c, PyObject* m2, PyObject* cn, PyObject* op, PyObject* col, 
     return true;
 }
 
-// Prepares the Gaussians and runs a kernel without the GIL; allocation or thread-start
-// failures come back as MemoryError.
+// Runs a kernel without the GIL; allocation or thread-start failures come back as MemoryError.
 template <typename Args>
 PyObject* run(Common& c, Args& A, int n_threads, void (*kernel)(const Args&, int)) {
     bool ok = true;
     Py_BEGIN_ALLOW_THREADS
     try {
-        const std::vector<Prep> prep =
-            prepare_all(ptr<float>(c.m2), ptr<float>(c.cn), ptr<float>(c.op), c.n, n_threads);
-        A.prep = prep.data();
+        A.prep = ptr<Prep>(c.prep);
         kernel(A, n_threads);
     } catch (const std::exception&) {
         ok = false;
@@ -1018,40 +1142,41 @@ Kernel<Args> pick(const char* isa, Kernel<Args> avx2, Kernel<Args> avx512) {
 }
 
 PyObject* py_raster_fwd(PyObject*, PyObject* args) {
-    PyObject *m2, *cn, *op, *col, *off, *ids, *oc, *ot, *ol, *ru;
+    PyObject *prep, *col, *off, *ids, *msk, *oc, *ot, *ol, *ru;
     int width, height, dch, n_threads;
     const char* isa = nullptr;
-    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOi|s", &m2, &cn, &op, &col, &off, &ids, &width,
+    if (!PyArg_ParseTuple(args, "OOOOOiiiOOOOi|s", &prep, &col, &off, &ids, &msk, &width,
                           &height, &dch, &oc, &ot, &ol, &ru, &n_threads, &isa))
         return nullptr;
     const Kernel<FwdArgs> kernel = pick<FwdArgs>(isa, raster_fwd_avx2, raster_fwd_avx512);
     if (!kernel) return nullptr;
     Common c;
-    if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
+    if (!common(c, prep, col, off, ids, width, height, dch)) return nullptr;
     const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
-    Buf b_oc, b_ot, b_ol, b_ru;
-    if (!get_buf(oc, b_oc, "out_color", 4, "f", true, npx * dch) ||
+    Buf b_m, b_oc, b_ot, b_ol, b_ru;
+    if (!pybuffer::get(msk, b_m, "masks", 4, "I", false, c.n_isect, true) ||
+        !get_buf(oc, b_oc, "out_color", 4, "f", true, npx * dch) ||
         !get_buf(ot, b_ot, "out_t", 4, "f", true, npx) ||
         !get_buf(ol, b_ol, "out_last", 4, "i", true, npx) ||
         !get_buf(ru, b_ru, "half_used", 4, "I", true, c.n_isect))
         return nullptr;
-    FwdArgs A{nullptr, ptr<float>(c.col),
-              ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids), c.n_tiles, width, height, dch,
+    FwdArgs A{nullptr, ptr<float>(c.col), ptr<int64_t>(c.offsets), ptr<int32_t>(c.ids),
+              ptr<uint32_t>(b_m), c.n_tiles, width, height, dch,
               ptr<float>(b_oc), ptr<float>(b_ot), ptr<int32_t>(b_ol), ptr<uint32_t>(b_ru)};
     return run(c, A, n_threads, kernel);
 }
 
 PyObject* py_raster_bwd(PyObject*, PyObject* args) {
-    PyObject *m2, *cn, *op, *col, *off, *ids, *ft, *lst, *ru, *gcol, *galpha, *gis;
+    PyObject *prep, *col, *off, *ids, *ft, *lst, *ru, *gcol, *galpha, *gis;
     int width, height, dch, n_threads;
     const char* isa = nullptr;
-    if (!PyArg_ParseTuple(args, "OOOOOOiiiOOOOOOi|s", &m2, &cn, &op, &col, &off, &ids, &width,
-                          &height, &dch, &ft, &lst, &ru, &gcol, &galpha, &gis, &n_threads, &isa))
+    if (!PyArg_ParseTuple(args, "OOOOiiiOOOOOOi|s", &prep, &col, &off, &ids, &width, &height,
+                          &dch, &ft, &lst, &ru, &gcol, &galpha, &gis, &n_threads, &isa))
         return nullptr;
     const Kernel<BwdArgs> kernel = pick<BwdArgs>(isa, raster_bwd_avx2, raster_bwd_avx512);
     if (!kernel) return nullptr;
     Common c;
-    if (!common(c, m2, cn, op, col, off, ids, width, height, dch)) return nullptr;
+    if (!common(c, prep, col, off, ids, width, height, dch)) return nullptr;
     const Py_ssize_t npx = static_cast<Py_ssize_t>(width) * height;
     Buf b_ft, b_l, b_ru, b_gc, b_ga, b_gi;
     if (!get_buf(ft, b_ft, "final_t", 4, "f", false, npx) ||
@@ -1082,6 +1207,85 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
     return run(c, A, n_threads, kernel);
 }
 
+// bin_pairs(means2d, conics, opacities, rects, depths, radii, width, height, offsets,
+// n_threads) -> (ids, masks, rect_pairs): the pairs the forward composites (bin_pairs_avx2),
+// ids and masks as bytearrays of int32 / uint32, offsets filled in place.
+PyObject* py_bin_pairs(PyObject*, PyObject* args) {
+    PyObject *m2, *cn, *op, *prc, *pd, *prad, *poff;
+    int width, height, n_threads;
+    if (!PyArg_ParseTuple(args, "OOOOOOiiOi", &m2, &cn, &op, &prc, &pd, &prad, &width, &height,
+                          &poff, &n_threads))
+        return nullptr;
+    if (!cpu_ok()) {
+        PyErr_SetString(PyExc_RuntimeError, "this CPU lacks AVX2/FMA: use the numba kernels");
+        return nullptr;
+    }
+    if (width <= 0 || height <= 0) {
+        PyErr_SetString(PyExc_ValueError, "width and height must be positive");
+        return nullptr;
+    }
+    const int tiles_x = (width + TILE - 1) / TILE, tiles_y = (height + TILE - 1) / TILE;
+    Buf b_op, b_m2, b_cn, b_rc, b_d, b_rad, b_off;
+    if (!pybuffer::get(op, b_op, "opacities", 4, "f", false, 0, false)) return nullptr;
+    const Py_ssize_t n = b_op.items();
+    if (!pybuffer::get(m2, b_m2, "means2d", 4, "f", false, 2 * n, true) ||
+        !pybuffer::get(cn, b_cn, "conics", 4, "f", false, 3 * n, true) ||
+        !pybuffer::get(prc, b_rc, "rects", 4, "i", false, 4 * n, true) ||
+        !pybuffer::get(pd, b_d, "depths", 4, "f", false, n, true) ||
+        !pybuffer::get(prad, b_rad, "radii", 4, "i", false, n, true) ||
+        !pybuffer::get(poff, b_off, "offsets", 8, "lqLQ", true,
+                       static_cast<Py_ssize_t>(tiles_x) * tiles_y + 1, true))
+        return nullptr;
+    if (!splat::rects_in_grid(b_rc.as<int32_t>(), b_rad.as<int32_t>(), n, tiles_x, tiles_y)) {
+        PyErr_SetString(PyExc_ValueError, "rects must lie inside the tile grid");
+        return nullptr;
+    }
+    thread_local Binning S;
+    PyObject* prep = PyByteArray_FromStringAndSize(nullptr, n * static_cast<Py_ssize_t>(sizeof(Prep)));
+    if (!prep) return nullptr;
+    Prep* pr = reinterpret_cast<Prep*>(PyByteArray_AS_STRING(prep));
+    const BinArgs B{pr, b_rc.as<int32_t>(), b_d.as<float>(), b_rad.as<int32_t>(), n, tiles_x,
+                    tiles_y, width, height};
+    int64_t* offsets = b_off.as<int64_t>();
+    bool ok = true;
+    Py_BEGIN_ALLOW_THREADS
+    try {
+        prepare_all(b_m2.as<float>(), b_cn.as<float>(), b_op.as<float>(), n, n_threads, pr);
+        bin_count_avx2(B, n_threads, offsets, S);
+    } catch (const std::exception&) {
+        ok = false;
+    }
+    Py_END_ALLOW_THREADS
+    if (!ok) {
+        Py_DECREF(prep);
+        return PyErr_NoMemory();
+    }
+    const Py_ssize_t pairs = static_cast<Py_ssize_t>(offsets[static_cast<int64_t>(tiles_x) * tiles_y]);
+    PyObject* ids = PyByteArray_FromStringAndSize(nullptr, pairs * 4);
+    PyObject* masks = ids ? PyByteArray_FromStringAndSize(nullptr, pairs * 4) : nullptr;
+    if (!masks) {
+        Py_XDECREF(ids);
+        Py_DECREF(prep);
+        return nullptr;
+    }
+    int32_t* id_out = reinterpret_cast<int32_t*>(PyByteArray_AS_STRING(ids));
+    uint32_t* mask_out = reinterpret_cast<uint32_t*>(PyByteArray_AS_STRING(masks));
+    Py_BEGIN_ALLOW_THREADS
+    try {
+        bin_fill(B, offsets, S, id_out, mask_out);
+    } catch (const std::exception&) {
+        ok = false;
+    }
+    Py_END_ALLOW_THREADS
+    if (!ok) {
+        Py_DECREF(ids);
+        Py_DECREF(masks);
+        Py_DECREF(prep);
+        return PyErr_NoMemory();
+    }
+    return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(S.rect_pairs));
+}
+
 PyObject* py_available(PyObject*, PyObject*) { return PyBool_FromLong(cpu_ok()); }
 
 PyObject* py_isas(PyObject*, PyObject*) {
@@ -1097,15 +1301,21 @@ PyObject* py_constants(PyObject*, PyObject*) {
 }
 
 PyMethodDef methods[] = {
+    {"bin_pairs", py_bin_pairs, METH_VARARGS,
+     "bin_pairs(means2d, conics, opacities, rects, depths, radii, width, height, offsets, "
+     "n_threads) -> (ids, masks, prep, rect_pairs): _kernels.bin_tiles without the pairs whose "
+     "ellipse reaches no pixel centre, with per pair the half-rows it reaches (bytearrays of "
+     "int32 and uint32; offsets filled in place), the Gaussians prepared for the kernels "
+     "(prep, a bytearray) and the tile rectangles' pair count."},
     {"raster_fwd", py_raster_fwd, METH_VARARGS,
-     "raster_fwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "out_color, out_t, out_last, half_used, n_threads[, isa]): _kernels.raster_fwd with AVX2 "
-     "(half_used: uint32 per pair, bit 2 r + h for half h of tile row r; numba's row_used has "
-     "bit r)."},
+     "raster_fwd(prep, colors, offsets, ids, masks, width, height, channels, out_color, out_t, "
+     "out_last, half_used, n_threads[, isa]): _kernels.raster_fwd with AVX2 or AVX-512 over "
+     "bin_pairs' pairs, masks and prep (half_used: uint32 per pair, bit 2 r + h for half h of "
+     "tile row r; numba's row_used has bit r)."},
     {"raster_bwd", py_raster_bwd, METH_VARARGS,
-     "raster_bwd(means2d, conics, opacities, colors, offsets, ids, width, height, channels, "
-     "final_t, last, half_used, g_color, g_alpha, g_isect, n_threads[, isa]): "
-     "_kernels.raster_bwd with AVX2 or AVX-512."},
+     "raster_bwd(prep, colors, offsets, ids, width, height, channels, final_t, last, "
+     "half_used, g_color, g_alpha, g_isect, n_threads[, isa]): _kernels.raster_bwd with AVX2 "
+     "or AVX-512."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
     {"isas", py_isas, METH_NOARGS,
      "The instruction sets this CPU runs the kernels in, for their optional last argument isa "

@@ -3,8 +3,10 @@
 
 Compositing, forward and backward (70-80 % of a call), runs in the compiled kernels of
 ``_composite.cpp`` where ``pip install`` built them and the CPU has AVX2 and FMA (in their
-AVX-512 form where it has that too), else in numba's ``raster_fwd`` / ``raster_bwd``;
-projection, its backward and the tile binning in ``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
+AVX-512 form where it has that too), on their own tile binning (``bin_pairs``: only the pairs
+whose ellipse reaches a pixel centre, with the half-rows it reaches), else in numba's
+``raster_fwd`` / ``raster_bwd``; projection and its backward (and the tile binning for numba's
+compositing) in ``_project.cpp`` where it was built (SIMD over four Gaussians), else in numba's
 ``project_fwd`` / ``project_bwd`` / ``bin_tiles``. Either gives the same image and gradients to
 float rounding (tests/splat/test_composite.py, test_project_kernels.py). ``COMPOSITING`` picks for
 both: "auto" (compiled where possible), "numba", or "compiled" (the CPU's widest), "avx2" or
@@ -14,6 +16,7 @@ both: "auto" (compiled where possible), "numba", or "compiled" (the CPU's widest
 from __future__ import annotations
 
 import importlib
+from dataclasses import dataclass
 from types import ModuleType
 from typing import Any, Literal
 
@@ -198,31 +201,34 @@ class _Project(torch.autograd.Function):
 class _Rasterize(torch.autograd.Function):
     @staticmethod
     def forward(ctx: FunctionCtx, means2d: torch.Tensor, conics: torch.Tensor,
-                opacities: torch.Tensor, colors: torch.Tensor, offsets: np.ndarray, ids: np.ndarray,
-                width: int, height: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
-        """means2d [N, 2], conics [N, 3], opacities [N], colors [N, D], tile offsets
-        [n_tiles + 1] and depth-sorted ids [n_isect] -> image [H, W, D], alpha [H, W, 1]."""
+                opacities: torch.Tensor, colors: torch.Tensor, bins: _Bins, width: int,
+                height: int) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
+        """means2d [N, 2], conics [N, 3], opacities [N], colors [N, D] and the tile binning
+        -> image [H, W, D], alpha [H, W, 1]."""
         kn = _kernels()
         dch = colors.shape[1]
-        out_color = np.zeros((height, width, dch), np.float32)
-        final_t = np.ones((height, width), np.float32)
-        last = np.zeros((height, width), np.int32)
+        offsets, ids, simd = bins.offsets, bins.ids, bins.simd
+        # Every pixel is written (the compiled kernels' tiles, numba's pixel loop).
+        out_color = np.empty((height, width, dch), np.float32)
+        final_t = np.empty((height, width), np.float32)
+        last = np.empty((height, width), np.int32)
         m2, cn, op, col = _np(means2d), _np(conics), _np(opacities), _np(colors)
-        # The backward must replay with the kernels that composited (same row decisions).
-        simd = _compositing()
-        if simd is not None and dch > simd.constants()["MAX_CHANNELS"]:
-            simd = None
         # Per pair, the rows (numba) or half-rows (compiled) it composited a pixel in.
         row_used = np.zeros(ids.shape[0], np.uint16 if simd is None else np.uint32)
-        if ids.shape[0]:
+        if not ids.shape[0]:
+            out_color.fill(0.0)
+            final_t.fill(1.0)
+            last.fill(0)
+        else:
             if simd is not None:
-                simd.raster_fwd(m2, cn, op, col, offsets, ids, width, height, dch, out_color,
-                                final_t, last, row_used, _threads(), _isa())  # fmt: skip
+                simd.raster_fwd(bins.prep, col, offsets, ids, bins.masks, width, height, dch,
+                                out_color, final_t, last, row_used, _threads(), _isa())  # fmt: skip
             else:
                 kn.raster_fwd(m2, cn, op, col, offsets, ids, width, height, out_color, final_t,
                               last, row_used)  # fmt: skip
         ctx.simd, ctx.isa = simd, _isa()
         ctx.arrays = (m2, cn, op, col, offsets, ids, final_t, last, row_used)
+        ctx.prep = bins.prep
         ctx.size = (width, height)
         ctx.dtypes = (means2d.dtype, conics.dtype, opacities.dtype, colors.dtype)
         alpha = torch.from_numpy(1.0 - final_t).unsqueeze(-1)
@@ -243,7 +249,7 @@ class _Rasterize(torch.autograd.Function):
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
             if ctx.simd is not None:
                 ctx.simd.raster_bwd(
-                    m2, cn, op, col, offsets, ids, width, height, dch, final_t, last, row_used,
+                    ctx.prep, col, offsets, ids, width, height, dch, final_t, last, row_used,
                     _np(g_color), _np(g_alpha[..., 0]), g_isect, _threads(), ctx.isa,
                 )  # fmt: skip
             else:
@@ -259,8 +265,53 @@ class _Rasterize(torch.autograd.Function):
             g_t[:, 2:5].to(d_cn).contiguous(),
             g_t[:, 5].to(d_op).contiguous(),
             g_t[:, 6:].to(d_col).contiguous(),
-            None, None, None, None,
+            None, None, None,
         )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _Bins:
+    """The tile binning: tile t owns ids[offsets[t]:offsets[t + 1]] (depth order). ``simd``:
+    the compiled kernels that composite it (None: numba), with per pair the half-rows its
+    ellipse reaches (``masks``; bin_pairs drops the pairs that reach none) and the Gaussians
+    as its kernels take them (``prep``); ``rect_pairs``: the pairs of the Gaussians' tile
+    rectangles (``n_isect``, as every backend counts it)."""
+
+    offsets: np.ndarray
+    ids: np.ndarray
+    masks: np.ndarray | None
+    prep: bytearray | None
+    simd: ModuleType | None
+    rect_pairs: int
+
+
+def _bin(means2d: torch.Tensor, conics: torch.Tensor, opacities: torch.Tensor,
+         depths: torch.Tensor, radii: torch.Tensor, rects: torch.Tensor, channels: int,
+         width: int, height: int) -> _Bins:  # fmt: skip
+    tiles_x, tiles_y = (width + TILE - 1) // TILE, (height + TILE - 1) // TILE
+    n_tiles = tiles_x * tiles_y
+    # The backward must replay with the kernels that composited (same row decisions).
+    simd = _compositing()
+    if simd is not None and channels > simd.constants()["MAX_CHANNELS"]:
+        simd = None
+    pj = _projection()
+    if not means2d.shape[0]:
+        return _Bins(np.zeros(n_tiles + 1, np.int64), np.zeros(0, np.int32),
+                     np.zeros(0, np.uint32), None, simd, 0)  # fmt: skip
+    offsets = np.empty(n_tiles + 1, np.int64)
+    if simd is not None:
+        ids, masks, prep, rect_pairs = simd.bin_pairs(
+            _np(means2d), _np(conics), _np(opacities), rects.numpy(), _np(depths),
+            radii.numpy(), width, height, offsets, _threads())  # fmt: skip
+        return _Bins(offsets, np.frombuffer(ids, np.int32), np.frombuffer(masks, np.uint32),
+                     prep, simd, rect_pairs)  # fmt: skip
+    if pj is not None:
+        ids = np.frombuffer(pj.bin_tiles(rects.numpy(), _np(depths), radii.numpy(), tiles_x,
+                                         tiles_y, offsets), np.int32)  # fmt: skip
+    else:
+        offsets, ids = _kernels().bin_tiles(rects.numpy(), _np(depths), radii.numpy(), n_tiles,
+                                            tiles_x)  # fmt: skip
+    return _Bins(offsets, ids, None, None, None, int(ids.shape[0]))
 
 
 def rasterize_cpu(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str, Any]]:
@@ -268,19 +319,7 @@ def rasterize_cpu(x: RasterInputs) -> tuple[torch.Tensor, torch.Tensor, dict[str
     means2d, conics, depths, radii, rects = _Project.apply(
         x.means, x.quats, x.scales, x.viewmat, x.K, width, height, x.near_plane, x.ortho
     )
-    tiles_x = (width + TILE - 1) // TILE
-    tiles_y = (height + TILE - 1) // TILE
-    n_tiles = tiles_x * tiles_y
-    pj = _projection()
-    if x.means.shape[0] and pj is not None:
-        offsets = np.empty(n_tiles + 1, np.int64)
-        ids = np.frombuffer(pj.bin_tiles(rects.numpy(), _np(depths), radii.numpy(), tiles_x,
-                                         tiles_y, offsets), np.int32)  # fmt: skip
-    elif x.means.shape[0]:
-        offsets, ids = _kernels().bin_tiles(rects.numpy(), _np(depths), radii.numpy(), n_tiles,
-                                            tiles_x)  # fmt: skip
-    else:
-        offsets, ids = np.zeros(n_tiles + 1, np.int64), np.zeros(0, np.int32)
-    color, alpha = _Rasterize.apply(means2d, conics, x.opacities, x.colors, offsets, ids, width,
-                                    height)  # fmt: skip
-    return color, alpha, tile_info(means2d, conics, depths, radii, rects, int(ids.shape[0]))
+    bins = _bin(means2d, conics, x.opacities, depths, radii, rects, x.colors.shape[1], width,
+                height)  # fmt: skip
+    color, alpha = _Rasterize.apply(means2d, conics, x.opacities, x.colors, bins, width, height)
+    return color, alpha, tile_info(means2d, conics, depths, radii, rects, bins.rect_pairs)

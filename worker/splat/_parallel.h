@@ -12,26 +12,35 @@
 
 namespace splat {
 
+// body(item, worker): worker in [0, workers) names the thread running the item (per-thread
+// scratch); the number of workers started is returned (at most n_threads, fewer where the
+// system refuses a thread).
 template <typename Body>
-void parallel_for(int n, int n_threads, Body body) {
+int parallel_for_workers(int n, int n_threads, Body body) {
     n_threads = std::max(1, std::min(n_threads, n));
     if (n_threads == 1) {
-        for (int t = 0; t < n; ++t) body(t);
-        return;
+        for (int t = 0; t < n; ++t) body(t, 0);
+        return 1;
     }
     std::atomic<int> next{0};
-    auto work = [&]() {
-        for (int t = next.fetch_add(1); t < n; t = next.fetch_add(1)) body(t);
+    auto work = [&](int worker) {
+        for (int t = next.fetch_add(1); t < n; t = next.fetch_add(1)) body(t, worker);
     };
     std::vector<std::thread> pool;
     pool.reserve(n_threads - 1);
     try {
-        for (int i = 1; i < n_threads; ++i) pool.emplace_back(work);
+        for (int i = 1; i < n_threads; ++i) pool.emplace_back(work, i);
     } catch (const std::system_error&) {
         // No more threads: the ones started and this one share the work.
     }
-    work();
+    work(0);
     for (auto& th : pool) th.join();
+    return static_cast<int>(pool.size()) + 1;
+}
+
+template <typename Body>
+void parallel_for(int n, int n_threads, Body body) {
+    parallel_for_workers(n, n_threads, [&](int t, int) { body(t); });
 }
 
 }  // namespace splat

@@ -10,6 +10,7 @@
 // the GIL is released while the kernels run.
 
 #include "_pybuffer.h"  // worker/ (setup.py include_dirs)
+#include "splat/_binning.h"
 #include "splat/_parallel.h"
 
 #include <algorithm>
@@ -390,35 +391,6 @@ void over_gaussians(int64_t n, int n_threads, Body body) {
     });
 }
 
-// Visible Gaussians (radius > 0) by increasing depth, ties by index: LSD radix sort of the
-// float bits (visible depths are > near > 0, where the bits order like the value), stable, as
-// _kernels._depth_order.
-std::vector<int32_t> depth_order(const float* depths, const int32_t* radii, int64_t n) {
-    std::vector<int32_t> idx, tmp;
-    idx.reserve(n);
-    for (int64_t i = 0; i < n; ++i)
-        if (radii[i] > 0) idx.push_back(static_cast<int32_t>(i));
-    const size_t m = idx.size();
-    tmp.resize(m);
-    std::vector<uint32_t> keys(m);
-    for (size_t i = 0; i < m; ++i) std::memcpy(&keys[i], depths + idx[i], 4);
-    std::vector<uint32_t> ktmp(m);
-    for (int shift = 0; shift < 32; shift += 8) {
-        size_t cnt[257] = {};
-        for (size_t i = 0; i < m; ++i) ++cnt[((keys[i] >> shift) & 255u) + 1];
-        if (*std::max_element(cnt + 1, cnt + 257) == m) continue;  // one byte value: no reorder
-        for (int b = 0; b < 256; ++b) cnt[b + 1] += cnt[b];
-        for (size_t i = 0; i < m; ++i) {
-            const size_t to = cnt[(keys[i] >> shift) & 255u]++;
-            tmp[to] = idx[i];
-            ktmp[to] = keys[i];
-        }
-        idx.swap(tmp);
-        keys.swap(ktmp);
-    }
-    return idx;
-}
-
 // ---- Python glue ----
 
 using pybuffer::Buf;
@@ -545,12 +517,9 @@ PyObject* py_bin_tiles(PyObject*, PyObject* args) {
         return nullptr;
     const int32_t* r = rc.as<int32_t>();
     const int32_t* radii = rad.as<int32_t>();
-    for (Py_ssize_t i = 0; i < n; ++i) {
-        const int32_t* b = r + 4 * i;
-        if (radii[i] > 0 && (b[0] < 0 || b[1] < 0 || b[2] > tiles_x || b[3] > tiles_y)) {
-            PyErr_SetString(PyExc_ValueError, "rects must lie inside the tile grid");
-            return nullptr;
-        }
+    if (!splat::rects_in_grid(r, radii, n, tiles_x, tiles_y)) {
+        PyErr_SetString(PyExc_ValueError, "rects must lie inside the tile grid");
+        return nullptr;
     }
     int64_t* offsets = off.as<int64_t>();
     std::vector<int32_t> ids;
@@ -567,7 +536,7 @@ PyObject* py_bin_tiles(PyObject*, PyObject* args) {
         for (int64_t t = 0; t < n_tiles; ++t) offsets[t + 1] += offsets[t];
         ids.resize(offsets[n_tiles]);
         std::vector<int64_t> cursor(offsets, offsets + n_tiles);
-        for (const int32_t i : depth_order(d.as<float>(), radii, n)) {
+        for (const int32_t i : splat::depth_order(d.as<float>(), radii, n)) {
             const int32_t* b = r + 4 * i;
             for (int ty = b[1]; ty < b[3]; ++ty)
                 for (int tx = b[0]; tx < b[2]; ++tx) ids[cursor[ty * tiles_x + tx]++] = i;
