@@ -339,7 +339,7 @@ inline RowSpan row_span(const Prep& p, int y0) {
 
 inline uint32_t reach(const RowSpan& s, int x0, uint32_t row_bits) {
     const __m256 base = vset(static_cast<float>(x0) + 0.5f);
-    uint32_t m0 = 0, m1 = 0;
+    uint32_t m = 0;
     for (int r = 0; r < 2; ++r) {
         const __m256 lo = _mm256_sub_ps(s.lo[r], base), hi = _mm256_sub_ps(s.hi[r], base);
         // Half h holds lanes 8 h .. 8 h + 7: it is reached where [lo, hi] meets that range.
@@ -349,19 +349,18 @@ inline uint32_t reach(const RowSpan& s, int x0, uint32_t row_bits) {
         const __m256 h1 = _mm256_and_ps(
             s.ok[r], _mm256_and_ps(_mm256_cmp_ps(lo, vset(15.0f), _CMP_LE_OQ),
                                    _mm256_cmp_ps(hi, vset(8.0f), _CMP_GE_OQ)));
-        m0 |= static_cast<uint32_t>(_mm256_movemask_ps(h0)) << (8 * r);
-        m1 |= static_cast<uint32_t>(_mm256_movemask_ps(h1)) << (8 * r);
+        // Interleaved per row (bit 2 row + h) by lane moves, not bit tricks on the masks:
+        // unpack pairs rows {0, 1, 4, 5} and {2, 3, 6, 7}, the 128-bit swaps put them in order.
+        const __m256 a = _mm256_unpacklo_ps(h0, h1), b = _mm256_unpackhi_ps(h0, h1);
+        const uint32_t lo4 = static_cast<uint32_t>(
+            _mm256_movemask_ps(_mm256_permute2f128_ps(a, b, 0x20)));
+        const uint32_t hi4 = static_cast<uint32_t>(
+            _mm256_movemask_ps(_mm256_permute2f128_ps(a, b, 0x31)));
+        m |= (lo4 | hi4 << 8) << (16 * r);
     }
-    return ((spread_rows(m0) & 0x55555555u) | (spread_rows(m1) & 0xAAAAAAAAu)) & row_bits;
+    return m & row_bits;
 }
 
-// The tile binning with the forward's reach test done here, once per pair: every visible
-// Gaussian's tile rectangle, each pair with the half-rows its ellipse reaches (inside the
-// image), pairs that reach none dropped (they composite nothing: ~30 % of the rectangles' pairs
-// at 256 px / 20k Gaussians); each tile's pairs in depth order. Two phases (the caller makes
-// the output arrays between them): bin_count lists per Gaussian, in parallel, its reaching
-// pairs (written without a branch: a third of the tests fail, at random), counts them per tile
-// and sorts by depth beside it; bin_fill writes each tile's pairs in depth order.
 void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& S) {
     const int64_t n = B.n, n_tiles = int64_t{B.tiles_x} * B.tiles_y;
     int64_t* first = S.first.get(n + 1);
@@ -1286,6 +1285,43 @@ PyObject* py_bin_pairs(PyObject*, PyObject* args) {
     return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(S.rect_pairs));
 }
 
+// reduce_pairs(ids, g_isect, out): out[ids[k]] += g_isect[k] for every pair k in order, rows of
+// 6 + D floats: _kernels.reduce_isect's sums to the bit (each element in the same order), a
+// row at a time in vector adds where numba added them one by one.
+PyObject* py_reduce_pairs(PyObject*, PyObject* args) {
+    PyObject *pids, *pgi, *pout;
+    if (!PyArg_ParseTuple(args, "OOO", &pids, &pgi, &pout)) return nullptr;
+    Buf b_ids, b_gi, b_out;
+    if (!get_buf(pids, b_ids, "ids", 4, "i", false, 0) ||
+        !get_buf(pgi, b_gi, "g_isect", 4, "f", false, 0) ||
+        !get_buf(pout, b_out, "out", 4, "f", true, 0))
+        return nullptr;
+    const Py_ssize_t pairs = b_ids.items();
+    if (b_gi.view.ndim != 2 || b_out.view.ndim != 2 || b_gi.view.shape[0] != pairs ||
+        b_gi.view.shape[1] != b_out.view.shape[1]) {
+        PyErr_SetString(PyExc_ValueError, "g_isect [pairs, W] and out [N, W] with one row per id");
+        return nullptr;
+    }
+    const Py_ssize_t w = b_out.view.shape[1], n = b_out.view.shape[0];
+    const int32_t* ids = ptr<int32_t>(b_ids);
+    for (Py_ssize_t k = 0; k < pairs; ++k) {
+        if (ids[k] < 0 || ids[k] >= n) {
+            PyErr_SetString(PyExc_ValueError, "ids must index the rows of out");
+            return nullptr;
+        }
+    }
+    const float* gi = ptr<float>(b_gi);
+    float* out = ptr<float>(b_out);
+    Py_BEGIN_ALLOW_THREADS
+    for (Py_ssize_t k = 0; k < pairs; ++k) {
+        float* __restrict o = out + static_cast<int64_t>(ids[k]) * w;
+        const float* __restrict r = gi + k * w;
+        for (Py_ssize_t j = 0; j < w; ++j) o[j] += r[j];
+    }
+    Py_END_ALLOW_THREADS
+    Py_RETURN_NONE;
+}
+
 PyObject* py_available(PyObject*, PyObject*) { return PyBool_FromLong(cpu_ok()); }
 
 PyObject* py_isas(PyObject*, PyObject*) {
@@ -1316,6 +1352,8 @@ PyMethodDef methods[] = {
      "raster_bwd(prep, colors, offsets, ids, width, height, channels, final_t, last, "
      "half_used, g_color, g_alpha, g_isect, n_threads[, isa]): _kernels.raster_bwd with AVX2 "
      "or AVX-512."},
+    {"reduce_pairs", py_reduce_pairs, METH_VARARGS,
+     "reduce_pairs(ids, g_isect, out): _kernels.reduce_isect (out[ids[k]] += g_isect[k])."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
     {"isas", py_isas, METH_NOARGS,
      "The instruction sets this CPU runs the kernels in, for their optional last argument isa "
