@@ -274,6 +274,22 @@ def test_bin_pairs_drops_only_pairs_that_composite_nothing(compiled):
     assert dropped > 0
 
 
+def test_reduce_pairs_sums_as_numba_to_the_bit(compiled):
+    rng = np.random.default_rng(5)
+    ids = rng.integers(0, 300, 5000).astype(np.int32)
+    for width in (8, 9, 11):
+        g_isect = rng.standard_normal((ids.shape[0], width)).astype(np.float32)
+        want = np.zeros((300, width), np.float32)
+        got = np.zeros((300, width), np.float32)
+        _cpu._kernels().reduce_isect(ids, g_isect, want)
+        compiled.reduce_pairs(ids, g_isect, got)
+        np.testing.assert_array_equal(got, want)
+    with pytest.raises(ValueError, match="ids"):
+        compiled.reduce_pairs(ids, g_isect, np.zeros((299, width), np.float32))
+    with pytest.raises(ValueError, match="one row per id"):
+        compiled.reduce_pairs(ids[:-1], g_isect, got)
+
+
 def test_bad_arrays_are_refused_with_a_reason(compiled):
     width = height = 32
     b = _binned(_scene("translucent", 200, 3, seed=3), width, height, "pinhole")
