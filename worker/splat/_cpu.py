@@ -245,18 +245,19 @@ class _Rasterize(torch.autograd.Function):
         # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D).
         g_all = np.zeros((n, 6 + dch), np.float32)
         if ids.shape[0]:
+            g_a = _np(g_alpha.reshape(height, width))  # a view where [H, W, 1] is contiguous
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
             if ctx.simd is not None:
                 ctx.simd.raster_bwd(
                     ctx.prep, col, offsets, ids, width, height, dch, final_t, last, row_used,
-                    _np(g_color), _np(g_alpha[..., 0]), g_isect, _threads(), ctx.isa,
+                    _np(g_color), g_a, g_isect, _threads(), ctx.isa,
                 )  # fmt: skip
                 ctx.simd.reduce_pairs(ids, g_isect, g_all)
             else:
                 kn = _kernels()
                 kn.raster_bwd(
                     m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
-                    _np(g_color), _np(g_alpha[..., 0]), g_isect,
+                    _np(g_color), g_a, g_isect,
                 )  # fmt: skip
                 kn.reduce_isect(ids, g_isect, g_all)
         g_t = torch.from_numpy(g_all)
