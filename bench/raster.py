@@ -130,13 +130,12 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
     simd, pj = (None, None) if compositing == "numba" else (_cpu.compiled_compositing(),
                                                             _cpu.compiled_projection())
     isa = compositing if compositing in ("avx2", "avx512") else "best"
-    means, quats, scales, opacities, colors = (p.detach().contiguous() for p in params)
-    n, ortho = means.shape[0], model == "ortho"
+    m, q, sc, op, col = (_cpu._np(p.detach().contiguous()) for p in params)
+    n, ortho = m.shape[0], model == "ortho"
     fx, fy, cx, cy = _cpu._intrinsics(K)
     vm = np.eye(4, dtype=np.float32)
     tiles = (size + _cpu.TILE - 1) // _cpu.TILE
     w = np.random.default_rng(1).random((size, size, 3), dtype=np.float32)
-    m, q, sc, op, col = (_cpu._np(t) for t in (means, quats, scales, opacities, colors))
     out: dict[str, list[float]] = {}
 
     def tick(name: str, t0: float) -> float:
@@ -162,11 +161,10 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
                                                  offsets, threads)  # fmt: skip
             ids, masks = np.frombuffer(ids, np.int32), np.frombuffer(masks, np.uint32)
         t = tick("bin+sort", t)
-        color = np.zeros((size, size, 3), np.float32)
-        final_t, last = np.ones((size, size), np.float32), np.zeros((size, size), np.int32)
+        color, final_t = np.zeros((size, size, 3), np.float32), np.ones((size, size), np.float32)
+        last, ones = np.zeros((size, size), np.int32), np.ones((size, size), np.float32)
         row_used = np.zeros(ids.shape[0], np.uint16 if simd is None else np.uint32)
         g_isect = np.empty((ids.shape[0], 9), np.float32)
-        ones = np.ones((size, size), np.float32)
         t = time.perf_counter()
         if simd is None:
             kn.raster_fwd(m2, cn, op, col, offsets, ids, size, size, color, final_t, last,
