@@ -377,10 +377,16 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
     const int chunks = static_cast<int>((n + CHUNK - 1) / CHUNK);
     const int workers = std::max(1, std::min(n_threads, chunks + 1));
     S.per_worker.assign(workers * n_tiles, 0);
-    // Item 0 is the depth sort (handed out first, so it runs beside the chunks).
+    // Item 0 is the depth sort (handed out first, so it runs beside the chunks). It allocates,
+    // maybe on a worker thread, where an exception would end the process: it is carried back.
+    std::exception_ptr sort_failed;
     parallel_for_workers(chunks + 1, workers, [&](int item, int worker) {
         if (item == 0) {
-            S.order = splat::depth_order(B.depths, B.radii, n);
+            try {
+                S.order = splat::depth_order(B.depths, B.radii, n);
+            } catch (...) {
+                sort_failed = std::current_exception();
+            }
             return;
         }
         const int c = item - 1;
@@ -409,6 +415,7 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
             for (int j = 0; j < w; ++j) ++hist[tiles[j]];
         }
     });
+    if (sort_failed) std::rethrow_exception(sort_failed);
     offsets[0] = 0;
     for (int64_t t = 0; t < n_tiles; ++t) {
         int64_t c = 0;
