@@ -1,7 +1,8 @@
 """Benchmark: rasterize forward+backward, the CPU backend vs the naive pure-PyTorch reference.
 
-The CPU backend runs numba's kernels or the compiled ones (compositing in ``_composite.cpp``,
-AVX2 or AVX-512; projection, its backward and the tile binning in ``_project.cpp``); the main
+The CPU backend runs numba's kernels or the compiled ones (tile binning with the reach test
+and compositing in ``_composite.cpp``, AVX2 or AVX-512; projection and its backward in
+``_project.cpp``); the main
 table times them rep by rep in turn, with the reference in the same run: ``compiled`` is what a
 query uses where the extensions were built (AVX-512 where the CPU has it), ``avx2`` and
 ``avx512`` force one instruction set, ``numba`` is the fallback.

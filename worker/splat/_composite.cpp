@@ -152,7 +152,6 @@ struct Binning {
     Scratch<uint32_t> mask_of;  // and half-row masks
     std::vector<int64_t> per_worker;  // pairs per tile and worker
     std::vector<int32_t> order;       // visible Gaussians by depth
-    int64_t rect_pairs = 0;
 };
 
 void bin_fill(const BinArgs& B, const int64_t* offsets, Binning& S, int32_t* ids,
@@ -369,7 +368,6 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
         const int32_t* b = B.rects + 4 * g;
         first[g + 1] = first[g] + (B.radii[g] > 0 ? int64_t{b[2] - b[0]} * (b[3] - b[1]) : 0);
     }
-    S.rect_pairs = first[n];
     int32_t* count = S.count.get(n);
     int32_t* tile_of = S.tile_of.get(first[n]);
     uint32_t* mask_of = S.mask_of.get(first[n]);
@@ -1214,8 +1212,9 @@ PyObject* py_raster_bwd(PyObject*, PyObject* args) {
 }
 
 // bin_pairs(means2d, conics, opacities, rects, depths, radii, width, height, offsets,
-// n_threads) -> (ids, masks, rect_pairs): the pairs the forward composites (bin_pairs_avx2),
-// ids and masks as bytearrays of int32 / uint32, offsets filled in place.
+// n_threads) -> (ids, masks, prep, rect_pairs): the pairs the forward composites
+// (bin_count_avx2, bin_fill), ids and masks as bytearrays of int32 / uint32, offsets filled in
+// place, the Gaussians prepared for both kernels, the tile rectangles' pair count.
 PyObject* py_bin_pairs(PyObject*, PyObject* args) {
     PyObject *m2, *cn, *op, *prc, *pd, *prad, *poff;
     int width, height, n_threads;
@@ -1289,7 +1288,8 @@ PyObject* py_bin_pairs(PyObject*, PyObject* args) {
         Py_DECREF(prep);
         return PyErr_NoMemory();
     }
-    return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(S.rect_pairs));
+    const int64_t rect_pairs = S.first.data[n];  // the rectangles' pairs, counted by bin_count
+    return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(rect_pairs));
 }
 
 // reduce_pairs(ids, g_isect, out): out[ids[k]] += g_isect[k] for every pair k in order, rows of

@@ -12,15 +12,14 @@
 
 namespace splat {
 
-// body(item, worker): worker in [0, workers) names the thread running the item (per-thread
-// scratch); the number of workers started is returned (at most n_threads, fewer where the
-// system refuses a thread).
+// body(item, worker): worker in [0, min(n_threads, n)) names the thread running the item
+// (per-worker scratch; fewer workers run where the system refuses a thread).
 template <typename Body>
-int parallel_for_workers(int n, int n_threads, Body body) {
+void parallel_for_workers(int n, int n_threads, Body body) {
     n_threads = std::max(1, std::min(n_threads, n));
     if (n_threads == 1) {
         for (int t = 0; t < n; ++t) body(t, 0);
-        return 1;
+        return;
     }
     std::atomic<int> next{0};
     auto work = [&](int worker) {
@@ -35,7 +34,6 @@ int parallel_for_workers(int n, int n_threads, Body body) {
     }
     work(0);
     for (auto& th : pool) th.join();
-    return static_cast<int>(pool.size()) + 1;
 }
 
 template <typename Body>
