@@ -181,7 +181,10 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
                             ones, g_isect, threads, isa)  # fmt: skip
         t = tick("backward", t)
         g_all = np.zeros((n, 9), np.float32)
-        (kn.reduce_isect if simd is None else simd.reduce_pairs)(ids, g_isect, g_all)
+        if simd is None:
+            kn.reduce_isect(ids, g_isect, g_all)
+        else:
+            simd.reduce_pairs(ids, g_isect, [g_all])
         t = tick("reduce", t)
         gm, gq, gs = np.zeros((n, 3), np.float32), np.zeros((n, 4), np.float32), np.zeros(
             (n, 3), np.float32)

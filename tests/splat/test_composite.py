@@ -280,14 +280,28 @@ def test_reduce_pairs_sums_as_numba_to_the_bit(compiled):
     for width in (8, 9, 11):
         g_isect = rng.standard_normal((ids.shape[0], width)).astype(np.float32)
         want = np.zeros((300, width), np.float32)
-        got = np.zeros((300, width), np.float32)
         _cpu._kernels().reduce_isect(ids, g_isect, want)
-        compiled.reduce_pairs(ids, g_isect, got)
+        got = np.zeros((300, width), np.float32)
+        compiled.reduce_pairs(ids, g_isect, [got])
         np.testing.assert_array_equal(got, want)
+        # Split as the backward returns them: mean2d, conic, opacity (1-D), colour.
+        parts = [np.zeros((300, 2), np.float32), np.zeros((300, 3), np.float32),
+                 np.zeros(300, np.float32), np.zeros((300, width - 6), np.float32)]
+        compiled.reduce_pairs(ids, g_isect, parts)
+        np.testing.assert_array_equal(np.column_stack(parts), want)
     with pytest.raises(ValueError, match="ids"):
-        compiled.reduce_pairs(ids, g_isect, np.zeros((299, width), np.float32))
+        compiled.reduce_pairs(ids, g_isect, [np.zeros((299, width), np.float32)])
     with pytest.raises(ValueError, match="one row per id"):
-        compiled.reduce_pairs(ids[:-1], g_isect, got)
+        compiled.reduce_pairs(ids[:-1], g_isect, [got])
+    with pytest.raises(ValueError, match="columns"):
+        compiled.reduce_pairs(ids, g_isect, [np.zeros((300, width - 1), np.float32)])
+    with pytest.raises(ValueError, match="N rows"):
+        compiled.reduce_pairs(ids, g_isect, [np.zeros((300, 5), np.float32),
+                                             np.zeros((299, width - 5), np.float32)])
+    with pytest.raises(TypeError, match="outs"):
+        compiled.reduce_pairs(ids, g_isect, [np.zeros((300, width), np.float64)])
+    with pytest.raises(ValueError, match="outs"):
+        compiled.reduce_pairs(ids, g_isect, [])
 
 
 def test_bad_arrays_are_refused_with_a_reason(compiled):

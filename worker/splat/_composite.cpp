@@ -45,6 +45,9 @@ constexpr double ALPHA_MIN = 1.0 / 255.0;
 constexpr double LOG2_ALPHA_MIN = -7.994353436858858;  // log2(1 / 255)
 constexpr double LN2 = 0.6931471805599453;
 constexpr float T_EPS = 1e-4f;
+// 2^x = 1 + x q(x) on |x| <= 1/2, q(x) = sum EXP2_Q[i] x^i: minimax in relative error.
+constexpr float EXP2_Q[5] = {0.6931469776f, 0.24022242082f, 0.055507337456f, 0.0096715128622f,
+                             0.001326472708f};
 constexpr int MAX_CHANNELS = 64;  // more colour channels: the numba kernels
 
 // One Gaussian on screen with what its row intervals need (``reach``).
@@ -184,22 +187,21 @@ namespace {
 
 inline __m256 vset(float v) { return _mm256_set1_ps(v); }
 
-// 2^y for y <= 0 as _kernels._exp_neg reduces and approximates it (n = round(y), |x| <= 1/2,
-// Cephes' polynomial for 2^x - 1), the 1 + p folded into the scaling.
+// 2^y for y <= 0 reduced as _kernels._exp_neg reduces it (n = round(y), |x| <= 1/2; n by adding
+// 1.5 * 2^23, which rounds to nearest even as _mm256_round_ps does, with 127 added for the
+// exponent bits), 2^x - 1 as x q(x), q a degree-4 minimax fit of the relative error (< 2e-7,
+// as numba's degree-6 Cephes polynomial in float: tests/splat/test_composite.py): 11
+// operations, not 14 (bench/README.md, "A shorter exponential").
 inline __m256 exp2_neg(__m256 y) {
-    const __m256 n = _mm256_round_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
-    const __m256 x = _mm256_sub_ps(y, n);
+    const __m256 shift = vset(12582912.0f + 127.0f);
+    const __m256 t = _mm256_add_ps(y, shift);
+    const __m256 x = _mm256_sub_ps(y, _mm256_sub_ps(t, shift));
+    const __m256 scale = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_castps_si256(t), 23));
     const __m256 x2 = _mm256_mul_ps(x, x);
-    const __m256 a = _mm256_fmadd_ps(vset(6.931472028550421e-1f), x,
-                                     _mm256_mul_ps(vset(2.402264791363012e-1f), x2));
-    const __m256 b = _mm256_fmadd_ps(vset(9.618437357674640e-3f), x,
-                                     vset(5.550332471162809e-2f));
-    const __m256 c = _mm256_fmadd_ps(vset(1.535336188319500e-4f), x,
-                                     vset(1.339887440266574e-3f));
-    const __m256 p = _mm256_fmadd_ps(_mm256_mul_ps(x2, x), _mm256_fmadd_ps(x2, c, b), a);
-    const __m256 scale = _mm256_castsi256_ps(_mm256_slli_epi32(
-        _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23));
-    return _mm256_fmadd_ps(p, scale, scale);
+    const __m256 lo = _mm256_fmadd_ps(vset(EXP2_Q[1]), x, vset(EXP2_Q[0]));
+    const __m256 hi = _mm256_fmadd_ps(vset(EXP2_Q[4]), x2,
+                                      _mm256_fmadd_ps(vset(EXP2_Q[3]), x, vset(EXP2_Q[2])));
+    return _mm256_fmadd_ps(_mm256_fmadd_ps(x2, hi, lo), _mm256_mul_ps(x, scale), scale);
 }
 
 // A pair's weight op * exp(-sigma) over its half-rows, worked in log2: the half's dx and its
@@ -238,10 +240,10 @@ inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2], int y0) {
 }
 
 // The half-row's dy (mean - pixel centre).
-inline float half_row_dy(const PairRows& r, int v) { return r.dy[v >> 1]; }
+inline float half_row_dy(const PairRows& r, unsigned v) { return r.dy[v >> 1]; }
 
 // log2(op) - log2(e) sigma at half-row v; sigma >= 0 where it is <= log2(op).
-inline __m256 log2_weight(const PairRows& r, int v) {
+inline __m256 log2_weight(const PairRows& r, unsigned v) {
     return _mm256_fmadd_ps(r.dx[v & 1], vset(r.by[v >> 1]),
                            _mm256_add_ps(r.qx[v & 1], vset(r.cy[v >> 1])));
 }
@@ -258,11 +260,11 @@ inline __m256 weight(const PairRows& r, __m256 y) {
 template <typename Eval, typename Apply>
 inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
     for (uint32_t r = m; r;) {
-        const int v0 = __builtin_ctz(r);
+        const unsigned v0 = __builtin_ctz(r);  // unsigned: indexes without sign extension
         r &= r - 1;
         __m256 w0, e0;
         if (r) {
-            const int v1 = __builtin_ctz(r);
+            const unsigned v1 = __builtin_ctz(r);
             r &= r - 1;
             __m256 w1, e1;
             eval(v0, w0, e0);
@@ -422,8 +424,18 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
     }
 }
 
+// A half-row of the forward's tile: its 8 pixels' T (negative: ended), last index and colour.
+// One record per half-row, so a half-row's state is one pointer and constant offsets (the
+// separate arrays cost a register or a reload for each).
+template <int MAXC>
+struct FwdHalf {
+    __m256 t;
+    __m256i last;
+    __m256 acc[MAXC];
+};
+
 // Gaussian-major forward: pairs in depth order, each over the half-rows it reaches (its
-// 32-bit mask, bits of finished rows cleared); the tile's T, colour and last index in L1 arrays.
+// 32-bit mask, bits of finished rows cleared); the tile's state in L1, a record a half-row.
 template <int DC>
 void fwd_tile(const FwdArgs& A, int t) {
     const int tiles_x = (A.width + TILE - 1) / TILE;
@@ -431,13 +443,15 @@ void fwd_tile(const FwdArgs& A, int t) {
     const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
     const int dch = DC > 0 ? DC : A.dch;
     constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
-    alignas(32) float tr[NPIX];
-    alignas(32) int32_t last[NPIX];
-    alignas(32) float acc[MAXC][NPIX];
-    for (int j = 0; j < NPIX; ++j) {
-        tr[j] = (x0 + j % TILE >= x1) ? -1.0f : 1.0f;
-        last[j] = 0;
-        for (int d = 0; d < dch; ++d) acc[d][j] = 0.0f;
+    FwdHalf<MAXC> half[2 * TILE];
+    for (int v = 0; v < 2 * TILE; ++v) {
+        FwdHalf<MAXC>& h = half[v];
+        const __m256 lanes = _mm256_setr_ps(0, 1, 2, 3, 4, 5, 6, 7);
+        const __m256 x = _mm256_add_ps(lanes, vset(static_cast<float>(x0 + 8 * (v & 1))));
+        h.t = _mm256_blendv_ps(vset(1.0f), vset(-1.0f),  // past the image: ended
+                               _mm256_cmp_ps(x, vset(static_cast<float>(x1)), _CMP_GE_OQ));
+        h.last = _mm256_setzero_si256();
+        for (int d = 0; d < dch; ++d) h.acc[d] = _mm256_setzero_ps();
     }
     uint32_t open = spread_rows((1u << (y1 - y0)) - 1u);  // half-rows with a pixel still open
     for (int v = 0; v < 2 * TILE; ++v)
@@ -466,13 +480,13 @@ void fwd_tile(const FwdArgs& A, int t) {
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         uint32_t used = 0, done = 0;
         const PairRows pr = pair_rows(p, pcx_h, y0);
-        auto alpha_of = [&](int v, __m256& lw, __m256& a) {
+        auto alpha_of = [&](unsigned v, __m256& lw, __m256& a) {
             lw = log2_weight(pr, v);
             a = _mm256_min_ps(amax, weight(pr, lw));
         };
-        auto apply = [&](int v, __m256 lw, __m256 a) {
-            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
-            const __m256 t_old = _mm256_load_ps(tr + j);
+        auto apply = [&](unsigned v, __m256 lw, __m256 a) {
+            FwdHalf<MAXC>& h = half[v];
+            const __m256 t_old = h.t;
             const __m256 t_new = _mm256_mul_ps(t_old, _mm256_sub_ps(one, a));
             const __m256 live = _mm256_and_ps(
                 _mm256_and_ps(_mm256_cmp_ps(lw, pr.lop, _CMP_LE_OQ),
@@ -483,14 +497,11 @@ void fwd_tile(const FwdArgs& A, int t) {
             const __m256 use = _mm256_andnot_ps(below, live);
             const __m256 t_st = _mm256_blendv_ps(
                 _mm256_blendv_ps(t_old, _mm256_sub_ps(zero, t_old), term), t_new, use);
-            _mm256_store_ps(tr + j, t_st);
-            __m256i* lp = reinterpret_cast<__m256i*>(last + j);
-            _mm256_store_si256(lp, _mm256_blendv_epi8(_mm256_load_si256(lp), kk,
-                                                      _mm256_castps_si256(use)));
+            h.t = t_st;
+            h.last = _mm256_blendv_epi8(h.last, kk, _mm256_castps_si256(use));
             const __m256 w = _mm256_and_ps(_mm256_mul_ps(a, t_old), use);
-            for (int d = 0; d < dch; ++d)
-                _mm256_store_ps(acc[d] + j, _mm256_fmadd_ps(w, cd[d], _mm256_load_ps(acc[d] + j)));
-            used |= static_cast<uint32_t>(_mm256_movemask_ps(use) != 0) << v;
+            for (int d = 0; d < dch; ++d) h.acc[d] = _mm256_fmadd_ps(w, cd[d], h.acc[d]);
+            used |= _mm256_movemask_ps(use) ? 1u << v : 0u;
             if (_mm256_movemask_ps(term))  // a pixel ended here (rare): is the half-row done?
                 done |= static_cast<uint32_t>(
                             _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
@@ -499,13 +510,20 @@ void fwd_tile(const FwdArgs& A, int t) {
         A.half_used[k] |= used;
         open &= ~done;
     }
-    for (int py = y0; py < y1; ++py) {
-        for (int px = x0; px < x1; ++px) {
-            const int j = (py - y0) * TILE + px - x0;
-            const int64_t o = static_cast<int64_t>(py) * A.width + px;
-            A.out_t[o] = std::fabs(tr[j]);
-            A.out_last[o] = last[j];
-            for (int d = 0; d < dch; ++d) A.out_color[o * dch + d] = acc[d][j];
+    for (int v = 0; v < 2 * (y1 - y0); ++v) {
+        const int py = y0 + v / 2, px0 = x0 + 8 * (v & 1), lanes = std::min(8, x1 - px0);
+        if (lanes <= 0) continue;
+        const FwdHalf<MAXC>& h = half[v];
+        alignas(32) float tv[8], cv[MAXC][8];
+        alignas(32) int32_t lv[8];
+        _mm256_store_ps(tv, h.t);
+        _mm256_store_si256(reinterpret_cast<__m256i*>(lv), h.last);
+        for (int d = 0; d < dch; ++d) _mm256_store_ps(cv[d], h.acc[d]);
+        const int64_t o0 = static_cast<int64_t>(py) * A.width + px0;
+        for (int l = 0; l < lanes; ++l) {
+            A.out_t[o0 + l] = std::fabs(tv[l]);
+            A.out_last[o0 + l] = lv[l];
+            for (int d = 0; d < dch; ++d) A.out_color[(o0 + l) * dch + d] = cv[d][l];
         }
     }
 }
@@ -519,9 +537,19 @@ inline __m256 sum8(const __m256 v[8]) {
                          _mm256_permute2f128_ps(u0, u1, 0x31));
 }
 
+// A half-row of the backward's tile (a record a half-row, as FwdHalf): T, dL/dalpha_final *
+// T_final, the last index, the sum over channels of dL/dcolour * the colour behind, dL/dcolour.
+template <int MAXC>
+struct BwdHalf {
+    __m256 t, tg;
+    __m256i last;
+    __m256 rest_g;
+    __m256 gc[MAXC];
+};
+
 // Back to front, Gaussian-major: each pair's gradient stays in registers over the half-rows it
 // reaches and is summed once (per half-row sums cost more than the compositing); the tile's T
-// and colour-behind live in L1 arrays between pairs. T is rebuilt by dividing by (1 - alpha).
+// and colour-behind live in L1 between pairs. T is rebuilt by dividing by (1 - alpha).
 template <int DC>
 void bwd_tile(const BwdArgs& A, int t) {
     const int64_t start = A.offsets[t], end = A.offsets[t + 1];
@@ -531,22 +559,28 @@ void bwd_tile(const BwdArgs& A, int t) {
     const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
     const int dch = DC > 0 ? DC : A.dch, gw = 6 + dch;
     constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
-    alignas(32) float tcur[NPIX];
-    alignas(32) float tg[NPIX];  // dL/dalpha_final * T_final
-    alignas(32) int32_t nlast[NPIX];
-    alignas(32) float rest_g[NPIX];  // sum over channels of dL/dcolour * the colour behind
-    alignas(32) float gc[MAXC][NPIX];
+    BwdHalf<MAXC> half[2 * TILE];
     int kmax = 0;
-    for (int j = 0; j < NPIX; ++j) {
-        const int ly = j / TILE, lx = j % TILE;
-        const bool in = x0 + lx < x1 && y0 + ly < y1;
-        const int64_t o = static_cast<int64_t>(y0 + ly) * A.width + x0 + lx;
-        tcur[j] = in ? A.final_t[o] : 1.0f;
-        tg[j] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
-        nlast[j] = in ? A.last[o] : 0;
-        kmax = std::max(kmax, static_cast<int>(nlast[j]));
-        rest_g[j] = 0.0f;
-        for (int d = 0; d < dch; ++d) gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
+    for (int v = 0; v < 2 * TILE; ++v) {
+        alignas(32) float tv[8], tgv[8], gcv[MAXC][8];
+        alignas(32) int32_t lv[8];
+        const int ly = v >> 1;
+        for (int l = 0; l < 8; ++l) {
+            const int lx = 8 * (v & 1) + l;
+            const bool in = x0 + lx < x1 && y0 + ly < y1;
+            const int64_t o = static_cast<int64_t>(y0 + ly) * A.width + x0 + lx;
+            tv[l] = in ? A.final_t[o] : 1.0f;
+            tgv[l] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
+            lv[l] = in ? A.last[o] : 0;
+            kmax = std::max(kmax, static_cast<int>(lv[l]));
+            for (int d = 0; d < dch; ++d) gcv[d][l] = in ? A.g_color[o * dch + d] : 0.0f;
+        }
+        BwdHalf<MAXC>& h = half[v];
+        h.t = _mm256_load_ps(tv);
+        h.tg = _mm256_load_ps(tgv);
+        h.last = _mm256_load_si256(reinterpret_cast<const __m256i*>(lv));
+        h.rest_g = _mm256_setzero_ps();
+        for (int d = 0; d < dch; ++d) h.gc[d] = _mm256_load_ps(gcv[d]);
     }
     const uint32_t row_bits = spread_rows((1u << (y1 - y0)) - 1u);
     const __m256 zero = _mm256_setzero_ps(), one = vset(1.0f),
@@ -584,15 +618,15 @@ void bwd_tile(const BwdArgs& A, int t) {
         __m256 sum_p[2] = {zero, zero}, sum_py[2] = {zero, zero}, sum_pyy = zero;
         // e = op * exp(-sigma): its sum over the pair's pixels, weighted, is op times the
         // opacity gradient, scaled once at the end.
-        auto gauss_of = [&](int v, __m256& lw, __m256& e) {
+        auto gauss_of = [&](unsigned v, __m256& lw, __m256& e) {
             lw = log2_weight(pr, v);
             e = weight(pr, lw);
         };
-        auto apply = [&](int v, __m256 lw, __m256 e) {
-            const int ly = v >> 1, j = ly * TILE + 8 * (v & 1);
+        auto apply = [&](unsigned v, __m256 lw, __m256 e) {
+            BwdHalf<MAXC>& hr = half[v];
             const float dyf = half_row_dy(pr, v);
             const __m256 a_raw = _mm256_min_ps(amax, e);
-            const __m256i nl = _mm256_load_si256(reinterpret_cast<const __m256i*>(nlast + j));
+            const __m256i nl = hr.last;
             const __m256 live = _mm256_and_ps(
                 _mm256_castsi256_ps(_mm256_cmpgt_epi32(nl, kkv)),
                 _mm256_and_ps(_mm256_cmp_ps(lw, pr.lop, _CMP_LE_OQ),
@@ -600,28 +634,29 @@ void bwd_tile(const BwdArgs& A, int t) {
             const __m256 a = _mm256_and_ps(a_raw, live);
             const __m256 one_a = _mm256_sub_ps(one, a);
             const __m256 inv = recip(one_a);
-            const __m256 t_k = _mm256_mul_ps(_mm256_load_ps(tcur + j), inv);
-            _mm256_store_ps(tcur + j, t_k);
+            const __m256 t_k = _mm256_mul_ps(hr.t, inv);
+            hr.t = t_k;
             const __m256 wgt = _mm256_mul_ps(a, t_k);
             // The colours behind enter dL/dalpha only through their sum against dL/dcolour
             // (one array, updated as the colours would be: a G + (1 - a) R).
             __m256 g_dot = zero;  // the pair's colour . dL/dcolour
             for (int d = 0; d < dch; ++d) {
-                const __m256 gcd = _mm256_load_ps(gc[d] + j);
+                const __m256 gcd = hr.gc[d];
                 acc[6 + d] = _mm256_fmadd_ps(wgt, gcd, acc[6 + d]);
                 g_dot = _mm256_fmadd_ps(cd[d], gcd, g_dot);
             }
-            const __m256 rg = _mm256_load_ps(rest_g + j);
+            const __m256 rg = hr.rest_g;
             const __m256 da = _mm256_fmadd_ps(
                 _mm256_sub_ps(g_dot, rg), t_k,
-                _mm256_and_ps(_mm256_mul_ps(_mm256_load_ps(tg + j), inv), live));
-            _mm256_store_ps(rest_g + j, _mm256_fmadd_ps(a, g_dot, _mm256_mul_ps(one_a, rg)));
+                _mm256_and_ps(_mm256_mul_ps(hr.tg, inv), live));
+            hr.rest_g = _mm256_fmadd_ps(a, g_dot, _mm256_mul_ps(one_a, rg));
             // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead); where
-            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma.
-            const __m256 open = _mm256_and_ps(_mm256_cmp_ps(a, zero, _CMP_GT_OQ),
-                                              _mm256_cmp_ps(a, amax, _CMP_LT_OQ));
+            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma. Live
+            // lanes have a = min(ALPHA_MAX, e) >= ALPHA_MIN > 0: 0 < a < ALPHA_MAX is
+            // live and e < ALPHA_MAX.
+            const __m256 open = _mm256_and_ps(live, _mm256_cmp_ps(e, amax, _CMP_LT_OQ));
             const __m256 pa = _mm256_and_ps(_mm256_mul_ps(da, a), open);
-            const int h = v & 1;
+            const unsigned h = v & 1;
             sum_p[h] = _mm256_add_ps(sum_p[h], pa);
             sum_py[h] = _mm256_fmadd_ps(pa, vset(dyf), sum_py[h]);
             sum_pyy = _mm256_fmadd_ps(pa, vset(dyf * dyf), sum_pyy);
@@ -696,19 +731,16 @@ namespace zmm {
 inline __m512 vset(float v) { return _mm512_set1_ps(v); }
 
 inline __m512 exp2_neg(__m512 y) {
-    const __m512 n = _mm512_roundscale_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m512 shift = vset(12582912.0f + 127.0f);
+    const __m512 n = _mm512_sub_ps(_mm512_add_ps(y, shift), shift);  // round(y) as AVX2 has it
     const __m512 x = _mm512_sub_ps(y, n);
     const __m512 x2 = _mm512_mul_ps(x, x);
-    const __m512 a = _mm512_fmadd_ps(vset(6.931472028550421e-1f), x,
-                                     _mm512_mul_ps(vset(2.402264791363012e-1f), x2));
-    const __m512 b = _mm512_fmadd_ps(vset(9.618437357674640e-3f), x,
-                                     vset(5.550332471162809e-2f));
-    const __m512 c = _mm512_fmadd_ps(vset(1.535336188319500e-4f), x,
-                                     vset(1.339887440266574e-3f));
-    const __m512 p = _mm512_fmadd_ps(_mm512_mul_ps(x2, x), _mm512_fmadd_ps(x2, c, b), a);
-    // (1 + p) 2^n in one scaling: AVX2's fma(p, 2^n, 2^n) rounds (1 + p) 2^n once, as the
-    // add here does (2^n is exact), so the two agree to the bit; two 512-bit uops fewer.
-    return _mm512_scalef_ps(_mm512_add_ps(p, vset(1.0f)), n);
+    const __m512 lo = _mm512_fmadd_ps(vset(EXP2_Q[1]), x, vset(EXP2_Q[0]));
+    const __m512 hi = _mm512_fmadd_ps(vset(EXP2_Q[4]), x2,
+                                      _mm512_fmadd_ps(vset(EXP2_Q[3]), x, vset(EXP2_Q[2])));
+    // AVX2's fma(q, x 2^n, 2^n) rounds (1 + q x) 2^n once (x 2^n is exact), as this fma does
+    // before the exact scaling: the two agree to the bit.
+    return _mm512_scalef_ps(_mm512_fmadd_ps(_mm512_fmadd_ps(x2, hi, lo), x, vset(1.0f)), n);
 }
 
 // Pixel centres of a tile row (a function, not a global: see the AVX2 lane_centres).
@@ -1292,40 +1324,81 @@ PyObject* py_bin_pairs(PyObject*, PyObject* args) {
     return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(rect_pairs));
 }
 
-// reduce_pairs(ids, g_isect, out): out[ids[k]] += g_isect[k] for every pair k in order, rows of
-// 6 + D floats: _kernels.reduce_isect's sums to the bit (each element in the same order), a
-// row at a time in vector adds where numba added them one by one.
+// reduce_pairs(ids, g_isect, outs): out[ids[k]] += g_isect[k] for every pair k in order, the
+// sums of _kernels.reduce_isect to the bit; ``outs`` holds the N-row arrays whose columns, in
+// order, make up g_isect's W ([N, w], or [N] for one column), so the gradients come out as the
+// arrays the caller returns (torch's strided column copies cost ~0.2 ms at 20k Gaussians).
 PyObject* py_reduce_pairs(PyObject*, PyObject* args) {
-    PyObject *pids, *pgi, *pout;
-    if (!PyArg_ParseTuple(args, "OOO", &pids, &pgi, &pout)) return nullptr;
-    Buf b_ids, b_gi, b_out;
+    PyObject *pids, *pgi, *pouts;
+    if (!PyArg_ParseTuple(args, "OOO", &pids, &pgi, &pouts)) return nullptr;
+    Buf b_ids, b_gi;
     if (!get_buf(pids, b_ids, "ids", 4, "i", false, 0) ||
-        !get_buf(pgi, b_gi, "g_isect", 4, "f", false, 0) ||
-        !get_buf(pout, b_out, "out", 4, "f", true, 0))
+        !get_buf(pgi, b_gi, "g_isect", 4, "f", false, 0))
         return nullptr;
+    PyObject* seq = PySequence_Fast(pouts, "outs must be a sequence of arrays");
+    if (!seq) return nullptr;
+    constexpr int MAX_OUTS = 8;
+    const Py_ssize_t n_outs = PySequence_Fast_GET_SIZE(seq);
+    Buf b_out[MAX_OUTS];
+    float* out[MAX_OUTS];
+    Py_ssize_t cols[MAX_OUTS], n = -1, w = 0;
+    bool ok = n_outs >= 1 && n_outs <= MAX_OUTS;
+    if (!ok) PyErr_Format(PyExc_ValueError, "outs: 1 to %d arrays", MAX_OUTS);
+    for (Py_ssize_t i = 0; ok && i < n_outs; ++i) {
+        Buf& b = b_out[i];
+        ok = get_buf(PySequence_Fast_GET_ITEM(seq, i), b, "outs", 4, "f", true, 0);
+        if (ok && (b.view.ndim < 1 || b.view.ndim > 2 || (n >= 0 && b.view.shape[0] != n))) {
+            PyErr_SetString(PyExc_ValueError, "outs: [N, w] or [N] arrays, all of N rows");
+            ok = false;
+        }
+        if (ok) {
+            n = b.view.shape[0];
+            cols[i] = b.view.ndim == 2 ? b.view.shape[1] : 1;
+            out[i] = ptr<float>(b);
+            w += cols[i];
+        }
+    }
+    Py_DECREF(seq);
+    if (!ok) return nullptr;
     const Py_ssize_t pairs = b_ids.items();
-    if (b_gi.view.ndim != 2 || b_out.view.ndim != 2 || b_gi.view.shape[0] != pairs ||
-        b_gi.view.shape[1] != b_out.view.shape[1]) {
-        PyErr_SetString(PyExc_ValueError, "g_isect [pairs, W] and out [N, W] with one row per id");
+    if (b_gi.view.ndim != 2 || b_gi.view.shape[0] != pairs || b_gi.view.shape[1] != w) {
+        PyErr_SetString(PyExc_ValueError,
+                        "g_isect [pairs, W] with one row per id, W the outs' columns");
         return nullptr;
     }
-    const Py_ssize_t w = b_out.view.shape[1], n = b_out.view.shape[0];
     const int32_t* ids = ptr<int32_t>(b_ids);
     for (Py_ssize_t k = 0; k < pairs; ++k) {
         if (ids[k] < 0 || ids[k] >= n) {
-            PyErr_SetString(PyExc_ValueError, "ids must index the rows of out");
+            PyErr_SetString(PyExc_ValueError, "ids must index the rows of outs");
             return nullptr;
         }
     }
     const float* gi = ptr<float>(b_gi);
-    float* out = ptr<float>(b_out);
+    ok = true;
     Py_BEGIN_ALLOW_THREADS
-    for (Py_ssize_t k = 0; k < pairs; ++k) {
-        float* __restrict o = out + static_cast<int64_t>(ids[k]) * w;
-        const float* __restrict r = gi + k * w;
-        for (Py_ssize_t j = 0; j < w; ++j) o[j] += r[j];
+    try {
+        // Rows of W in one array (vector adds, one row a pair), split into outs at the end.
+        thread_local Scratch<float> acc_buf;
+        float* acc = acc_buf.get(static_cast<size_t>(n * w));
+        std::fill(acc, acc + n * w, 0.0f);
+        constexpr Py_ssize_t AHEAD = 16;  // the rows are scattered: fetch them ahead
+        for (Py_ssize_t k = 0; k < pairs; ++k) {
+            if (k + AHEAD < pairs)
+                __builtin_prefetch(acc + int64_t{ids[k + AHEAD]} * w, 1);
+            float* __restrict o = acc + int64_t{ids[k]} * w;
+            const float* __restrict r = gi + k * w;
+            for (Py_ssize_t j = 0; j < w; ++j) o[j] += r[j];
+        }
+        for (Py_ssize_t i = 0, c0 = 0; i < n_outs; c0 += cols[i++]) {
+            float* __restrict o = out[i];
+            for (Py_ssize_t g = 0; g < n; ++g)
+                for (Py_ssize_t j = 0; j < cols[i]; ++j) o[g * cols[i] + j] += acc[g * w + c0 + j];
+        }
+    } catch (const std::exception&) {
+        ok = false;
     }
     Py_END_ALLOW_THREADS
+    if (!ok) return PyErr_NoMemory();
     Py_RETURN_NONE;
 }
 
@@ -1360,7 +1433,8 @@ PyMethodDef methods[] = {
      "half_used, g_color, g_alpha, g_isect, n_threads[, isa]): _kernels.raster_bwd with AVX2 "
      "or AVX-512."},
     {"reduce_pairs", py_reduce_pairs, METH_VARARGS,
-     "reduce_pairs(ids, g_isect, out): _kernels.reduce_isect (out[ids[k]] += g_isect[k])."},
+     "reduce_pairs(ids, g_isect, outs): _kernels.reduce_isect (out[ids[k]] += "
+     "g_isect[k]) into the arrays outs whose columns make up g_isect's."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
     {"isas", py_isas, METH_NOARGS,
      "The instruction sets this CPU runs the kernels in, for their optional last argument isa "

@@ -243,7 +243,8 @@ class _Rasterize(torch.autograd.Function):
         width, height = ctx.size
         n, dch = col.shape
         # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D).
-        g_all = np.zeros((n, 6 + dch), np.float32)
+        grads = (np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32),
+                 np.zeros(n, np.float32), np.zeros((n, dch), np.float32))  # fmt: skip
         if ids.shape[0]:
             g_a = _np(g_alpha.reshape(height, width))  # a view where [H, W, 1] is contiguous
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
@@ -252,23 +253,21 @@ class _Rasterize(torch.autograd.Function):
                     ctx.prep, col, offsets, ids, width, height, dch, final_t, last, row_used,
                     _np(g_color), g_a, g_isect, _threads(), ctx.isa,
                 )  # fmt: skip
-                ctx.simd.reduce_pairs(ids, g_isect, g_all)
+                ctx.simd.reduce_pairs(ids, g_isect, grads)
             else:
                 kn = _kernels()
                 kn.raster_bwd(
                     m2, cn, op, col, offsets, ids, width, height, final_t, last, row_used,
                     _np(g_color), g_a, g_isect,
                 )  # fmt: skip
+                g_all = np.zeros((n, 6 + dch), np.float32)
                 kn.reduce_isect(ids, g_isect, g_all)
-        g_t = torch.from_numpy(g_all)
-        d_m2, d_cn, d_op, d_col = ctx.dtypes
-        return (
-            g_t[:, 0:2].to(d_m2).contiguous(),
-            g_t[:, 2:5].to(d_cn).contiguous(),
-            g_t[:, 5].to(d_op).contiguous(),
-            g_t[:, 6:].to(d_col).contiguous(),
-            None, None, None,
-        )  # fmt: skip
+                g_t = torch.from_numpy(g_all)  # torch's column copies beat numpy's
+                return (*(g.to(d).contiguous() for g, d in zip(
+                    (g_t[:, 0:2], g_t[:, 2:5], g_t[:, 5], g_t[:, 6:]), ctx.dtypes, strict=True)),
+                    None, None, None)  # fmt: skip
+        return (*(torch.from_numpy(g).to(d) for g, d in zip(grads, ctx.dtypes, strict=True)),
+                None, None, None)  # fmt: skip
 
 
 @dataclass(frozen=True)
