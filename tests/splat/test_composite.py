@@ -274,6 +274,41 @@ def test_bin_pairs_drops_only_pairs_that_composite_nothing(compiled):
     assert dropped > 0
 
 
+@pytest.mark.parametrize("isa", ["avx2", "avx512"])
+def test_alpha_is_the_exact_weight_to_float_rounding(compiled, isa):
+    """The kernels' exponential (a degree-4 polynomial after range reduction): one white
+    Gaussian over an empty tile grid composites its alpha as the colour (T before it is 1), so
+    every pixel it reaches must hold min(0.99, op exp(-sigma)) of float64 within a few ulp."""
+    width, height = 64, 48
+    m2 = np.array([[30.3, 21.7]], np.float32)
+    cn = np.array([[0.011, 0.004, 0.019]], np.float32)  # a wide, tilted ellipse
+    rects = np.array([[0, 0, 4, 3]], np.int32)
+    for opacity in (0.995, 0.6, 0.05):
+        op = np.array([opacity], np.float32)
+        offsets = np.empty(13, np.int64)
+        ids, masks, prep, _ = compiled.bin_pairs(m2, cn, op, rects, np.ones(1, np.float32),
+                                                 np.array([40], np.int32), width, height,
+                                                 offsets, 1)  # fmt: skip
+        ids, masks = np.frombuffer(ids, np.int32), np.frombuffer(masks, np.uint32)
+        color = np.empty((height, width, 1), np.float32)
+        final_t, last = np.empty((height, width), np.float32), np.empty((height, width), np.int32)
+        compiled.raster_fwd(prep, np.ones((1, 1), np.float32), offsets, ids, masks, width,
+                            height, 1, color, final_t, last, np.zeros(ids.shape[0], np.uint32),
+                            1, _isa(compiled, isa))  # fmt: skip
+        ys, xs = np.mgrid[0:height, 0:width] + 0.5
+        dx, dy = m2[0, 0] - xs.astype(np.float64), m2[0, 1] - ys.astype(np.float64)
+        a, b, c = cn[0].astype(np.float64)
+        want = np.minimum(0.99, float(op[0]) * np.exp(-(0.5 * (a * dx * dx + c * dy * dy)
+                                                       + b * dx * dy)))  # fmt: skip
+        live = want >= 1.0 / 255.0 * (1 + 1e-5)  # off the threshold, where rounding decides
+        assert live.sum() > 500 and (want[live] < 0.99).any()
+        rel = np.abs(color[..., 0][live] - want[live]) / want[live]
+        # ~8e-7 here, the float32 arithmetic of sigma at pixel offsets up to ~30 included (a
+        # polynomial one degree shorter gives 3e-6)
+        assert rel.max() < 1.5e-6, rel.max()
+        assert (color[..., 0][want < 1.0 / 255.0 * (1 - 1e-5)] == 0).all()
+
+
 def test_reduce_pairs_sums_as_numba_to_the_bit(compiled):
     rng = np.random.default_rng(5)
     ids = rng.integers(0, 300, 5000).astype(np.int32)
