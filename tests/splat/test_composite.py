@@ -274,6 +274,23 @@ def test_bin_pairs_drops_only_pairs_that_composite_nothing(compiled):
     assert dropped > 0
 
 
+def test_bin_pairs_fills_in_depth_bands_as_one_thread(compiled):
+    """From 4096 Gaussians the fill runs a depth band a thread: any thread count must list
+    numba's pairs in numba's order, ties in depth (here most Gaussians share one of five
+    depths, so band cuts fall on ties) included."""
+    width, height = 96, 80
+    means, quats, scales, opacities, colors = _scene("translucent", 6000, 3, seed=21)
+    means[:, 2] = 3.0 + torch.randint(0, 5, (6000,), generator=torch.Generator().manual_seed(2))
+    b = _binned([means, quats, scales, opacities, colors], width, height, "ortho")
+    assert (b.radii > 0).sum() > 4096
+    one = _bin_pairs(compiled, b, width, height, threads=1)
+    _on_numba_pairs(b, one[0], one[1], np.ones(one[1].shape[0], np.uint8))
+    for threads in (2, 3, 5):
+        other = _bin_pairs(compiled, b, width, height, threads=threads)
+        for a, c in zip(one[:3], other[:3], strict=True):
+            np.testing.assert_array_equal(a, c)
+
+
 @pytest.mark.parametrize("isa", ["avx2", "avx512"])
 def test_alpha_is_the_exact_weight_to_float_rounding(compiled, isa):
     """The kernels' exponential (a degree-4 polynomial after range reduction): one white

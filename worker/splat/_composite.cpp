@@ -153,28 +153,76 @@ struct Binning {
     Scratch<int32_t> count;   // its reaching pairs, listed from first[g]:
     Scratch<int32_t> tile_of;  // their tiles
     Scratch<uint32_t> mask_of;  // and half-row masks
-    std::vector<int64_t> per_worker;  // pairs per tile and worker
+    // The fill runs in depth bands, a thread a band: band b holds the Gaussians of depth in
+    // [cuts[b - 1], cuts[b]), counted per band (and worker) with the pairs, so each band knows
+    // where its pairs go in every tile before any is written.
+    std::vector<float> cuts;
+    int bands = 1;
+    std::vector<int64_t> per_worker;  // pairs per worker, band and tile
     std::vector<int32_t> order;       // visible Gaussians by depth
 };
+
+// Depth cuts for ``bands`` bands of about as many visible Gaussians (quantiles of a sample; any
+// cuts give the same binning, only the fill's balance depends on them).
+void depth_cuts(const BinArgs& B, int bands, std::vector<float>& cuts) {
+    cuts.clear();
+    std::vector<float> sample;
+    const int64_t stride = std::max<int64_t>(1, B.n / 4096);
+    for (int64_t g = 0; g < B.n; g += stride)
+        if (B.radii[g] > 0) sample.push_back(B.depths[g]);
+    if (sample.empty()) return;
+    for (int b = 1; b < bands; ++b) {
+        auto at = sample.begin() + static_cast<int64_t>(sample.size()) * b / bands;
+        std::nth_element(sample.begin(), at, sample.end());
+        cuts.push_back(*at);
+    }
+    std::sort(cuts.begin(), cuts.end());
+}
+
+inline int band_of(const std::vector<float>& cuts, float depth) {
+    return static_cast<int>(std::upper_bound(cuts.begin(), cuts.end(), depth) - cuts.begin());
+}
 
 void bin_fill(const BinArgs& B, const int64_t* offsets, Binning& S, int32_t* ids,
               uint32_t* masks) {
     const int64_t n_tiles = int64_t{B.tiles_x} * B.tiles_y;
+    const int bands = S.bands;
+    const int workers = static_cast<int>(S.per_worker.size() / (bands * n_tiles));
     const int64_t* first = S.first.data.get();
     const int32_t* count = S.count.data.get();
     const int32_t* tile_of = S.tile_of.data.get();
     const uint32_t* mask_of = S.mask_of.data.get();
-    std::vector<int64_t> cursor(offsets, offsets + n_tiles);
-    int64_t* cur = cursor.data();
-    for (const int32_t g : S.order) {
-        for (int64_t j = first[g]; j < first[g] + count[g]; ++j) {
-            const int64_t k = cur[tile_of[j]]++;
-            ids[k] = g;
-            masks[k] = mask_of[j];
+    // Band b's first slot in tile t: the tile's start and the pairs of the bands in front.
+    std::vector<int64_t> cursor(bands * n_tiles);
+    for (int64_t t = 0; t < n_tiles; ++t) {
+        int64_t at = offsets[t];
+        for (int b = 0; b < bands; ++b) {
+            cursor[b * n_tiles + t] = at;
+            for (int w = 0; w < workers; ++w) at += S.per_worker[(w * bands + b) * n_tiles + t];
         }
     }
+    // The order's band boundaries (it is sorted by depth).
+    std::vector<size_t> bound(bands + 1, S.order.size());
+    bound[0] = 0;
+    for (int b = 1; b < bands; ++b) {
+        const float cut = S.cuts[b - 1];
+        bound[b] = static_cast<size_t>(
+            std::lower_bound(S.order.begin(), S.order.end(), cut,
+                             [&](int32_t g, float c) { return B.depths[g] < c; }) -
+            S.order.begin());
+    }
+    parallel_for(bands, bands, [&](int b) {
+        int64_t* cur = cursor.data() + b * n_tiles;
+        for (size_t i = bound[b]; i < bound[b + 1]; ++i) {
+            const int32_t g = S.order[i];
+            for (int64_t j = first[g]; j < first[g] + count[g]; ++j) {
+                const int64_t k = cur[tile_of[j]]++;
+                ids[k] = g;
+                masks[k] = mask_of[j];
+            }
+        }
+    });
 }
-
 }  // namespace
 
 #if defined(__x86_64__) || defined(_M_X64)
@@ -376,7 +424,12 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
     constexpr int64_t CHUNK = 512;
     const int chunks = static_cast<int>((n + CHUNK - 1) / CHUNK);
     const int workers = std::max(1, std::min(n_threads, chunks + 1));
-    S.per_worker.assign(workers * n_tiles, 0);
+    // Bands for the fill: one a thread, where there is enough to fill (a thread start is ~30 us).
+    S.bands = n >= 4096 ? std::max(1, std::min(n_threads, 8)) : 1;
+    depth_cuts(B, S.bands, S.cuts);
+    S.bands = static_cast<int>(S.cuts.size()) + 1;
+    const int bands = S.bands;
+    S.per_worker.assign(workers * bands * n_tiles, 0);
     // Item 0 is the depth sort (handed out first, so it runs beside the chunks). It allocates,
     // maybe on a worker thread, where an exception would end the process: it is carried back.
     std::exception_ptr sort_failed;
@@ -390,7 +443,7 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
             return;
         }
         const int c = item - 1;
-        int64_t* hist = S.per_worker.data() + worker * n_tiles;
+        int64_t* hist_w = S.per_worker.data() + worker * bands * n_tiles;
         for (int64_t g = c * CHUNK; g < std::min(n, (c + 1) * CHUNK); ++g) {
             count[g] = 0;
             const Prep& p = B.prep[g];
@@ -412,6 +465,7 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
                 }
             }
             count[g] = w;
+            int64_t* hist = hist_w + (bands > 1 ? band_of(S.cuts, B.depths[g]) : 0) * n_tiles;
             for (int j = 0; j < w; ++j) ++hist[tiles[j]];
         }
     });
@@ -419,7 +473,7 @@ void bin_count_avx2(const BinArgs& B, int n_threads, int64_t* offsets, Binning& 
     offsets[0] = 0;
     for (int64_t t = 0; t < n_tiles; ++t) {
         int64_t c = 0;
-        for (int w = 0; w < workers; ++w) c += S.per_worker[w * n_tiles + t];
+        for (int wb = 0; wb < workers * bands; ++wb) c += S.per_worker[wb * n_tiles + t];
         offsets[t + 1] = offsets[t] + c;
     }
 }
