@@ -301,29 +301,30 @@ inline __m256 weight(const PairRows& r, __m256 y) {
     return exp2_neg(_mm256_max_ps(_mm256_min_ps(y, r.lop), r.lo));
 }
 
-// Walks the half-rows of mask m two at a time, both evaluations (the exponentials: long
-// dependent chains) before either update, so the out-of-order core has independent work
-// (bench/README.md). Updates run in bit order, as one at a time would run them: the forward's
-// pixels and the backward's sums come out the same to the bit.
+// Walks the half-rows of mask m with the next one's evaluation (the exponential: a long
+// dependent chain) issued before this one's update, so the out-of-order core always has
+// independent work beside the update's chain through the tile state (bench/README.md, "A
+// software pipeline": 5-7 % faster than two evaluations then two updates). Updates run in bit
+// order, as one at a time would run them: the forward's pixels and the backward's sums come
+// out the same to the bit.
 template <typename Eval, typename Apply>
-inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
-    for (uint32_t r = m; r;) {
-        const unsigned v0 = __builtin_ctz(r);  // unsigned: indexes without sign extension
+inline void pipelined(uint32_t m, Eval eval, Apply apply) {
+    uint32_t r = m;
+    unsigned v = __builtin_ctz(r);  // unsigned: indexes without sign extension
+    r &= r - 1;
+    __m256 w, e;
+    eval(v, w, e);
+    while (r) {
+        const unsigned vn = __builtin_ctz(r);
         r &= r - 1;
-        __m256 w0, e0;
-        if (r) {
-            const unsigned v1 = __builtin_ctz(r);
-            r &= r - 1;
-            __m256 w1, e1;
-            eval(v0, w0, e0);
-            eval(v1, w1, e1);
-            apply(v0, w0, e0);
-            apply(v1, w1, e1);
-        } else {
-            eval(v0, w0, e0);
-            apply(v0, w0, e0);
-        }
+        __m256 wn, en;
+        eval(vn, wn, en);
+        apply(v, w, e);
+        v = vn;
+        w = wn;
+        e = en;
     }
+    apply(v, w, e);
 }
 
 // 1 / x for x in [1 - ALPHA_MAX, 1]: the estimate and one Newton step (relative error ~2e-7),
@@ -560,7 +561,7 @@ void fwd_tile(const FwdArgs& A, int t) {
                 done |= static_cast<uint32_t>(
                             _mm256_movemask_ps(_mm256_cmp_ps(t_st, zero, _CMP_GT_OQ)) == 0) << v;
         };
-        two_at_a_time(m, alpha_of, apply);
+        pipelined(m, alpha_of, apply);
         A.half_used[k] |= used;
         open &= ~done;
     }
@@ -715,7 +716,7 @@ void bwd_tile(const BwdArgs& A, int t) {
             sum_py[h] = _mm256_fmadd_ps(pa, vset(dyf), sum_py[h]);
             sum_pyy = _mm256_fmadd_ps(pa, vset(dyf * dyf), sum_pyy);
         };
-        two_at_a_time(m, gauss_of, apply);
+        pipelined(m, gauss_of, apply);
         // sigma = (A dx^2 + C dy^2) / 2 + B dx dy with dx a lane's (per half) and dy a
         // half-row's: dL/dsigma's sums weighted by 1 and dy per half, and by dy^2, give every
         // shape gradient, so a half-row adds three terms, not the eleven of the gradients.
@@ -832,8 +833,10 @@ inline __m512 weight(const PairRows& r, __m512 y) {
     return exp2_neg(_mm512_max_ps(_mm512_min_ps(y, r.lop), r.lo));
 }
 
-// As the AVX2 two_at_a_time, over the rows of a 16-bit mask (a copy, not a shared template:
-// one compiled for AVX2 could not inline these AVX-512 lambdas).
+// Two evaluations, then both updates in bit order, over the rows of a 16-bit mask (what the
+// AVX2 kernels did before their software pipeline, kept here unmeasured: no AVX-512 CPU to
+// time it on; a copy, not a shared template: one compiled for AVX2 could not inline these
+// AVX-512 lambdas).
 template <typename Eval, typename Apply>
 inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
     for (uint32_t r = m; r;) {

@@ -125,8 +125,8 @@ def _kernels() -> Any:
 
 
 def _intrinsics(K: torch.Tensor) -> tuple[float, float, float, float]:
-    k = K.detach().to(torch.float64).cpu()
-    return float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    k = K.detach().cpu().tolist()  # one conversion (indexing a tensor costs ~4 us an element)
+    return float(k[0][0]), float(k[1][1]), float(k[0][2]), float(k[1][2])
 
 
 class _Project(torch.autograd.Function):
