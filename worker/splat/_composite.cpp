@@ -235,16 +235,15 @@ namespace {
 
 inline __m256 vset(float v) { return _mm256_set1_ps(v); }
 
-// 2^y for y <= 0 reduced as _kernels._exp_neg reduces it (n = round(y), |x| <= 1/2; n by adding
-// 1.5 * 2^23, which rounds to nearest even as _mm256_round_ps does, with 127 added for the
-// exponent bits), 2^x - 1 as x q(x), q a degree-4 minimax fit of the relative error (< 2e-7,
-// as numba's degree-6 Cephes polynomial in float: tests/splat/test_composite.py): 11
-// operations, not 14 (bench/README.md, "A shorter exponential").
+// 2^y for y <= 0 reduced as _kernels._exp_neg reduces it (n = round(y), |x| <= 1/2), 2^x - 1
+// as x q(x), q a degree-4 minimax fit of the relative error (< 2e-7, as numba's degree-6
+// Cephes polynomial in float: tests/splat/test_composite.py), 2^n written into the exponent
+// bits off the critical path: 12 operations, not 14 (bench/README.md, "A shorter exponential").
 inline __m256 exp2_neg(__m256 y) {
-    const __m256 shift = vset(12582912.0f + 127.0f);
-    const __m256 t = _mm256_add_ps(y, shift);
-    const __m256 x = _mm256_sub_ps(y, _mm256_sub_ps(t, shift));
-    const __m256 scale = _mm256_castsi256_ps(_mm256_slli_epi32(_mm256_castps_si256(t), 23));
+    const __m256 n = _mm256_round_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
+    const __m256 x = _mm256_sub_ps(y, n);
+    const __m256 scale = _mm256_castsi256_ps(_mm256_slli_epi32(
+        _mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)), 23));
     const __m256 x2 = _mm256_mul_ps(x, x);
     const __m256 lo = _mm256_fmadd_ps(vset(EXP2_Q[1]), x, vset(EXP2_Q[0]));
     const __m256 hi = _mm256_fmadd_ps(vset(EXP2_Q[4]), x2,
@@ -786,8 +785,7 @@ namespace zmm {
 inline __m512 vset(float v) { return _mm512_set1_ps(v); }
 
 inline __m512 exp2_neg(__m512 y) {
-    const __m512 shift = vset(12582912.0f + 127.0f);
-    const __m512 n = _mm512_sub_ps(_mm512_add_ps(y, shift), shift);  // round(y) as AVX2 has it
+    const __m512 n = _mm512_roundscale_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     const __m512 x = _mm512_sub_ps(y, n);
     const __m512 x2 = _mm512_mul_ps(x, x);
     const __m512 lo = _mm512_fmadd_ps(vset(EXP2_Q[1]), x, vset(EXP2_Q[0]));
