@@ -213,7 +213,19 @@ void bin_fill(const BinArgs& B, const int64_t* offsets, Binning& S, int32_t* ids
     }
     parallel_for(bands, bands, [&](int b) {
         int64_t* cur = cursor.data() + b * n_tiles;
-        for (size_t i = bound[b]; i < bound[b + 1]; ++i) {
+        const size_t hi = bound[b + 1];
+        for (size_t i = bound[b]; i < hi; ++i) {
+            // Depth order visits the Gaussians' records at random: fetch them ahead (-8 % of
+            // the binning, bench/README.md).
+            if (i + 16 < hi) {
+                __builtin_prefetch(first + S.order[i + 16]);
+                __builtin_prefetch(count + S.order[i + 16]);
+            }
+            if (i + 8 < hi) {
+                const int64_t f = first[S.order[i + 8]];
+                __builtin_prefetch(tile_of + f);
+                __builtin_prefetch(mask_of + f);
+            }
             const int32_t g = S.order[i];
             for (int64_t j = first[g]; j < first[g] + count[g]; ++j) {
                 const int64_t k = cur[tile_of[j]]++;
