@@ -167,7 +167,7 @@ struct Binning {
 void depth_cuts(const BinArgs& B, int bands, std::vector<float>& cuts) {
     cuts.clear();
     std::vector<float> sample;
-    const int64_t stride = std::max<int64_t>(1, B.n / 4096);
+    const int64_t stride = std::max<int64_t>(1, B.n / 1024);  // ~1k depths: quantiles to ~3 %
     for (int64_t g = 0; g < B.n; g += stride)
         if (B.radii[g] > 0) sample.push_back(B.depths[g]);
     if (sample.empty()) return;
