@@ -180,17 +180,21 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
             simd.raster_bwd(prep, col, offsets, ids, size, size, 3, final_t, last, row_used, w,
                             ones, g_isect, threads, isa)  # fmt: skip
         t = tick("backward", t)
-        g_all = np.zeros((n, 9), np.float32)
+        # The per-Gaussian gradients as the backend returns them (the compiled reduction
+        # writes the four arrays; numba's one [N, 9] array, split by copies in the glue).
+        g_m2, g_cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
         if simd is None:
+            g_all = np.zeros((n, 9), np.float32)
             kn.reduce_isect(ids, g_isect, g_all)
+            g_m2, g_cn = np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5])
         else:
-            simd.reduce_pairs(ids, g_isect, [g_all])
+            simd.reduce_pairs(ids, g_isect, [g_m2, g_cn, np.zeros(n, np.float32),
+                                             np.zeros((n, 3), np.float32)])  # fmt: skip
         t = tick("reduce", t)
         gm, gq, gs = np.zeros((n, 3), np.float32), np.zeros((n, 4), np.float32), np.zeros(
             (n, 3), np.float32)
-        bwd_args = (m, q, sc, vm, fx, fy, cx, cy, size, size, ortho, rad,
-                    np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5]),
-                    gm, gq, gs)  # fmt: skip
+        bwd_args = (m, q, sc, vm, fx, fy, cx, cy, size, size, ortho, rad, g_m2, g_cn, gm, gq,
+                    gs)  # fmt: skip
         if pj is None:
             kn.project_bwd(*bwd_args)
         else:
