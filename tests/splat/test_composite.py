@@ -327,22 +327,24 @@ def test_alpha_is_the_exact_weight_to_float_rounding(compiled, isa):
 
 
 def test_reduce_pairs_sums_as_numba_to_the_bit(compiled):
+    """reduce_pairs writes its outputs whole (stale values and Gaussians without pairs give
+    way to the sums, 0 for the latter): numba's reduce_isect into zeros, to the bit."""
     rng = np.random.default_rng(5)
-    ids = rng.integers(0, 300, 5000).astype(np.int32)
+    ids = rng.integers(0, 250, 5000).astype(np.int32)  # Gaussians 250..299 have no pair
     for width in (8, 9, 11):
         g_isect = rng.standard_normal((ids.shape[0], width)).astype(np.float32)
         want = np.zeros((300, width), np.float32)
         _cpu._kernels().reduce_isect(ids, g_isect, want)
-        got = np.zeros((300, width), np.float32)
+        got = np.full((300, width), np.nan, np.float32)
         compiled.reduce_pairs(ids, g_isect, [got])
         np.testing.assert_array_equal(got, want)
         # Split as the backward returns them: mean2d, conic, opacity (1-D), colour.
-        parts = [np.zeros((300, 2), np.float32), np.zeros((300, 3), np.float32),
-                 np.zeros(300, np.float32), np.zeros((300, width - 6), np.float32)]
+        parts = [np.full((300, 2), 7.0, np.float32), np.full((300, 3), np.nan, np.float32),
+                 np.full(300, -1.0, np.float32), np.full((300, width - 6), 3.0, np.float32)]
         compiled.reduce_pairs(ids, g_isect, parts)
         np.testing.assert_array_equal(np.column_stack(parts), want)
     with pytest.raises(ValueError, match="ids"):
-        compiled.reduce_pairs(ids, g_isect, [np.zeros((299, width), np.float32)])
+        compiled.reduce_pairs(ids, g_isect, [np.zeros((200, width), np.float32)])
     with pytest.raises(ValueError, match="one row per id"):
         compiled.reduce_pairs(ids[:-1], g_isect, [got])
     with pytest.raises(ValueError, match="columns"):

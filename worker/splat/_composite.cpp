@@ -1391,10 +1391,11 @@ PyObject* py_bin_pairs(PyObject*, PyObject* args) {
     return Py_BuildValue("(NNNL)", ids, masks, prep, static_cast<long long>(rect_pairs));
 }
 
-// reduce_pairs(ids, g_isect, outs): out[ids[k]] += g_isect[k] for every pair k in order, the
-// sums of _kernels.reduce_isect to the bit; ``outs`` holds the N-row arrays whose columns, in
-// order, make up g_isect's W ([N, w], or [N] for one column), so the gradients come out as the
-// arrays the caller returns (torch's strided column copies cost ~0.2 ms at 20k Gaussians).
+// reduce_pairs(ids, g_isect, outs): out[g] = the sum of the rows g_isect[k] of g's pairs (ids[k]
+// == g) in pair order, 0 where g has none: _kernels.reduce_isect into zeros, to the bit. ``outs``
+// holds the N-row arrays whose columns, in order, make up g_isect's W ([N, w], or [N] for one
+// column), written whole, so the gradients come out as the arrays the caller returns (torch's
+// strided column copies cost ~0.2 ms at 20k Gaussians).
 PyObject* py_reduce_pairs(PyObject*, PyObject* args) {
     PyObject *pids, *pgi, *pouts;
     if (!PyArg_ParseTuple(args, "OOO", &pids, &pgi, &pouts)) return nullptr;
@@ -1459,7 +1460,7 @@ PyObject* py_reduce_pairs(PyObject*, PyObject* args) {
         for (Py_ssize_t i = 0, c0 = 0; i < n_outs; c0 += cols[i++]) {
             float* __restrict o = out[i];
             for (Py_ssize_t g = 0; g < n; ++g)
-                for (Py_ssize_t j = 0; j < cols[i]; ++j) o[g * cols[i] + j] += acc[g * w + c0 + j];
+                for (Py_ssize_t j = 0; j < cols[i]; ++j) o[g * cols[i] + j] = acc[g * w + c0 + j];
         }
     } catch (const std::exception&) {
         ok = false;
@@ -1500,8 +1501,8 @@ PyMethodDef methods[] = {
      "half_used, g_color, g_alpha, g_isect, n_threads[, isa]): _kernels.raster_bwd with AVX2 "
      "or AVX-512."},
     {"reduce_pairs", py_reduce_pairs, METH_VARARGS,
-     "reduce_pairs(ids, g_isect, outs): _kernels.reduce_isect (out[ids[k]] += "
-     "g_isect[k]) into the arrays outs whose columns make up g_isect's."},
+     "reduce_pairs(ids, g_isect, outs): _kernels.reduce_isect into zeros (out[g] = the sum of "
+     "g's rows of g_isect), written into the arrays outs whose columns make up g_isect's."},
     {"available", py_available, METH_NOARGS, "True where this CPU runs AVX2 and FMA."},
     {"isas", py_isas, METH_NOARGS,
      "The instruction sets this CPU runs the kernels in, for their optional last argument isa "

@@ -242,10 +242,14 @@ class _Rasterize(torch.autograd.Function):
         m2, cn, op, col, offsets, ids, final_t, last, row_used = ctx.arrays
         width, height = ctx.size
         n, dch = col.shape
-        # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D).
-        grads = (np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32),
-                 np.zeros(n, np.float32), np.zeros((n, dch), np.float32))  # fmt: skip
-        if ids.shape[0]:
+        # Per Gaussian: d mean2d (2), d conic (3), d opacity, d colour (D); reduce_pairs
+        # writes them whole.
+        grads = (np.empty((n, 2), np.float32), np.empty((n, 3), np.float32),
+                 np.empty(n, np.float32), np.empty((n, dch), np.float32))  # fmt: skip
+        if not ids.shape[0]:
+            for g in grads:
+                g.fill(0.0)
+        else:
             g_a = _np(g_alpha.reshape(height, width))  # a view where [H, W, 1] is contiguous
             g_isect = np.empty((ids.shape[0], 6 + dch), np.float32)
             if ctx.simd is not None:
