@@ -119,6 +119,21 @@ def time_fwd_bwd(params: list[torch.Tensor], K: torch.Tensor, size: int, model: 
     return statistics.median(times), n_isect
 
 
+def _reduce(kn: object, simd: object, ids: object, g_isect: object, n: int) -> tuple:
+    """The per-Gaussian gradients of means2d and conics as the backend returns them (the
+    compiled reduction writes the four arrays; numba's one [N, 9] array, split by copies)."""
+    import numpy as np
+
+    if simd is None:
+        g_all = np.zeros((n, 9), np.float32)
+        kn.reduce_isect(ids, g_isect, g_all)
+        return np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5])
+    g_m2, g_cn = np.empty((n, 2), np.float32), np.empty((n, 3), np.float32)
+    simd.reduce_pairs(ids, g_isect, [g_m2, g_cn, np.empty(n, np.float32),
+                                     np.empty((n, 3), np.float32)])  # fmt: skip
+    return g_m2, g_cn
+
+
 def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: str,
                 reps: int, compositing: str = "numba") -> dict[str, float]:
     """Median ms of each stage of the CPU backend, called as rasterize_cpu calls them."""
@@ -180,16 +195,7 @@ def time_stages(params: list[torch.Tensor], K: torch.Tensor, size: int, model: s
             simd.raster_bwd(prep, col, offsets, ids, size, size, 3, final_t, last, row_used, w,
                             ones, g_isect, threads, isa)  # fmt: skip
         t = tick("backward", t)
-        # The per-Gaussian gradients as the backend returns them (the compiled reduction
-        # writes the four arrays; numba's one [N, 9] array, split by copies in the glue).
-        g_m2, g_cn = np.zeros((n, 2), np.float32), np.zeros((n, 3), np.float32)
-        if simd is None:
-            g_all = np.zeros((n, 9), np.float32)
-            kn.reduce_isect(ids, g_isect, g_all)
-            g_m2, g_cn = np.ascontiguousarray(g_all[:, 0:2]), np.ascontiguousarray(g_all[:, 2:5])
-        else:
-            simd.reduce_pairs(ids, g_isect, [g_m2, g_cn, np.zeros(n, np.float32),
-                                             np.zeros((n, 3), np.float32)])  # fmt: skip
+        g_m2, g_cn = _reduce(kn, simd, ids, g_isect, n)
         t = tick("reduce", t)
         gm, gq, gs = np.zeros((n, 3), np.float32), np.zeros((n, 4), np.float32), np.zeros(
             (n, 3), np.float32)
