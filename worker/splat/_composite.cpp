@@ -298,9 +298,6 @@ inline PairRows pair_rows(const Prep& p, const __m256 pcx_h[2], int y0) {
     return r;
 }
 
-// The half-row's dy (mean - pixel centre).
-inline float half_row_dy(const PairRows& r, unsigned v) { return r.dy[v >> 1]; }
-
 // log2(op) - log2(e) sigma at half-row v; sigma >= 0 where it is <= log2(op).
 inline __m256 log2_weight(const PairRows& r, unsigned v) {
     return _mm256_fmadd_ps(r.dx[v & 1], vset(r.by[v >> 1]),
@@ -674,13 +671,19 @@ void bwd_tile(const BwdArgs& A, int t) {
             continue;
         }
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
-        const __m256 ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc);
         const __m256i kkv = _mm256_set1_epi32(kk);
         __m256 acc[6 + MAXC];
         for (int i = 0; i < gw; ++i) acc[i] = zero;
         __m256 cd[MAXC];
         for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         const PairRows pr = pair_rows(p, pcx_h, y0);
+        // dy^2 per row in memory: the half-rows broadcast dy and dy^2 by loads (a register
+        // broadcast is a shuffle on a vector port; bench/README.md, -3 % of the backward).
+        alignas(32) float dy2[TILE];
+        for (int h = 0; h < 2; ++h) {
+            const __m256 dy = _mm256_load_ps(pr.dy + 8 * h);
+            _mm256_store_ps(dy2 + 8 * h, _mm256_mul_ps(dy, dy));
+        }
         __m256 sum_p[2] = {zero, zero}, sum_py[2] = {zero, zero}, sum_pyy = zero;
         // e = op * exp(-sigma): its sum over the pair's pixels, weighted, is op times the
         // opacity gradient, scaled once at the end.
@@ -690,7 +693,6 @@ void bwd_tile(const BwdArgs& A, int t) {
         };
         auto apply = [&](unsigned v, __m256 lw, __m256 e) {
             BwdHalf<MAXC>& hr = half[v];
-            const float dyf = half_row_dy(pr, v);
             const __m256 a_raw = _mm256_min_ps(amax, e);
             const __m256i nl = hr.last;
             const __m256 live = _mm256_and_ps(
@@ -724,14 +726,15 @@ void bwd_tile(const BwdArgs& A, int t) {
             const __m256 pa = _mm256_and_ps(_mm256_mul_ps(da, a), open);
             const unsigned h = v & 1;
             sum_p[h] = _mm256_add_ps(sum_p[h], pa);
-            sum_py[h] = _mm256_fmadd_ps(pa, vset(dyf), sum_py[h]);
-            sum_pyy = _mm256_fmadd_ps(pa, vset(dyf * dyf), sum_pyy);
+            sum_py[h] = _mm256_fmadd_ps(pa, _mm256_broadcast_ss(pr.dy + (v >> 1)), sum_py[h]);
+            sum_pyy = _mm256_fmadd_ps(pa, _mm256_broadcast_ss(dy2 + (v >> 1)), sum_pyy);
         };
         pipelined(m, gauss_of, apply);
         // sigma = (A dx^2 + C dy^2) / 2 + B dx dy with dx a lane's (per half) and dy a
         // half-row's: dL/dsigma's sums weighted by 1 and dy per half, and by dy^2, give every
         // shape gradient, so a half-row adds three terms, not the eleven of the gradients.
         acc[0] = acc[1] = acc[2] = acc[3] = zero;
+        const __m256 ca = vset(p.ca), cb = vset(p.cb), cc = vset(p.cc);
         for (int h = 0; h < 2; ++h) {
             const __m256 dx = pr.dx[h], dxu = _mm256_mul_ps(dx, sum_p[h]);
             acc[0] = _mm256_sub_ps(acc[0], _mm256_fmadd_ps(ca, dxu, _mm256_mul_ps(cb, sum_py[h])));
