@@ -674,8 +674,6 @@ void bwd_tile(const BwdArgs& A, int t) {
         const __m256i kkv = _mm256_set1_epi32(kk);
         __m256 acc[6 + MAXC];
         for (int i = 0; i < gw; ++i) acc[i] = zero;
-        __m256 cd[MAXC];
-        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         const PairRows pr = pair_rows(p, pcx_h, y0);
         // dy^2 per row in memory: the half-rows broadcast dy and dy^2 by loads (a register
         // broadcast is a shuffle on a vector port; bench/README.md, -3 % of the backward).
@@ -711,7 +709,8 @@ void bwd_tile(const BwdArgs& A, int t) {
             for (int d = 0; d < dch; ++d) {
                 const __m256 gcd = hr.gc[d];
                 acc[6 + d] = _mm256_fmadd_ps(wgt, gcd, acc[6 + d]);
-                g_dot = _mm256_fmadd_ps(cd[d], gcd, g_dot);
+                // the colour broadcast from memory each time: a load, and three registers free
+                g_dot = _mm256_fmadd_ps(_mm256_broadcast_ss(col + d), gcd, g_dot);
             }
             const __m256 rg = hr.rest_g;
             const __m256 da = _mm256_fmadd_ps(
