@@ -539,8 +539,6 @@ void fwd_tile(const FwdArgs& A, int t) {
         if (!m) continue;
         const float* col = A.colors + static_cast<int64_t>(g) * dch;
         const __m256i kk = _mm256_set1_epi32(static_cast<int32_t>(k - start + 1));
-        __m256 cd[MAXC];
-        for (int d = 0; d < dch; ++d) cd[d] = vset(col[d]);
         uint32_t used = 0, done = 0;
         const PairRows pr = pair_rows(p, pcx_h, y0);
         auto alpha_of = [&](unsigned v, __m256& lw, __m256& a) {
@@ -563,7 +561,8 @@ void fwd_tile(const FwdArgs& A, int t) {
             h.t = t_st;
             h.last = _mm256_blendv_epi8(h.last, kk, _mm256_castps_si256(use));
             const __m256 w = _mm256_and_ps(_mm256_mul_ps(a, t_old), use);
-            for (int d = 0; d < dch; ++d) h.acc[d] = _mm256_fmadd_ps(w, cd[d], h.acc[d]);
+            for (int d = 0; d < dch; ++d)  // the colour by a load: registers for the rest
+                h.acc[d] = _mm256_fmadd_ps(w, _mm256_broadcast_ss(col + d), h.acc[d]);
             used |= _mm256_movemask_ps(use) ? 1u << v : 0u;
             if (_mm256_movemask_ps(term))  // a pixel ended here (rare): is the half-row done?
                 done |= static_cast<uint32_t>(
