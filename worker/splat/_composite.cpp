@@ -171,12 +171,9 @@ void depth_cuts(const BinArgs& B, int bands, std::vector<float>& cuts) {
     for (int64_t g = 0; g < B.n; g += stride)
         if (B.radii[g] > 0) sample.push_back(B.depths[g]);
     if (sample.empty()) return;
-    for (int b = 1; b < bands; ++b) {
-        auto at = sample.begin() + static_cast<int64_t>(sample.size()) * b / bands;
-        std::nth_element(sample.begin(), at, sample.end());
-        cuts.push_back(*at);
-    }
-    std::sort(cuts.begin(), cuts.end());
+    std::sort(sample.begin(), sample.end());
+    for (int b = 1; b < bands; ++b)
+        cuts.push_back(sample[sample.size() * static_cast<size_t>(b) / bands]);
 }
 
 inline int band_of(const std::vector<float>& cuts, float depth) {
@@ -250,7 +247,8 @@ inline __m256 vset(float v) { return _mm256_set1_ps(v); }
 // 2^y for y <= 0 reduced as _kernels._exp_neg reduces it (n = round(y), |x| <= 1/2), 2^x - 1
 // as x q(x), q a degree-4 minimax fit of the relative error (< 2e-7, as numba's degree-6
 // Cephes polynomial in float: tests/splat/test_composite.py), 2^n written into the exponent
-// bits off the critical path: 12 operations, not 14 (bench/README.md, "A shorter exponential").
+// bits off the critical path: 12 operations, not 14 (bench/README.md, "A software pipeline, a
+// record a half-row, a shorter exponential").
 inline __m256 exp2_neg(__m256 y) {
     const __m256 n = _mm256_round_ps(y, _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC);
     const __m256 x = _mm256_sub_ps(y, n);
@@ -312,9 +310,9 @@ inline __m256 weight(const PairRows& r, __m256 y) {
 // Walks the half-rows of mask m with the next one's evaluation (the exponential: a long
 // dependent chain) issued before this one's update, so the out-of-order core always has
 // independent work beside the update's chain through the tile state (bench/README.md, "A
-// software pipeline": 5-7 % faster than two evaluations then two updates). Updates run in bit
-// order, as one at a time would run them: the forward's pixels and the backward's sums come
-// out the same to the bit.
+// software pipeline, a record a half-row, a shorter exponential": 5-9 % faster than two
+// evaluations then two updates). Updates run in bit order, as one at a time would run them:
+// the forward's pixels and the backward's sums come out the same to the bit.
 template <typename Eval, typename Apply>
 inline void pipelined(uint32_t m, Eval eval, Apply apply) {
     uint32_t r = m;
