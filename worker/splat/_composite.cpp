@@ -842,29 +842,27 @@ inline __m512 weight(const PairRows& r, __m512 y) {
     return exp2_neg(_mm512_max_ps(_mm512_min_ps(y, r.lop), r.lo));
 }
 
-// Two evaluations, then both updates in bit order, over the rows of a 16-bit mask (what the
-// AVX2 kernels did before their software pipeline, kept here unmeasured: no AVX-512 CPU to
-// time it on; a copy, not a shared template: one compiled for AVX2 could not inline these
-// AVX-512 lambdas).
+// The AVX2 kernels' software pipeline (the next row's exponential issued before this row's
+// update; updates in bit order); a copy, not a shared template: one compiled for AVX2 could
+// not inline these AVX-512 lambdas.
 template <typename Eval, typename Apply>
-inline void two_at_a_time(uint32_t m, Eval eval, Apply apply) {
-    for (uint32_t r = m; r;) {
-        const int v0 = __builtin_ctz(r);
+inline void pipelined(uint32_t m, Eval eval, Apply apply) {
+    uint32_t r = m;
+    unsigned v = __builtin_ctz(r);
+    r &= r - 1;
+    __m512 w, e;
+    eval(v, w, e);
+    while (r) {
+        const unsigned vn = __builtin_ctz(r);
         r &= r - 1;
-        __m512 w0, e0;
-        if (r) {
-            const int v1 = __builtin_ctz(r);
-            r &= r - 1;
-            __m512 w1, e1;
-            eval(v0, w0, e0);
-            eval(v1, w1, e1);
-            apply(v0, w0, e0);
-            apply(v1, w1, e1);
-        } else {
-            eval(v0, w0, e0);
-            apply(v0, w0, e0);
-        }
+        __m512 wn, en;
+        eval(vn, wn, en);
+        apply(v, w, e);
+        v = vn;
+        w = wn;
+        e = en;
     }
+    apply(v, w, e);
 }
 
 inline __m512 recip(__m512 x) {
@@ -888,6 +886,14 @@ inline uint32_t rows_of(uint32_t halves) {
     return (x | (x >> 8)) & 0x0000FFFFu;
 }
 
+// A row of the forward's tile (as AVX2's FwdHalf): T (negative: ended), last index, colour.
+template <int MAXC>
+struct FwdRow {
+    __m512 t;
+    __m512i last;
+    __m512 acc[MAXC];
+};
+
 template <int DC>
 void fwd_tile(const FwdArgs& A, int t) {
     const int tiles_x = (A.width + TILE - 1) / TILE;
@@ -895,13 +901,17 @@ void fwd_tile(const FwdArgs& A, int t) {
     const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
     const int dch = DC > 0 ? DC : A.dch;
     constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
-    alignas(64) float tr[NPIX];
-    alignas(64) int32_t last[NPIX];
-    alignas(64) float acc[MAXC][NPIX];
-    for (int j = 0; j < NPIX; ++j) {
-        tr[j] = (x0 + j % TILE >= x1) ? -1.0f : 1.0f;  // lanes past the image never composite
-        last[j] = 0;
-        for (int d = 0; d < dch; ++d) acc[d][j] = 0.0f;
+    FwdRow<MAXC> rows[TILE];
+    {
+        const __m512 lanes = _mm512_setr_ps(0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 15);
+        const __mmask16 past =  // lanes past the image never composite
+            _mm512_cmp_ps_mask(_mm512_add_ps(lanes, vset(static_cast<float>(x0))),
+                               vset(static_cast<float>(x1)), _CMP_GE_OQ);
+        for (int r = 0; r < TILE; ++r) {
+            rows[r].t = _mm512_mask_blend_ps(past, vset(1.0f), vset(-1.0f));
+            rows[r].last = _mm512_setzero_si512();
+            for (int d = 0; d < dch; ++d) rows[r].acc[d] = _mm512_setzero_ps();
+        }
     }
     uint32_t open = (1u << (y1 - y0)) - 1u;  // rows with a pixel still open
     const int64_t start = A.offsets[t], end = A.offsets[t + 1];
@@ -932,8 +942,8 @@ void fwd_tile(const FwdArgs& A, int t) {
             a = _mm512_min_ps(amax, weight(pr, lw));
         };
         auto apply = [&](int row, __m512 lw, __m512 a) {
-            const int j = row * TILE;
-            const __m512 t_old = _mm512_load_ps(tr + j);
+            FwdRow<MAXC>& rw = rows[row];
+            const __m512 t_old = rw.t;
             const __m512 t_new = _mm512_mul_ps(t_old, _mm512_sub_ps(one, a));
             __mmask16 live = _mm512_cmp_ps_mask(lw, pr.lop, _CMP_LE_OQ);
             live = _mm512_mask_cmp_ps_mask(live, a, amin, _CMP_GE_OQ);
@@ -942,28 +952,32 @@ void fwd_tile(const FwdArgs& A, int t) {
             const __mmask16 term = live & below, use = live & static_cast<__mmask16>(~below);
             const __m512 t_st = _mm512_mask_blend_ps(
                 use, _mm512_mask_blend_ps(term, t_old, _mm512_sub_ps(zero, t_old)), t_new);
-            _mm512_store_ps(tr + j, t_st);
-            int32_t* lp = last + j;
-            _mm512_store_si512(lp, _mm512_mask_mov_epi32(_mm512_load_si512(lp), use, kk));
+            rw.t = t_st;
+            rw.last = _mm512_mask_mov_epi32(rw.last, use, kk);
             const __m512 w = _mm512_maskz_mul_ps(use, a, t_old);
-            for (int d = 0; d < dch; ++d)
-                _mm512_store_ps(acc[d] + j, _mm512_fmadd_ps(w, cd[d], _mm512_load_ps(acc[d] + j)));
+            for (int d = 0; d < dch; ++d) rw.acc[d] = _mm512_fmadd_ps(w, cd[d], rw.acc[d]);
             used |= halves_of(row, use);
             if (term)  // a pixel ended here (rare): is the row done?
                 done |= static_cast<uint32_t>(_mm512_cmp_ps_mask(t_st, zero, _CMP_GT_OQ) == 0)
                         << row;
         };
-        two_at_a_time(m, alpha_of, apply);
+        pipelined(m, alpha_of, apply);
         A.half_used[k] |= used;
         open &= ~done;
     }
     for (int py = y0; py < y1; ++py) {
+        const FwdRow<MAXC>& rw = rows[py - y0];
+        alignas(64) float tv[TILE], cv[MAXC][TILE];
+        alignas(64) int32_t lv[TILE];
+        _mm512_store_ps(tv, rw.t);
+        _mm512_store_si512(lv, rw.last);
+        for (int d = 0; d < dch; ++d) _mm512_store_ps(cv[d], rw.acc[d]);
         for (int px = x0; px < x1; ++px) {
-            const int j = (py - y0) * TILE + px - x0;
+            const int l = px - x0;
             const int64_t o = static_cast<int64_t>(py) * A.width + px;
-            A.out_t[o] = std::fabs(tr[j]);
-            A.out_last[o] = last[j];
-            for (int d = 0; d < dch; ++d) A.out_color[o * dch + d] = acc[d][j];
+            A.out_t[o] = std::fabs(tv[l]);
+            A.out_last[o] = lv[l];
+            for (int d = 0; d < dch; ++d) A.out_color[o * dch + d] = cv[d][l];
         }
     }
 }
@@ -972,6 +986,15 @@ inline __m256 fold(__m512 v) {  // the 8 pair sums of a row's 16 lanes
     return _mm256_add_ps(_mm512_castps512_ps256(v),
                          _mm256_castpd_ps(_mm512_extractf64x4_pd(_mm512_castps_pd(v), 1)));
 }
+
+// A row of the backward's tile (as AVX2's BwdHalf).
+template <int MAXC>
+struct BwdRow {
+    __m512 t, tg;
+    __m512i last;
+    __m512 rest_g;
+    __m512 gc[MAXC];
+};
 
 template <int DC>
 void bwd_tile(const BwdArgs& A, int t) {
@@ -982,24 +1005,26 @@ void bwd_tile(const BwdArgs& A, int t) {
     const int x1 = std::min(x0 + TILE, A.width), y1 = std::min(y0 + TILE, A.height);
     const int dch = DC > 0 ? DC : A.dch, gw = 6 + dch;
     constexpr int MAXC = DC > 0 ? DC : MAX_CHANNELS;
-    alignas(64) float tcur[NPIX];
-    alignas(64) float tg[NPIX];
-    alignas(64) int32_t nlast[NPIX];
-    // sum over channels of dL/dcolour * the colour behind (AVX2's per-channel arrays, in one:
-    // its update is the colour's, a G + (1 - a) R with G the pair's colour . dL/dcolour)
-    alignas(64) float rest_g[NPIX];
-    alignas(64) float gc[MAXC][NPIX];
+    BwdRow<MAXC> rows[TILE];
     int kmax = 0;
-    for (int j = 0; j < NPIX; ++j) {
-        const int ly = j / TILE, lx = j % TILE;
-        const bool in = x0 + lx < x1 && y0 + ly < y1;
-        const int64_t o = static_cast<int64_t>(y0 + ly) * A.width + x0 + lx;
-        tcur[j] = in ? A.final_t[o] : 1.0f;
-        tg[j] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
-        nlast[j] = in ? A.last[o] : 0;
-        kmax = std::max(kmax, static_cast<int>(nlast[j]));
-        rest_g[j] = 0.0f;
-        for (int d = 0; d < dch; ++d) gc[d][j] = in ? A.g_color[o * dch + d] : 0.0f;
+    for (int r = 0; r < TILE; ++r) {
+        alignas(64) float tv[TILE], tgv[TILE], gcv[MAXC][TILE];
+        alignas(64) int32_t lv[TILE];
+        for (int lx = 0; lx < TILE; ++lx) {
+            const bool in = x0 + lx < x1 && y0 + r < y1;
+            const int64_t o = static_cast<int64_t>(y0 + r) * A.width + x0 + lx;
+            tv[lx] = in ? A.final_t[o] : 1.0f;
+            tgv[lx] = in ? A.g_alpha[o] * A.final_t[o] : 0.0f;
+            lv[lx] = in ? A.last[o] : 0;
+            kmax = std::max(kmax, static_cast<int>(lv[lx]));
+            for (int d = 0; d < dch; ++d) gcv[d][lx] = in ? A.g_color[o * dch + d] : 0.0f;
+        }
+        BwdRow<MAXC>& rw = rows[r];
+        rw.t = _mm512_load_ps(tv);
+        rw.tg = _mm512_load_ps(tgv);
+        rw.last = _mm512_load_si512(lv);
+        rw.rest_g = _mm512_setzero_ps();
+        for (int d = 0; d < dch; ++d) rw.gc[d] = _mm512_load_ps(gcv[d]);
     }
     const uint32_t row_bits = (1u << (y1 - y0)) - 1u;
     const __m512 zero = _mm512_setzero_ps(), one = vset(1.0f),
@@ -1042,37 +1067,37 @@ void bwd_tile(const BwdArgs& A, int t) {
             e = weight(pr, lw);
         };
         auto apply = [&](int row, __m512 lw, __m512 e) {
-            const int j = row * TILE;
+            BwdRow<MAXC>& rw = rows[row];
             const __m512 a_raw = _mm512_min_ps(amax, e);
-            __mmask16 live = _mm512_cmpgt_epi32_mask(_mm512_load_si512(nlast + j), kkv);
+            __mmask16 live = _mm512_cmpgt_epi32_mask(rw.last, kkv);
             live = _mm512_mask_cmp_ps_mask(live, lw, pr.lop, _CMP_LE_OQ);
             live = _mm512_mask_cmp_ps_mask(live, a_raw, amin, _CMP_GE_OQ);
             const __m512 a = _mm512_maskz_mov_ps(live, a_raw);
             const __m512 one_a = _mm512_sub_ps(one, a);
             const __m512 inv = recip(one_a);
-            const __m512 t_k = _mm512_mul_ps(_mm512_load_ps(tcur + j), inv);
-            _mm512_store_ps(tcur + j, t_k);
+            const __m512 t_k = _mm512_mul_ps(rw.t, inv);
+            rw.t = t_k;
             const __m512 wgt = _mm512_mul_ps(a, t_k);
             __m512 g_dot = zero;  // the pair's colour . dL/dcolour
             for (int d = 0; d < dch; ++d) {
-                const __m512 gcd = _mm512_load_ps(gc[d] + j);
+                const __m512 gcd = rw.gc[d];
                 acc[6 + d] = _mm512_fmadd_ps(wgt, gcd, acc[6 + d]);
                 g_dot = _mm512_fmadd_ps(cd[d], gcd, g_dot);
             }
-            const __m512 rg = _mm512_load_ps(rest_g + j);
+            const __m512 rg = rw.rest_g;
             const __m512 da = _mm512_fmadd_ps(_mm512_sub_ps(g_dot, rg), t_k,
-                                              _mm512_maskz_mul_ps(live, _mm512_load_ps(tg + j), inv));
-            _mm512_store_ps(rest_g + j, _mm512_fmadd_ps(a, g_dot, _mm512_mul_ps(one_a, rg)));
+                                              _mm512_maskz_mul_ps(live, rw.tg, inv));
+            rw.rest_g = _mm512_fmadd_ps(a, g_dot, _mm512_mul_ps(one_a, rg));
             // a == ALPHA_MAX: clamped, no gradient to opacity or shape (a == 0: dead); where
-            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma.
-            __mmask16 open = _mm512_cmp_ps_mask(a, zero, _CMP_GT_OQ);
-            open = _mm512_mask_cmp_ps_mask(open, a, amax, _CMP_LT_OQ);
+            // it is open a == e, so dl_da * a is both the opacity term and -dL/dsigma. Live
+            // lanes have a >= ALPHA_MIN > 0: open is live with e < ALPHA_MAX (as AVX2's).
+            const __mmask16 open = _mm512_mask_cmp_ps_mask(live, e, amax, _CMP_LT_OQ);
             const __m512 pa = _mm512_maskz_mul_ps(open, da, a);
             sum_p = _mm512_add_ps(sum_p, pa);
             sum_py = _mm512_fmadd_ps(pa, vset(pr.dy[row]), sum_py);
             sum_pyy = _mm512_fmadd_ps(pa, vset(dyy[row]), sum_pyy);
         };
-        two_at_a_time(m, gauss_of, apply);
+        pipelined(m, gauss_of, apply);
         // sigma = (A dx^2 + C dy^2) / 2 + B dx dy with dx a lane's and dy a row's: over the
         // rows, dL/dsigma's sums weighted by 1, dy and dy^2 give every shape gradient, so a
         // row adds three terms, not the eleven operations of the gradients themselves.
