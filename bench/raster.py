@@ -335,12 +335,16 @@ def main() -> None:
                     help="count the compositing loops' useful lanes (box scene, both cameras)")
     ap.add_argument("--skip-table", action="store_true",
                     help="only --layouts / --stages / --lanes")
+    ap.add_argument("--torch-threads", type=int, default=1,
+                    help="torch's intra-op threads (above 1, libgomp's spinning workers share "
+                         "the cores with the kernels' threads; bench/README.md)")
     args = ap.parse_args()
     import numba
 
-    # Single-threaded torch for both: the glue around the kernels and the reference's small
-    # per-tile ops both ran faster with 1 thread than 2 on this (shared) 2-core machine.
-    torch.set_num_threads(1)
+    # Single-threaded torch by default, as the trainer runs it: with 2 threads on 2 cores each
+    # torch op (the loss, autograd's) leaves libgomp's worker spinning for milliseconds (~5
+    # on an AMD Zen 5), a core the kernels' threads then share: fwd + bwd ~2x slower.
+    torch.set_num_threads(args.torch_threads)
 
     load0 = os.getloadavg()[0]
     warm = scene(500)  # compile (or load from cache) before timing
@@ -348,7 +352,8 @@ def main() -> None:
     for comp in args.compositing:
         for model in ("pinhole", "ortho"):
             time_fwd_bwd(warm, camera(64, model), 64, model, "cpu", 1, comp)
-    print(f"cpus: {os.cpu_count()}, torch threads: 1, load average at start: {load0:.1f}")
+    print(f"cpus: {os.cpu_count()}, torch threads: {torch.get_num_threads()}, "
+          f"load average at start: {load0:.1f}")
     cols = [(c, t) for t in args.threads for c in args.compositing]
     head = "".join(f" {c} {t}T (ms) |" for c, t in cols)
     ratio = "".join(f" ref / {c} {t}T |" for c, t in cols)

@@ -104,6 +104,13 @@ def rasterize(
     before transmittance would drop below 1e-4; Sigma2D is the EWA projection of the 3D
     covariance plus 0.3 px^2. Differentiable w.r.t. means, quats, scales, opacities and colors.
 
+    On CPU the compiled kernels run their own threads: with torch's intra-op threads on the
+    same cores (``torch.get_num_threads() > 1``), each torch op around a call (the loss,
+    autograd's) leaves libgomp's workers spinning for milliseconds, and a forward + backward
+    takes ~2x as long (bench/README.md, "torch's spinning threads"). Train with
+    ``torch.set_num_threads(1)`` (the trainer's default, ``TrainConfig.torch_threads``) or set
+    ``OMP_WAIT_POLICY=PASSIVE`` before torch is imported.
+
     Raises:
         ValueError: on malformed arguments (shapes, dtypes, devices, sizes, option names).
     """

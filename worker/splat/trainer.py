@@ -90,8 +90,10 @@ class TrainConfig:
     device: str = "cpu"
     log_every: int = 1  # progress callback period (iterations)
     stop_check_every: int = 25  # period of the ``stop`` callback (iterations)
-    # torch intra-op threads while training (restored afterwards). The per-iteration torch ops
-    # are small; on a busy 2-core machine 2 threads made an iteration 2-6x slower than 1.
+    # torch intra-op threads while training (restored afterwards). With 2 on 2 cores an
+    # iteration was 2-6x slower than with 1: after each of its small ops libgomp's worker spins
+    # for milliseconds on a core the rasterizer's and numba's threads need (bench/README.md,
+    # "torch's spinning threads").
     torch_threads: int | None = 1
 
     def resolved(self) -> dict[str, int]:
