@@ -843,8 +843,10 @@ inline __m512 weight(const PairRows& r, __m512 y) {
 }
 
 // The AVX2 kernels' software pipeline (the next row's exponential issued before this row's
-// update; updates in bit order); a copy, not a shared template: one compiled for AVX2 could
-// not inline these AVX-512 lambdas.
+// update; updates in bit order): on a Zen 5, forward -5..7 %, backward -4..5 % against two
+// evaluations then two updates (bench/README.md, "AVX-512 measured at last, and torch's
+// spinning threads"). A copy, not a shared template: one compiled for AVX2 could not inline
+// these AVX-512 lambdas.
 template <typename Eval, typename Apply>
 inline void pipelined(uint32_t m, Eval eval, Apply apply) {
     uint32_t r = m;
